@@ -1,0 +1,15 @@
+"""mpf6d — MPF6D (Masked Pyramid Fusion) 6D pose estimation from RGB-D images.
+
+Conventions used everywhere in the package:
+
+* lengths are in **metres** unless a name says otherwise (``*_mm``); BOP files store millimetres and
+  are converted at the reader boundary;
+* quaternions are unit quaternions in **(w, x, y, z)** order;
+* poses map model coordinates to camera coordinates: ``x_cam = R @ x_model + t``;
+* images follow the OpenCV convention: pixel (u, v) has its centre at integer coordinates.
+"""
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+__all__ = ["__version__"]

@@ -1,0 +1,1 @@
+"""The ``mpf6d`` command line: one module per subcommand, each thin (parse, call the library, print)."""
