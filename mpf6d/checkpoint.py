@@ -1,0 +1,219 @@
+"""Checkpoint files: written atomically, read without executing code.
+
+A checkpoint is a ``torch.save`` of plain containers, tensors and numbers only, so
+``torch.load(..., weights_only=True)`` can read it: a checkpoint is never a code-execution vector.
+Writing goes to a temporary file in the same folder, fsync, then ``os.replace``: a crash leaves either
+the old file or the new one, never a truncated one.
+
+Contents (``format_version`` 1)::
+
+    format            "mpf6d-checkpoint"
+    format_version    1
+    mpf6d_version     "0.1.0"
+    config            the resolved experiment config (dict: name, objects, model, train)
+    obj_ids           [int]: class k+1 of the network is obj_ids[k]
+    objects           [{obj_id, name, diameter (m), symmetric, points (P,3) float32 m, symmetries (S,4,4) m}]
+                      enough for inference, scoring and overlays without the dataset
+    model             the network's state_dict (no 'module.' / '_orig_mod.' prefixes)
+    epoch, step       epochs completed / optimiser steps done when written
+    metrics           {name: float}, the last validation figures
+    train_state       None in `best`; in `last`: optimiser, schedule, warm-up, RNG states, ...
+
+This module sits below training and inference (it imports neither).
+"""
+from __future__ import annotations
+
+import os
+import pickle
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from mpf6d import __version__
+from mpf6d.data.types import ObjectModel
+from mpf6d.errors import ConfigError, Mpf6dError
+
+FORMAT = "mpf6d-checkpoint"
+FORMAT_VERSION = 1
+_PREFIXES = ("module.", "_orig_mod.")
+
+
+@dataclass
+class ObjectInfo:
+    """What inference needs to know about an object (lengths in metres).
+
+    Attributes:
+        points: ``(P, 3)`` float32, a few hundred model points for overlays and quick ADD.
+        symmetries: ``(S, 4, 4)`` float32 discrete symmetry transforms (identity not included).
+    """
+
+    obj_id: int
+    name: str
+    diameter: float
+    symmetric: bool
+    points: np.ndarray
+    symmetries: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4), np.float32))
+
+    @staticmethod
+    def from_model(model: ObjectModel, num_points: int = 500, seed: int = 0) -> "ObjectInfo":
+        pts = np.asarray(model.points, np.float32)
+        if len(pts) > num_points:
+            pts = pts[np.sort(np.random.default_rng(seed).choice(len(pts), num_points, replace=False))]
+        return ObjectInfo(int(model.obj_id), str(model.name), float(model.diameter), bool(model.symmetric), pts,
+                          np.asarray(model.symmetries, np.float32).reshape(-1, 4, 4))
+
+    def to_dict(self) -> dict:
+        return {"obj_id": self.obj_id, "name": self.name, "diameter": self.diameter, "symmetric": self.symmetric,
+                "points": torch.from_numpy(np.ascontiguousarray(self.points, np.float32)),
+                "symmetries": torch.from_numpy(np.ascontiguousarray(self.symmetries, np.float32))}
+
+    @staticmethod
+    def from_dict(d: dict) -> "ObjectInfo":
+        return ObjectInfo(int(d["obj_id"]), str(d["name"]), float(d["diameter"]), bool(d["symmetric"]),
+                          d["points"].numpy(), d["symmetries"].numpy())
+
+
+@dataclass
+class Checkpoint:
+    """A loaded checkpoint (see the module docstring for the fields)."""
+
+    path: Path
+    config: dict
+    obj_ids: list[int]
+    objects: dict[int, ObjectInfo]
+    model_state: dict[str, torch.Tensor]
+    epoch: int
+    step: int
+    metrics: dict[str, float]
+    train_state: dict | None
+    format_version: int = FORMAT_VERSION
+    mpf6d_version: str = __version__
+
+    @property
+    def num_classes(self) -> int:
+        """Object classes of the network (background excluded)."""
+        return len(self.obj_ids)
+
+
+def strip_prefixes(state_dict: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The state dict without DDP's ``module.`` / torch.compile's ``_orig_mod.`` key prefixes."""
+    out = {}
+    for k, v in state_dict.items():
+        changed = True
+        while changed:
+            changed = False
+            for p in _PREFIXES:
+                if k.startswith(p):
+                    k, changed = k[len(p):], True
+        out[k] = v
+    return out
+
+
+def save_checkpoint(path: str | Path, *, model_state: dict[str, torch.Tensor], config: dict, obj_ids: list[int],
+                    objects: list[ObjectInfo], epoch: int, step: int, metrics: dict[str, float] | None = None,
+                    train_state: dict | None = None) -> Path:
+    """Write a checkpoint atomically (temporary file + fsync + ``os.replace``). Returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "mpf6d_version": __version__,
+        "config": config,
+        "obj_ids": [int(o) for o in obj_ids],
+        "objects": [o.to_dict() for o in objects],
+        "model": {k: v.detach().cpu() for k, v in strip_prefixes(model_state).items()},
+        "epoch": int(epoch),
+        "step": int(step),
+        "metrics": {k: float(v) for k, v in (metrics or {}).items()},
+        "train_state": train_state,
+    }
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> Checkpoint:
+    """Read a checkpoint with ``torch.load(weights_only=True)``.
+
+    Raises:
+        Mpf6dError: the file is missing, not an mpf6d checkpoint, corrupt, or of a newer format.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise Mpf6dError("checkpoint not found", path)
+    try:
+        d = torch.load(path, map_location=map_location, weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise Mpf6dError(f"not a readable mpf6d checkpoint ({first[:200]})", path) from None
+    if not isinstance(d, dict) or d.get("format") != FORMAT:
+        raise Mpf6dError("not an mpf6d checkpoint (no 'format: mpf6d-checkpoint' entry)", path)
+    version = int(d.get("format_version", -1))
+    if version > FORMAT_VERSION:
+        raise Mpf6dError(f"checkpoint format version {version} is newer than this mpf6d supports "
+                         f"({FORMAT_VERSION}); upgrade mpf6d", path)
+    objects = {int(o["obj_id"]): ObjectInfo.from_dict(o) for o in d["objects"]}
+    return Checkpoint(path=path, config=d["config"], obj_ids=[int(o) for o in d["obj_ids"]], objects=objects,
+                      model_state=strip_prefixes(d["model"]), epoch=int(d["epoch"]), step=int(d["step"]),
+                      metrics=dict(d.get("metrics") or {}), train_state=d.get("train_state"),
+                      format_version=version, mpf6d_version=str(d.get("mpf6d_version", "?")))
+
+
+def config_mismatch(expected: dict, actual: dict, ignore: tuple[str, ...] = ()) -> list[str]:
+    """Human-readable differences ``key: a → b`` between two resolved config dicts (dotted keys;
+    a key equal to or under an entry of ``ignore`` is skipped)."""
+    out: list[str] = []
+
+    def walk(a: Any, b: Any, key: str) -> None:
+        if any(key == i or key.startswith(i + ".") for i in ignore):
+            return
+        if isinstance(a, dict) and isinstance(b, dict):
+            for k in sorted(set(a) | set(b), key=str):
+                walk(a.get(k, "<absent>"), b.get(k, "<absent>"), f"{key}.{k}" if key else str(k))
+        elif a != b:
+            out.append(f"{key}: {a!r} -> {b!r}")
+
+    walk(expected, actual, "")
+    return out
+
+
+def check_config(ckpt: Checkpoint, config: dict, ignore: tuple[str, ...] = ()) -> None:
+    """Raise :class:`ConfigError` naming every key where ``config`` differs from the checkpoint's."""
+    diffs = config_mismatch(ckpt.config, config, ignore)
+    if diffs:
+        shown = "; ".join(diffs[:5]) + (f"; and {len(diffs) - 5} more" if len(diffs) > 5 else "")
+        raise ConfigError(f"config differs from the checkpoint's (checkpoint -> now): {shown}", ckpt.path)
+
+
+def load_model(path: str | Path, device: str | torch.device = "cpu") -> tuple[torch.nn.Module, Checkpoint]:
+    """Build the network of a checkpoint, load its weights, put it in eval mode on ``device``.
+
+    Returns ``(model, checkpoint)``; ``checkpoint.obj_ids[k]`` is the obj_id of class k+1.
+    """
+    from mpf6d.configtools import from_dict  # the models package is only needed here
+    from mpf6d.models import MPF6D
+    from mpf6d.models.config import ModelConfig
+
+    ckpt = load_checkpoint(path)
+    try:
+        mcfg = from_dict(ModelConfig, dict(ckpt.config.get("model", {})), "model")
+    except ConfigError as e:
+        raise ConfigError(f"{e} (model config stored in the checkpoint)", ckpt.path) from None
+    model = MPF6D(mcfg, num_classes=ckpt.num_classes)
+    missing, unexpected = model.load_state_dict(ckpt.model_state, strict=False)
+    if missing or unexpected:
+        raise ConfigError(f"weights do not fit the network of its config ({len(missing)} missing, e.g. "
+                          f"{missing[:2]}; {len(unexpected)} unexpected, e.g. {unexpected[:2]})", ckpt.path)
+    return model.to(device).eval(), ckpt

@@ -1,0 +1,136 @@
+"""Experiment configs: ``name``, ``objects``, ``model:`` and ``train:``, with ``base:`` inheritance.
+
+A config is named (``small`` → ``mpf6d/configs/small.yaml``, shipped with the package) or a YAML path.
+``base: NAME_OR_PATH`` inherits another config (a relative path is relative to the file that names it);
+the child's keys win, nested sections merge. Command-line overrides (``train.lr=5e-5``) are applied last.
+Every key must exist in the dataclasses: a typo is a :class:`ConfigError`, never silently ignored.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import yaml
+
+from mpf6d.configtools import from_dict, merge, parse_overrides, read_yaml, to_dict
+from mpf6d.errors import ConfigError
+from mpf6d.models.config import ModelConfig
+from mpf6d.training.config import TrainConfig
+
+
+@dataclass
+class ExperimentConfig:
+    """Everything that defines a training run.
+
+    Attributes:
+        name: the config's name (the shipped file's stem unless the YAML says otherwise).
+        objects: dataset obj_ids the network knows, in class order (class k+1 = objects[k]); empty =
+            take the training dataset's objects (sorted) when training starts.
+        model: network architecture.
+        train: training schedule and knobs.
+    """
+
+    name: str = "custom"
+    objects: list[int] = field(default_factory=list)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+
+def configs_dir() -> Path:
+    """Folder of the shipped configs (``mpf6d/configs``)."""
+    return Path(str(resources.files("mpf6d") / "configs"))
+
+
+def available_configs() -> list[str]:
+    """Names of the shipped configs."""
+    return sorted(p.stem for p in configs_dir().glob("*.yaml"))
+
+
+def _locate(name_or_path: str | Path, relative_to: Path | None = None) -> Path:
+    """The YAML file of a config name or path."""
+    text = str(name_or_path)
+    candidates = []
+    if text.endswith((".yaml", ".yml")) or "/" in text or Path(text).is_file():
+        p = Path(text).expanduser()
+        if not p.is_absolute() and relative_to is not None:
+            candidates.append(relative_to / p)
+        candidates.append(p)
+    else:
+        candidates.append(configs_dir() / f"{text}.yaml")
+    for c in candidates:
+        if c.is_file():
+            return c
+    known = ", ".join(available_configs()) or "none"
+    raise ConfigError(f"config '{text}' not found (shipped configs: {known}; or give a YAML path)")
+
+
+def _resolve_file(path: Path, chain: tuple[Path, ...] = ()) -> dict:
+    """The merged dict of ``path`` and its ``base:`` ancestors (``base`` removed)."""
+    path = path.resolve()
+    if path in chain:
+        cycle = " -> ".join(p.name for p in (*chain, path))
+        raise ConfigError(f"config inheritance cycle: {cycle}", path)
+    data = read_yaml(path)
+    base = data.pop("base", None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise ConfigError(f"'base' must be a config name or path, got {base!r}", path)
+    parent = _resolve_file(_locate(base, path.parent), (*chain, path))
+    parent.pop("name", None)
+    return merge(parent, data)
+
+
+def config_from_dict(data: dict, source: str = "config") -> ExperimentConfig:
+    """Build an :class:`ExperimentConfig` from a resolved dict (e.g. the one saved in a checkpoint)."""
+    data = dict(data)
+    data.pop("base", None)
+    try:
+        return from_dict(ExperimentConfig, data, "config")
+    except ConfigError as e:
+        raise ConfigError(f"{e} (in {source})") from None
+
+
+def load_config(name_or_path: str | Path, overrides: list[str] | None = None) -> ExperimentConfig:
+    """Load a shipped config by name or a YAML file, resolving ``base:``, then apply ``key=value`` overrides.
+
+    Args:
+        name_or_path: ``"small"``, ``"paper"``, ... or a path to a YAML file.
+        overrides: dotted overrides such as ``["train.lr=5e-5", "objects=[1,2]"]``.
+
+    Raises:
+        ConfigError: missing file, malformed YAML, inheritance cycle, unknown key or wrong type (the
+            message names the key and the file or override it came from).
+    """
+    path = _locate(name_or_path)
+    data = _resolve_file(path)
+    data.setdefault("name", path.stem)
+    source = str(path)
+    if overrides:
+        data = merge(data, parse_overrides(list(overrides)))
+        source += " with overrides " + " ".join(overrides)
+    return config_from_dict(data, source)
+
+
+def config_to_dict(cfg: ExperimentConfig) -> dict:
+    """The resolved config as a plain dict (what run folders and checkpoints store)."""
+    return to_dict(cfg)
+
+
+def save_config(cfg: ExperimentConfig, path: str | Path) -> None:
+    """Write the resolved config as YAML (loadable again with :func:`load_config`)."""
+    Path(path).write_text(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
+
+
+def config_differences(a: dict, b: dict, prefix: str = "") -> list[tuple[str, object, object]]:
+    """Dotted keys where two resolved config dicts differ, as ``(key, value_in_a, value_in_b)``."""
+    out = []
+    for k in sorted(set(a) | set(b), key=str):
+        key = f"{prefix}{k}"
+        va, vb = a.get(k, "<absent>"), b.get(k, "<absent>")
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out.extend(config_differences(va, vb, key + "."))
+        elif va != vb:
+            out.append((key, va, vb))
+    return out

@@ -1,0 +1,121 @@
+"""Every knob of training, with its default (DenseFusion's schedule unless said otherwise).
+
+YAML configs (``train:`` section) and ``--set train.key=value`` only override these fields; an unknown
+key is an error. Lengths in metres, learning rates per step, intervals in optimiser steps unless the
+name says epochs.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class TrainConfig:
+    """Training schedule, loss, augmentation, warm-up, logging and data-loading settings.
+
+    Schedule (DenseFusion): Adam at ``lr``; the first time the best validation mean ADD(-S) distance drops
+    below ``decay_margin`` the learning rate and the confidence weight ``w`` are multiplied by
+    ``lr_decay`` / ``w_decay``; below ``refine_margin`` the refiner starts training. ``decay_epoch`` /
+    ``refine_start_epoch`` force those events at the start of a given epoch (0-based) for fixed-budget
+    experiments, whichever of margin or epoch comes first.
+    """
+
+    # --- optimisation
+    epochs: int = 50
+    """Number of passes over the training split (the paper trains 50 epochs)."""
+    max_steps: int | None = None
+    """Stop after this many optimiser steps in total (None: run all epochs); a `last` checkpoint is written."""
+    batch_size: int = 8
+    """Frames per optimiser step per process (under DDP the global batch is batch_size × world size)."""
+    optimizer: str = "adam"
+    """'adam' (the paper's) or 'sgd' (plain, no momentum; handy for exact-equivalence checks)."""
+    lr: float = 1e-4
+    weight_decay: float = 0.0
+    grad_clip_norm: float | None = None
+    """Clip the global gradient norm to this value (None: no clipping)."""
+    amp: bool = False
+    """bfloat16 autocast on CUDA (ignored on CPU)."""
+    freeze_batchnorm: bool = False
+    """Keep every BatchNorm layer in eval mode (running statistics, affine weights still trained). Makes a
+    step independent of how frames are split across processes: used by the DDP equivalence test."""
+    sync_batchnorm: bool = False
+    """Convert BatchNorm to SyncBatchNorm under DDP on CUDA (per-GPU batches are small)."""
+
+    # --- loss
+    w: float = 0.015
+    """Weight of the confidence regulariser in mean_i(L_i c_i − w log c_i)."""
+    num_model_points: int = 500
+    """M, model points per instance in the pose loss (DenseFusion: 500)."""
+    resample_model_points: bool = True
+    """Draw a fresh random subset of the M model points every step (DenseFusion); False: a fixed subset."""
+    symmetric_loss: str = "auto"
+    """Symmetric objects: 'nn' nearest-neighbour matching (ADD-S, DenseFusion); 'discrete' minimum over
+    the object's discrete symmetry transforms; 'auto' discrete when the object has discrete and no
+    continuous symmetries, else nn."""
+    seg_loss_weight: float = 1.0
+    pose_loss_weight: float = 1.0
+    refine_loss_weight: float = 1.0
+    nn_chunk_elements: int = 1 << 24
+    """Upper bound on distance-matrix elements per chunk in the no-grad nearest-neighbour search."""
+
+    # --- schedule (DenseFusion margins, metres) and fixed-budget overrides
+    decay_margin: float | None = 0.016
+    lr_decay: float = 0.3
+    w_decay: float = 0.3
+    decay_epoch: int | None = None
+    refine: bool = True
+    """Train the iterative refiner at all (once started by margin or epoch)."""
+    refine_margin: float | None = 0.013
+    refine_start_epoch: int | None = None
+    refine_iters: int = 2
+    """Refiner iterations in training and validation (DenseFusion: 2)."""
+    freeze_estimator_when_refining: bool = False
+    """DenseFusion trains only the refiner once it starts; MPF6D trains all parts jointly (False)."""
+
+    # --- GT-mask warm-up (the pose branch uses GT masks until the validation seg loss stabilises)
+    warmup: bool = True
+    """False: the pose branch uses predicted masks from the first step."""
+    warmup_rel_tol: float = 0.05
+    """Stable = relative change of the validation seg loss between consecutive epochs below this ..."""
+    warmup_patience: int = 2
+    """... for this many consecutive epochs."""
+    warmup_min_epochs: int = 1
+    """Never switch before this many epochs."""
+    warmup_min_miou: float = 0.0
+    """Also require the validation mIoU of the object classes to reach this value (0: off)."""
+    warmup_max_epochs: int | None = None
+    """Switch at the latest after this many epochs (None: no limit)."""
+    warmup_epochs: int | None = None
+    """Fixed-budget override: switch after exactly this many epochs, ignoring the criterion."""
+
+    # --- augmentation
+    augment: bool = True
+    """Dataset augmentation (colour jitter, background/occluder pasting for synthetic frames)."""
+    translation_noise: float = 0.03
+    """Uniform translation noise ±this (metres, per axis) added to cloud and target (DenseFusion)."""
+
+    # --- validation
+    val_every: int = 1
+    """Validate every this many epochs (and after the last)."""
+    val_max_frames: int | None = None
+    """Validate on at most this many frames (evenly spaced; None: all)."""
+    val_holdout: float = 0.05
+    """When no validation split exists, hold out this share of the training frames (at least one)."""
+    accuracy_threshold: float = 0.1
+    """ADD(-S) accuracy threshold as a fraction of the object diameter."""
+
+    # --- data loading
+    workers: int = 2
+    """DataLoader worker processes per rank (0: load in the training process)."""
+    prefetch_factor: int = 2
+
+    # --- logging and checkpoints
+    log_every: int = 10
+    """Log training scalars every this many steps."""
+    ckpt_every: int = 500
+    """Write the `last` checkpoint every this many steps (and at every epoch end)."""
+    progress: bool = True
+    """Show a tqdm progress bar (rank 0)."""
+    seed: int = 0
+    device: str = "auto"
+    """'auto' (CUDA when available, else CPU), 'cpu', 'cuda', 'cuda:1', ..."""

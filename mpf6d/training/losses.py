@@ -1,0 +1,273 @@
+"""Losses of joint training: segmentation cross-entropy, the per-point pose loss with confidence, the
+refiner loss, and the ADD / ADD-S distances they are built on. Plain PyTorch (CPU or GPU).
+
+Pose distance of a hypothesis (R̂, t̂) to the ground truth (R, t) over M model points x_j (metres):
+  ADD   = 1/M Σ_j ‖(R x_j + t) − (R̂ x_j + t̂)‖
+  ADD-S (training, DenseFusion direction) = 1/M Σ_j min_k ‖(R̂ x_j + t̂) − (R x_k + t)‖
+The nearest-neighbour indices are found without gradient (``torch.cdist`` under ``no_grad``, chunked to
+bound memory) and the distances recomputed with gradient from the gathered points, so autograd never
+sees the M×M matrix. For objects whose discrete symmetries are known, the exact alternative is the
+minimum ADD over the symmetric ground-truth poses (R S_R, R S_t + t).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from mpf6d.data.types import ObjectModel
+from mpf6d.errors import ConfigError
+from mpf6d.geometry import quaternion_to_matrix
+
+#: per-class symmetry handling in the pose loss
+MODE_ADD, MODE_NN, MODE_DISCRETE = 0, 1, 2
+
+
+def transform(R: Tensor, t: Tensor, x: Tensor) -> Tensor:
+    """``x R^T + t``: R ``(..., 3, 3)``, t ``(..., 3)``, x ``(..., M, 3)`` → ``(..., M, 3)``."""
+    return x @ R.transpose(-1, -2) + t.unsqueeze(-2)
+
+
+@dataclass
+class ObjectTable:
+    """Per-class tensors the losses and metrics need (index 0 = background, unused).
+
+    Attributes:
+        obj_ids: ``obj_ids[k]`` is class k+1.
+        points: ``(C+1, P, 3)`` a fixed pool of P model points per class, metres (cyclically repeated
+            when a model has fewer than P points).
+        diameter: ``(C+1,)`` metres.
+        symmetric: ``(C+1,)`` bool, scored with ADD-S.
+        mode: ``(C+1,)`` int64, MODE_ADD / MODE_NN / MODE_DISCRETE for the training loss.
+        symmetries: ``(C+1, S, 4, 4)`` discrete symmetry transforms in metres, identity first, padded
+            with identities (S ≥ 1).
+    """
+
+    obj_ids: list[int]
+    points: Tensor
+    diameter: Tensor
+    symmetric: Tensor
+    mode: Tensor
+    symmetries: Tensor
+
+    @staticmethod
+    def from_models(models: dict[int, ObjectModel], obj_ids: list[int], pool_size: int = 2000,
+                    symmetric_loss: str = "auto", seed: int = 0) -> "ObjectTable":
+        """Build the table for ``obj_ids`` (class order) from the dataset's object models."""
+        if symmetric_loss not in ("auto", "nn", "discrete"):
+            raise ConfigError(f"train.symmetric_loss must be auto, nn or discrete, got '{symmetric_loss}'")
+        rng = np.random.default_rng(seed)
+        C = len(obj_ids)
+        pts = np.zeros((C + 1, pool_size, 3), np.float32)
+        diam = np.zeros(C + 1, np.float32)
+        sym = np.zeros(C + 1, bool)
+        mode = np.zeros(C + 1, np.int64)
+        sym_lists: list[np.ndarray] = [np.eye(4)[None]]
+        for k, oid in enumerate(obj_ids, start=1):
+            m = models[oid]
+            p = np.asarray(m.points, np.float64)
+            if len(p) >= pool_size:
+                p = p[rng.choice(len(p), pool_size, replace=False)]
+            else:
+                p = p[np.arange(pool_size) % len(p)]
+            pts[k] = p
+            diam[k] = m.diameter
+            sym[k] = bool(m.symmetric)
+            discrete = np.asarray(m.symmetries, np.float64).reshape(-1, 4, 4)
+            sym_lists.append(np.concatenate([np.eye(4)[None], discrete]))
+            if m.symmetric:
+                can_discrete = len(discrete) > 0 and not m.continuous_symmetries
+                if symmetric_loss == "discrete" and not can_discrete:
+                    raise ConfigError(f"train.symmetric_loss=discrete but object {oid} ({m.name}) has no "
+                                      "discrete-only symmetry list; use auto or nn")
+                mode[k] = MODE_DISCRETE if (symmetric_loss != "nn" and can_discrete) else MODE_NN
+        S = max(len(s) for s in sym_lists)
+        syms = np.tile(np.eye(4), (C + 1, S, 1, 1))
+        for k, s in enumerate(sym_lists):
+            syms[k, : len(s)] = s
+            syms[k, len(s):] = np.eye(4)
+        return ObjectTable(list(obj_ids), torch.from_numpy(pts), torch.from_numpy(diam), torch.from_numpy(sym),
+                           torch.from_numpy(mode), torch.from_numpy(syms.astype(np.float32)))
+
+    def to(self, device: torch.device | str) -> "ObjectTable":
+        return ObjectTable(self.obj_ids, self.points.to(device), self.diameter.to(device),
+                           self.symmetric.to(device), self.mode.to(device), self.symmetries.to(device))
+
+    def sample_points(self, classes: Tensor, M: int, generator: torch.Generator | None) -> Tensor:
+        """``(I, M, 3)`` model points for instances of ``classes`` ``(I,)``: random draws from the pool
+        (with replacement) when a generator is given, else the first M of the pool."""
+        P = self.points.shape[1]
+        if generator is None:
+            idx = torch.arange(M, device=classes.device).remainder(P).expand(len(classes), M)
+        else:
+            idx = torch.randint(P, (len(classes), M), generator=generator, device=generator.device)
+            idx = idx.to(classes.device)
+        return self.points[classes[:, None], idx]
+
+
+def _nearest(query: Tensor, ref: Tensor, chunk_elements: int) -> Tensor:
+    """Index ``(G, Q)`` of the nearest row of ``ref`` ``(G, R, 3)`` to each row of ``query`` ``(G, Q, 3)``.
+
+    No gradient; the distance matrix is built in chunks of at most ``chunk_elements`` entries.
+    """
+    with torch.no_grad():
+        G, Q, _ = query.shape
+        R = ref.shape[1]
+        step = max(1, chunk_elements // max(1, G * R))
+        out = torch.empty(G, Q, dtype=torch.long, device=query.device)
+        q, r = query.detach().float(), ref.detach().float()
+        for s in range(0, Q, step):
+            out[:, s: s + step] = torch.cdist(q[:, s: s + step], r).argmin(-1)
+    return out
+
+
+def hypothesis_distances(R_hat: Tensor, t_hat: Tensor, R: Tensor, t: Tensor, x: Tensor, mode: Tensor,
+                         symmetries: Tensor | None = None, chunk_elements: int = 1 << 24) -> Tensor:
+    """Training distance of N pose hypotheses per instance to the ground truth, metres.
+
+    Args:
+        R_hat: ``(I, N, 3, 3)``, t_hat ``(I, N, 3)``: hypotheses.
+        R: ``(I, 3, 3)``, t ``(I, 3)``: ground truth.
+        x: ``(I, M, 3)`` model points.
+        mode: ``(I,)`` MODE_ADD / MODE_NN / MODE_DISCRETE.
+        symmetries: ``(I, S, 4, 4)`` (needed for MODE_DISCRETE), identity first.
+
+    Returns:
+        ``(I, N)`` mean point distance; differentiable w.r.t. the hypotheses.
+    """
+    I, N = t_hat.shape[:2]
+    pred = transform(R_hat, t_hat, x.unsqueeze(1))  # (I, N, M, 3)
+    target = transform(R, t, x)  # (I, M, 3)
+    out = (pred - target.unsqueeze(1)).norm(dim=-1).mean(-1)  # ADD (I, N)
+    nn_sel = mode == MODE_NN
+    if nn_sel.any():
+        p, tg = pred[nn_sel], target[nn_sel]  # (G, N, M, 3), (G, M, 3)
+        G, _, M, _ = p.shape
+        idx = _nearest(p.reshape(G, N * M, 3), tg, chunk_elements)  # (G, N*M)
+        matched = torch.gather(tg, 1, idx[..., None].expand(G, N * M, 3)).reshape(G, N, M, 3)
+        out = out.masked_scatter(nn_sel[:, None].expand(I, N), (p - matched).norm(dim=-1).mean(-1))
+    disc = mode == MODE_DISCRETE
+    if disc.any():
+        if symmetries is None:
+            raise ValueError("MODE_DISCRETE needs the symmetry transforms")
+        S = symmetries[disc]  # (G, S, 4, 4)
+        Rg, tg = R[disc], t[disc]
+        Rs = Rg.unsqueeze(1) @ S[..., :3, :3]  # (G, S, 3, 3)
+        ts = (Rg.unsqueeze(1) @ S[..., :3, 3:]).squeeze(-1) + tg.unsqueeze(1)  # (G, S, 3)
+        targets = transform(Rs, ts, x[disc].unsqueeze(1))  # (G, S, M, 3)
+        d = (pred[disc].unsqueeze(2) - targets.unsqueeze(1)).norm(dim=-1).mean(-1)  # (G, N, S)
+        out = out.masked_scatter(disc[:, None].expand(I, N), d.min(-1).values)
+    return out
+
+
+@dataclass
+class PoseLoss:
+    """Result of :func:`pose_loss`.
+
+    Attributes:
+        loss: scalar, mean over valid instances of mean_i(L_i c_i − w log c_i).
+        distance: ``(I,)`` detached training distance of each instance's most confident hypothesis
+            (NaN for invalid instances), metres.
+        best: ``(I,)`` index of the most confident hypothesis.
+    """
+
+    loss: Tensor
+    distance: Tensor
+    best: Tensor
+
+
+def pose_loss(quat: Tensor, trans: Tensor, conf: Tensor, valid: Tensor, R: Tensor, t: Tensor, x: Tensor,
+              mode: Tensor, symmetries: Tensor | None, w: float, chunk_elements: int = 1 << 24) -> PoseLoss:
+    """The paper's per-point pose loss with confidence (DenseFusion's form).
+
+    Args:
+        quat: ``(I, N, 4)`` predicted quaternions (w, x, y, z) per point.
+        trans: ``(I, N, 3)`` predicted absolute translations per point, metres.
+        conf: ``(I, N)`` confidences in (0, 1).
+        valid: ``(I,)`` bool; invalid instances (no points) do not contribute.
+        R, t: ground truth ``(I, 3, 3)``, ``(I, 3)``; x ``(I, M, 3)`` model points; mode ``(I,)``;
+            symmetries ``(I, S, 4, 4)`` or None.
+        w: weight of the −log c regulariser.
+    """
+    I = quat.shape[0]
+    best = conf.detach().argmax(-1) if conf.numel() else torch.zeros(I, dtype=torch.long, device=conf.device)
+    distance = torch.full((I,), float("nan"), device=quat.device)
+    if not bool(valid.any()):
+        return PoseLoss((quat.sum() + trans.sum() + conf.sum()) * 0.0, distance, best)
+    v = valid
+    d = hypothesis_distances(quaternion_to_matrix(quat[v]), trans[v], R[v], t[v], x[v], mode[v],
+                             None if symmetries is None else symmetries[v], chunk_elements)  # (V, N)
+    c = conf[v].clamp_min(1e-12)
+    loss = (d * c - w * torch.log(c)).mean(-1).mean()
+    distance[v] = d.detach().gather(1, best[v, None]).squeeze(1)
+    return PoseLoss(loss, distance, best)
+
+
+def refiner_loss(refined: list[tuple[Tensor, Tensor]], valid: Tensor, R: Tensor, t: Tensor, x: Tensor,
+                 mode: Tensor, symmetries: Tensor | None,
+                 chunk_elements: int = 1 << 24) -> tuple[Tensor, Tensor]:
+    """Refiner loss: the training distance of each iteration's pose, mean over valid instances, summed
+    over iterations (each iteration's input is detached, so this equals DenseFusion's per-iteration
+    backward). Returns ``(loss, distance (I,) of the last iteration, NaN where invalid)``."""
+    I = R.shape[0]
+    distance = torch.full((I,), float("nan"), device=R.device)
+    total = sum(Rk.sum() * 0.0 + tk.sum() * 0.0 for Rk, tk in refined) if refined else R.new_zeros(())
+    if not refined or not bool(valid.any()):
+        return total, distance
+    v = valid
+    for Rk, tk in refined:
+        d = hypothesis_distances(Rk[v].unsqueeze(1), tk[v].unsqueeze(1), R[v], t[v], x[v], mode[v],
+                                 None if symmetries is None else symmetries[v], chunk_elements)[:, 0]
+        total = total + d.mean()
+    distance[v] = d.detach()
+    return total, distance
+
+
+def segmentation_loss(seg_logits: Tensor, label: Tensor) -> Tensor:
+    """Pixel-wise cross-entropy; logits ``(B, C+1, h, w)`` are bilinearly resized to the labels
+    ``(B, H, W)`` (int64, 0 = background) when their size differs."""
+    return F.cross_entropy(upsample_logits(seg_logits, label.shape[-2:]), label)
+
+
+def upsample_logits(seg_logits: Tensor, size: tuple[int, int] | torch.Size) -> Tensor:
+    """Logits ``(B, C+1, h, w)`` resized to ``size`` (H, W) (no-op when equal)."""
+    if tuple(seg_logits.shape[-2:]) == tuple(size):
+        return seg_logits
+    return F.interpolate(seg_logits, size=tuple(size), mode="bilinear", align_corners=False)
+
+
+def segmentation_confusion(seg_logits: Tensor, label: Tensor) -> Tensor:
+    """Confusion counts ``(C+1, C+1)`` int64 (row = true class, column = predicted)."""
+    C1 = seg_logits.shape[1]
+    pred = upsample_logits(seg_logits, label.shape[-2:]).argmax(1)
+    return torch.bincount((label * C1 + pred).flatten(), minlength=C1 * C1).reshape(C1, C1)
+
+
+def iou_from_confusion(conf: Tensor) -> Tensor:
+    """Per-class IoU ``(C+1,)`` (NaN for a class absent from both truth and prediction)."""
+    conf = conf.double()
+    inter = conf.diagonal()
+    union = conf.sum(0) + conf.sum(1) - inter
+    return torch.where(union > 0, inter / union.clamp_min(1), torch.full_like(inter, float("nan")))
+
+
+def add_distance(R_est: Tensor, t_est: Tensor, R: Tensor, t: Tensor, x: Tensor, symmetric: Tensor,
+                 chunk_elements: int = 1 << 24) -> Tensor:
+    """Evaluation distance ``(I,)`` in metres: ADD, or for symmetric instances ADD-S in the BOP/MATLAB
+    direction (for each ground-truth point, the nearest estimated point). No gradient.
+
+    Args: R_est, R ``(I, 3, 3)``; t_est, t ``(I, 3)``; x ``(I, M, 3)``; symmetric ``(I,)`` bool.
+    """
+    with torch.no_grad():
+        est = transform(R_est, t_est, x)
+        gt = transform(R, t, x)
+        out = (est - gt).norm(dim=-1).mean(-1)
+        if bool(symmetric.any()):
+            e, g = est[symmetric], gt[symmetric]
+            idx = _nearest(g, e, chunk_elements)
+            matched = torch.gather(e, 1, idx[..., None].expand(-1, -1, 3))
+            out[symmetric] = (g - matched).norm(dim=-1).mean(-1)
+    return out
