@@ -1,0 +1,246 @@
+"""Human-readable output of a scoring run: the per-object table, ``report.md``, ``metrics.json`` and plots.
+
+Used by ``mpf6d score`` and by ``mpf6d eval`` (which adds its own sections, e.g. timings and pose
+overlays, through ``extra_sections``). Tables are laid out like the paper's: one row per object, the
+symmetric objects (scored with ADD-S) in italics, then the average rows.
+"""
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from mpf6d.evaluation import metrics as M
+
+_CURVE_LABELS = {"adds": "ADD-S", "add_s": "ADD(-S)", "add": "ADD"}
+
+
+def _pct(x: float | None, digits: int) -> str:
+    return "–" if x is None else f"{100.0 * x:.{digits}f}"
+
+
+def _mm(x: float | None) -> str:
+    return "–" if x is None else f"{1000.0 * x:.2f}"
+
+
+def _px(x: float | None) -> str:
+    return "–" if x is None else f"{x:.2f}"
+
+
+def table_rows(metrics: Mapping) -> tuple[list[str], list[list[str]], list[str]]:
+    """(header, rows, notes) of the per-object table of a metrics dict (see :func:`format_table`)."""
+    protocol = metrics["protocol"]
+    objects = metrics["objects"]
+    rows: list[list[str]] = []
+    notes: list[str] = []
+    if protocol == "linemod":
+        header = ["Object", "n", "not found", "ADD(-S) mean (mm)", "ADD(-S) < 0.1d (%)"]
+        fmt = lambda name, d: [name, str(d.get("n", "")), str(d.get("not_found", "")),  # noqa: E731
+                               _mm(d.get("add_s")), _pct(d.get("accuracy_add_s_0.1d"), 1)]
+    elif protocol == "ycbv":
+        header = ["Object", "n", "not found", "ADD-S AUC (%)", "ADD(-S) AUC (%)", "ADD-S < 2 cm (%)"]
+        fmt = lambda name, d: [name, str(d.get("n", "")), str(d.get("not_found", "")),  # noqa: E731
+                               _pct(d.get("auc_adds"), 2), _pct(d.get("auc_add_s"), 2), _pct(d.get("under_2cm"), 2)]
+    else:
+        header = ["Object", "n", "not found", "AR MSSD (%)", "AR MSPD (%)", "MSSD mean (mm)", "MSPD mean (px)"]
+        fmt = lambda name, d: [name, str(d.get("n", "")), str(d.get("not_found", "")),  # noqa: E731
+                               _pct(d.get("ar_mssd"), 1), _pct(d.get("ar_mspd"), 1), _mm(d.get("mssd")), _px(d.get("mspd"))]
+    for obj_id, d in sorted(objects.items(), key=lambda kv: int(kv[0])):
+        name = f"{obj_id} {d.get('name', '')}".strip()
+        if d.get("symmetric") and protocol != "bop":
+            name = f"*{name}*"
+        rows.append(fmt(name, d))
+    cm = dict(metrics["class_mean"])
+    cm.setdefault("n", None)
+    mean_row = fmt("Average (class mean)", cm)
+    mean_row[1] = mean_row[2] = ""
+    all_row = fmt("All instances (pooled)", metrics["all"])
+    if protocol == "ycbv":
+        rows += [all_row, mean_row]  # PoseCNN / DenseFusion report "ALL" = pooled
+        notes.append("YCB-Video papers' ALL / Average row = pooled over instances (the first average row).")
+    else:
+        rows += [mean_row, all_row]
+        if protocol == "linemod":
+            notes.append("LineMOD papers' Average row = mean over objects (class mean).")
+    if protocol != "bop":
+        notes.append("Objects in italics are symmetric, scored with ADD-S; the others with ADD.")
+    a = metrics["all"]
+    notes.append(f"Not found (counted as failures): {a.get('not_found', 0)} of {a.get('n', 0)} instances.")
+    if protocol == "linemod" and metrics.get("settings", {}).get("faithful_densefusion"):
+        notes[-1] = (f"Dropped from the denominator (faithful DenseFusion): {a.get('dropped', 0)} of "
+                     f"{a.get('n', 0)} instances had no estimate.")
+    return header, rows, notes
+
+
+def format_table(metrics: Mapping, markdown: bool = False) -> str:
+    """The per-object table (paper layout) of a metrics dict, as aligned text or as Markdown."""
+    header, rows, notes = table_rows(metrics)
+    if markdown:
+        lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" if i == 0 else "---:" for i in range(len(header))) + "|"]
+        lines += ["| " + " | ".join(r) + " |" for r in rows]
+        return "\n".join(lines) + "\n\n" + "\n".join(f"- {n}" for n in notes) + "\n"
+    plain = [[c.replace("*", "") + (" (sym)" if c.startswith("*") else "") if i == 0 else c for i, c in enumerate(r)] for r in rows]
+    widths = [max(len(str(x)) for x in col) for col in zip(header, *plain)]
+    def line(cells: Sequence[str]) -> str:
+        return "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+    out = [f"protocol: {metrics['protocol']}", line(header), "  ".join("-" * w for w in widths)]
+    n_obj = len(metrics["objects"])
+    for k, r in enumerate(plain):
+        if k == n_obj:
+            out.append("  ".join("-" * w for w in widths))
+        out.append(line(r))
+    return "\n".join(out + notes) + "\n"
+
+
+def _json_safe(x):
+    if isinstance(x, Mapping):
+        return {str(k): _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _json_safe(x.tolist())
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(x) else None
+    return x
+
+
+def metrics_to_json(metrics: Mapping, indent: int | None = 2) -> str:
+    """Strict JSON of a metrics dict (non-finite numbers become null)."""
+    return json.dumps(_json_safe(metrics), indent=indent, allow_nan=False)
+
+
+def plot_accuracy_curves(
+    errors_per_object: Mapping[int, Mapping[str, np.ndarray]],
+    key: str,
+    path: str | Path,
+    names: Mapping[int, str] | None = None,
+    max_threshold: float = M.YCBV_MAX_THRESHOLD_M,
+    title: str = "",
+) -> Path:
+    """PNG of the accuracy–threshold curves (the VOCap step curves) of error ``key`` (metres), one per
+    object plus all instances pooled; the legend gives each area (AUC, %)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 5.5), dpi=110)
+    pooled = []
+    for obj_id in sorted(errors_per_object, key=int):
+        e = np.asarray(errors_per_object[obj_id][key], dtype=np.float64)
+        pooled.append(e)
+        x, y = M.accuracy_threshold_curve(e, max_threshold)
+        label = (names or {}).get(obj_id, str(obj_id))
+        ax.step(x * 100.0, y * 100.0, where="pre", lw=1.0, label=f"{label} ({100 * M.vocap(e, max_threshold):.1f})")
+    if pooled:
+        e = np.concatenate(pooled)
+        x, y = M.accuracy_threshold_curve(e, max_threshold)
+        ax.step(x * 100.0, y * 100.0, where="pre", lw=2.5, color="black", label=f"all ({100 * M.vocap(e, max_threshold):.1f})")
+    label = _CURVE_LABELS.get(key, key)
+    ax.set_xlabel(f"{label} threshold (cm)")
+    ax.set_ylabel("accuracy (%)")
+    ax.set_xlim(0, max_threshold * 100.0)
+    ax.set_ylim(0, 100.5)
+    ax.grid(alpha=0.3)
+    ax.set_title(title or f"Accuracy–threshold curve, {label} (AUC in legend)")
+    ax.legend(fontsize=7, loc="lower right", ncol=2 if len(errors_per_object) > 10 else 1)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def plot_bop_recalls(metrics: Mapping, path: str | Path, title: str = "") -> Path:
+    """PNG of the BOP recall at each MSSD / MSPD threshold (all instances pooled)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    s = metrics.get("settings", {})
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), dpi=110)
+    for ax, key, xs, xl in (
+        (axes[0], "recall_mssd", s.get("mssd_thresholds_diameter_fraction", M.BOP_MSSD_DIAMETER_FRACTIONS), "MSSD threshold (× diameter)"),
+        (axes[1], "recall_mspd", s.get("mspd_thresholds_px", M.BOP_MSPD_PX), "MSPD threshold (px)"),
+    ):
+        for obj_id, d in sorted(metrics["objects"].items(), key=lambda kv: int(kv[0])):
+            ax.plot(xs, np.asarray(d[key]) * 100, marker=".", lw=1, label=f"{obj_id} {d.get('name', '')}")
+        ax.plot(xs, np.asarray(metrics["all"][key]) * 100, marker="o", lw=2.5, color="black", label="all")
+        ax.set_xlabel(xl)
+        ax.set_ylabel("recall (%)")
+        ax.set_ylim(0, 100.5)
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=7, loc="lower right")
+    fig.suptitle(title or "BOP recall per threshold")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def write_report(
+    metrics: Mapping,
+    out_dir: str | Path,
+    errors_per_object: Mapping[int, Mapping[str, np.ndarray]] | None = None,
+    title: str = "Pose evaluation",
+    extra_sections: Mapping[str, str] | Sequence[tuple[str, str]] | None = None,
+) -> dict[str, Path]:
+    """Write ``metrics.json``, ``report.md`` and the PNG plots into ``out_dir``.
+
+    Args:
+        metrics: a metrics dict (:attr:`~mpf6d.evaluation.protocols.ScoreResult.metrics`).
+        out_dir: created when missing.
+        errors_per_object: :attr:`ScoreResult.errors` (per obj_id, per error name, ``(n,)`` with inf for
+            missing estimates); ADD-S and ADD(-S) accuracy–threshold curves are drawn from it.
+        title: the report's heading.
+        extra_sections: more Markdown sections, ``{heading: body}`` or ``[(heading, body)]``, appended
+            after the table (e.g. timings, images written by the caller into ``out_dir``).
+
+    Returns:
+        The written files by name (``"metrics.json"``, ``"report.md"``, ``"curve_adds.png"`` …).
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written: dict[str, Path] = {}
+    (out / "metrics.json").write_text(metrics_to_json(metrics) + "\n")
+    written["metrics.json"] = out / "metrics.json"
+
+    names = {int(k): f"{k} {v.get('name', '')}".strip() for k, v in metrics["objects"].items()}
+    plots: list[tuple[str, str]] = []
+    if metrics["protocol"] in ("linemod", "ycbv") and errors_per_object:
+        for key in ("adds", "add_s"):
+            fname = f"curve_{key}.png"
+            written[fname] = plot_accuracy_curves(errors_per_object, key, out / fname, names)
+            plots.append((fname, f"Accuracy–threshold curve of {_CURVE_LABELS[key]} (area = AUC up to 10 cm)"))
+    elif metrics["protocol"] == "bop":
+        written["recall_bop.png"] = plot_bop_recalls(metrics, out / "recall_bop.png")
+        plots.append(("recall_bop.png", "BOP recall per MSSD / MSPD threshold"))
+
+    s = metrics.get("settings", {})
+    est = metrics.get("estimates", {})
+    md = [f"# {title}", "", f"Protocol: **{metrics['protocol']}** (definitions: `docs/evaluation.md`).", ""]
+    md.append(format_table(metrics, markdown=True))
+    md += ["## Settings", ""]
+    md += [f"- {k}: {v}" for k, v in s.items()]
+    if est:
+        md += [f"- estimates: {est.get('total', 0)} read, {est.get('scored', 0)} scored, "
+               f"{est.get('ignored_no_ground_truth', 0)} without ground truth of their object in their image, "
+               f"{est.get('ignored_beyond_top_k', 0)} beyond the top-k per object and image"]
+    md.append("")
+    if plots:
+        md += ["## Plots", ""]
+        for fname, caption in plots:
+            md += [f"![{caption}]({fname})", "", f"*{caption}*", ""]
+    sections = extra_sections.items() if isinstance(extra_sections, Mapping) else (extra_sections or [])
+    for heading, body in sections:
+        md += [f"## {heading}", "", body.rstrip(), ""]
+    (out / "report.md").write_text("\n".join(md))
+    written["report.md"] = out / "report.md"
+    return written
