@@ -67,8 +67,6 @@ class TrainConfig:
     """Train the iterative refiner at all (once started by margin or epoch)."""
     refine_margin: float | None = 0.013
     refine_start_epoch: int | None = None
-    refine_iters: int = 2
-    """Refiner iterations in training and validation (DenseFusion: 2)."""
     freeze_estimator_when_refining: bool = False
     """DenseFusion trains only the refiner once it starts; MPF6D trains all parts jointly (False)."""
 

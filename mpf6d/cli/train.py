@@ -1,0 +1,62 @@
+"""``mpf6d train``: joint training of MPF6D (one process, or DDP under ``torchrun``)."""
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+from mpf6d.errors import ConfigError
+
+EPILOG = """examples:
+  mpf6d train --config small --data runs/synth --out runs/small
+  mpf6d train --config paper --data Linemod_preprocessed --out runs/lm --set train.epochs=50 train.batch_size=8
+  mpf6d train --out runs/lm --data Linemod_preprocessed --resume
+  torchrun --nproc_per_node=4 -m mpf6d train --config paper --data ycbv --out runs/ycbv
+"""
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("train", help="train MPF6D jointly (segmentation + pose + refiner)",
+                              description=__doc__, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", help="shipped config name (small, paper, ...) or YAML path; with --resume it "
+                   "defaults to RUN_DIR/config.yaml")
+    p.add_argument("--data", required=True, help="training dataset (BOP, LineMOD or YCB-Video layout)")
+    p.add_argument("--split", default="train", help="training split (default: train)")
+    p.add_argument("--val-data", help="validation dataset (default: --data)")
+    p.add_argument("--val-split", default="test",
+                   help="validation split (default: test; when absent, frames are held out of the training split)")
+    p.add_argument("--out", required=True, help="run folder (config.yaml, last.pt, best.pt, metrics.csv, tb/)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
+    p.add_argument("--seed", type=int, help="random seed (same as --set train.seed=S)")
+    p.add_argument("--set", dest="overrides", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="config overrides, e.g. train.lr=5e-5 model.num_points=250 objects=[1,5]")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from mpf6d.config import load_config
+    from mpf6d.training.trainer import train
+
+    config = args.config
+    if config is None:
+        if not args.resume:
+            raise ConfigError("--config is required (a shipped name such as 'small' or 'paper', or a YAML path)")
+        config = str(Path(args.out) / "config.yaml")
+    overrides = list(args.overrides)
+    if args.seed is not None:
+        overrides.append(f"train.seed={args.seed}")
+    cfg = load_config(config, overrides)
+    result = train(cfg, args.data, args.out, split=args.split, val_data=args.val_data, val_split=args.val_split,
+                   resume=args.resume)
+    m = result.metrics
+    if m:
+        d = m.get("val/add_mean", math.inf)
+        print(f"epochs {result.epochs_done}, steps {result.step}: val mean ADD(-S) {d * 1000:.2f} mm, "
+              f"acc {m.get('val/acc', 0) * 100:.1f}%, mIoU {m.get('val/miou', 0):.3f}")
+    else:
+        print(f"stopped after {result.step} steps (epoch {result.epochs_done + 1} not finished)")
+    if result.perf:
+        print(f"throughput {result.perf['samples_per_s']:.2f} samples/s, waiting for data "
+              f"{result.perf['data_wait_frac'] * 100:.1f}% of step time")
+    print(f"run folder: {result.run_dir} (last: {result.last}, best: {result.best})")
+    return 0

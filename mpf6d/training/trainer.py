@@ -1,0 +1,706 @@
+"""The joint training loop of MPF6D (one process or DDP under ``torchrun``).
+
+One step: a batch of frames → the network (GT masks during the warm-up, predicted masks after) →
+segmentation cross-entropy + per-point pose loss with confidence (+ refiner loss once the refiner has
+started) → Adam. Translation noise (±``translation_noise`` m per axis) shifts each instance's cloud and
+its target by the same vector. Each epoch ends with a validation (mean ADD(-S), ADD(-S) < 0.1 d per
+object, segmentation mIoU and loss), which drives the warm-up and DenseFusion's margins (see
+:class:`~mpf6d.training.config.TrainConfig`), and with the `last` (and possibly `best`) checkpoint.
+
+Reproducibility: the batch order is a function of (seed, epoch) (:mod:`.sampler`), all sampling of a
+step (cloud points, model points, translation noise) uses a generator seeded from (seed, step, rank),
+the dataset's augmentation is told the epoch, and the global RNG states are saved in `last`; so a
+resumed run continues with the same losses as an uninterrupted one.
+
+Entry points: :func:`plan_run` (every check, before any work), :func:`train` (plan + run).
+"""
+from __future__ import annotations
+
+import inspect
+import math
+import random
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import DataLoader
+
+from mpf6d.checkpoint import Checkpoint, ObjectInfo, config_mismatch, load_checkpoint, save_checkpoint
+from mpf6d.config import ExperimentConfig, config_from_dict, config_to_dict, save_config
+from mpf6d.errors import ConfigError, DataError, Mpf6dError
+from mpf6d.training.distributed import (
+    DistContext,
+    all_reduce_sum,
+    all_true,
+    barrier,
+    setup_distributed,
+    teardown_distributed,
+)
+from mpf6d.training.losses import (
+    ObjectTable,
+    add_distance,
+    iou_from_confusion,
+    pose_loss,
+    refiner_loss,
+    segmentation_confusion,
+    segmentation_loss,
+)
+from mpf6d.training.run_log import RunLogger
+from mpf6d.training.sampler import ShardedBatchSampler, epoch_seed, shard_evenly
+from mpf6d.training.warmup import MaskWarmup
+
+#: config keys that may change when resuming (run length and logistics, not the experiment itself)
+RESUME_MUTABLE = ("train.epochs", "train.max_steps", "train.workers", "train.prefetch_factor", "train.log_every",
+                  "train.ckpt_every", "train.progress", "train.val_every", "train.device")
+LAST, BEST = "last.pt", "best.pt"
+
+
+class TrainingDivergedError(Mpf6dError):
+    """The loss or the gradients became NaN/inf; the last good checkpoint is left as it was."""
+
+
+@dataclass
+class RunPlan:
+    """A checked training run: nothing in it has started any work yet.
+
+    Attributes:
+        config: the resolved config (``objects`` filled from the dataset when it was empty).
+        train_ds, val_ds: the PoseDatasets; ``train_indices`` / ``val_indices`` the frames used.
+        val_source: how the validation frames were chosen (for the log).
+        run_dir: the output folder; resume: the `last` checkpoint to continue, or None.
+    """
+
+    config: ExperimentConfig
+    train_ds: object
+    train_indices: list[int]
+    val_ds: object
+    val_indices: list[int]
+    val_source: str
+    run_dir: Path
+    resume: Checkpoint | None = None
+
+
+@dataclass
+class TrainResult:
+    """What a finished (or max_steps-stopped) run produced.
+
+    Attributes:
+        metrics: the last validation figures (``val/...``); history: one dict per validation.
+        perf: ``samples_per_s`` (global, frames), ``data_wait_frac`` (share of step time waiting for
+            data), ``step_time_s``, measured over the run's steps after the first few.
+    """
+
+    run_dir: Path
+    last: Path | None
+    best: Path | None
+    epochs_done: int
+    step: int
+    metrics: dict[str, float] = field(default_factory=dict)
+    history: list[dict[str, float]] = field(default_factory=list)
+    perf: dict[str, float] = field(default_factory=dict)
+
+
+# ------------------------------------------------------------------------------------------------ planning
+def _scan_objects(ds, indices: list[int]) -> dict[int, int]:
+    """obj_id → number of annotated instances over ``indices`` (annotations only, no images)."""
+    counts: dict[int, int] = {}
+    for i in indices:
+        for inst in ds.annotations(i).instances:
+            counts[int(inst.obj_id)] = counts.get(int(inst.obj_id), 0) + 1
+    return counts
+
+
+def _describe(ds) -> str:
+    return f"{ds.path} (split '{ds.split}')"
+
+
+def plan_run(config: ExperimentConfig, data: str | Path, out: str | Path, *, split: str | None = "train",
+             val_data: str | Path | None = None, val_split: str | None = "test", resume: bool = False) -> RunPlan:
+    """Check everything a run needs before any work starts; raise a one-line error otherwise.
+
+    Checks: the run folder (a new run must not overwrite one; ``resume`` needs its `last` checkpoint),
+    the datasets open, every annotated object is known to the config (``objects`` empty → the training
+    dataset's objects), every config object has a model, and a resumed run has the same config.
+    """
+    from mpf6d.data import open_dataset
+
+    run_dir = Path(out)
+    last = run_dir / LAST
+    if resume and not last.is_file():
+        raise ConfigError(f"--resume: no {LAST} in the run folder", run_dir)
+    if not resume and (last.is_file() or (run_dir / "config.yaml").is_file()):
+        raise ConfigError("the run folder already holds a run; pass --resume to continue it or choose a new --out",
+                          run_dir)
+    ckpt = load_checkpoint(last) if resume else None
+
+    train_ds = open_dataset(data, split=split)
+    if len(train_ds) == 0:
+        raise DataError(f"split '{train_ds.split}' has no frames", train_ds.path)
+    all_train = list(range(len(train_ds)))
+    tcfg = config.train
+    if val_data is not None:
+        val_ds = open_dataset(val_data, split=val_split)
+        val_indices, val_source = list(range(len(val_ds))), _describe(val_ds)
+        train_indices = all_train
+    elif val_split is not None and val_split in train_ds.splits() and val_split != train_ds.split:
+        val_ds = open_dataset(data, split=val_split)
+        val_indices, val_source = list(range(len(val_ds))), _describe(val_ds)
+        train_indices = all_train
+    else:
+        # no validation split: hold out evenly spaced frames (at least one; all of them for a 1-frame set)
+        n_hold = max(1, int(round(tcfg.val_holdout * len(all_train))))
+        hold = sorted(set(np.linspace(0, len(all_train) - 1, n_hold).round().astype(int).tolist()))
+        val_ds = train_ds
+        val_indices = hold
+        train_indices = [i for i in all_train if i not in set(hold)] or all_train
+        val_source = f"{len(hold)} frames held out of {_describe(train_ds)} (no '{val_split}' split)"
+    if tcfg.val_max_frames is not None and len(val_indices) > tcfg.val_max_frames:
+        pick = np.linspace(0, len(val_indices) - 1, tcfg.val_max_frames).round().astype(int)
+        val_indices = [val_indices[i] for i in sorted(set(pick.tolist()))]
+
+    models = train_ds.models
+    obj_ids = list(config.objects) or sorted(int(k) for k in models)
+    if not obj_ids:
+        raise DataError("the dataset has no object models", train_ds.path)
+    if len(set(obj_ids)) != len(obj_ids):
+        raise ConfigError(f"'objects' lists an obj_id twice: {obj_ids}")
+    missing = [o for o in obj_ids if o not in models]
+    if missing:
+        raise DataError(f"config '{config.name}' lists objects {missing} that have no model in the dataset "
+                        f"(models: {sorted(models)})", train_ds.path)
+    for ds, idx in ((train_ds, train_indices), (val_ds, val_indices)):
+        unknown = sorted(set(_scan_objects(ds, idx)) - set(obj_ids))
+        if unknown:
+            names = ", ".join(f"{o} ({ds.models[o].name})" if o in ds.models else str(o) for o in unknown)
+            raise DataError(f"dataset has object(s) {names} that config '{config.name}' does not know "
+                            f"(objects: {obj_ids}); add them to 'objects' or leave 'objects' empty to take "
+                            f"the dataset's", ds.path)
+    missing_val = [o for o in obj_ids if o not in val_ds.models]
+    if missing_val:
+        raise DataError(f"validation dataset has no model for objects {missing_val}", val_ds.path)
+    resolved = config_from_dict({**config_to_dict(config), "objects": obj_ids}, "resolved config")
+
+    if ckpt is not None:
+        diffs = config_mismatch(ckpt.config, config_to_dict(resolved), ignore=RESUME_MUTABLE)
+        if diffs:
+            shown = "; ".join(diffs[:4]) + (f"; and {len(diffs) - 4} more" if len(diffs) > 4 else "")
+            raise ConfigError(f"--resume with a different config than the run's (run -> now): {shown}", last)
+        if ckpt.train_state is None:
+            raise ConfigError("checkpoint has no training state to resume from", last)
+    return RunPlan(resolved, train_ds, train_indices, val_ds, val_indices, val_source, run_dir, ckpt)
+
+
+# ------------------------------------------------------------------------------------------------ helpers
+def _step_seed(seed: int, step: int, rank: int) -> int:
+    return (int(seed) * 2_654_435_761 + int(step) * 40_503 + int(rank) * 9_973 + 1) % (2**63 - 1)
+
+
+def _rng_state() -> dict:
+    np_state = np.random.get_state()
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": [s for s in torch.cuda.get_rng_state_all()] if torch.cuda.is_available() else [],
+        "numpy": {"name": np_state[0], "keys": torch.from_numpy(np_state[1].astype(np.int64)),
+                  "pos": int(np_state[2]), "has_gauss": int(np_state[3]), "cached": float(np_state[4])},
+        "python": random.getstate(),
+    }
+
+
+def _set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    if state.get("cuda") and torch.cuda.is_available() and len(state["cuda"]) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    n = state["numpy"]
+    np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached"]))
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+
+
+def _freeze_batchnorm(model: nn.Module) -> None:
+    for m in model.modules():
+        if isinstance(m, nn.modules.batchnorm._BatchNorm):
+            m.eval()
+
+
+def _tag(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
+
+
+# ------------------------------------------------------------------------------------------------ trainer
+class Trainer:
+    """Runs a :class:`RunPlan` in this process (one rank of a DDP group, or alone)."""
+
+    def __init__(self, plan: RunPlan, ctx: DistContext) -> None:
+        from mpf6d.data.batch import collate_frames
+        from mpf6d.data.training_dataset import TrainingDataset
+        from mpf6d.models import MPF6D
+
+        self.plan, self.ctx = plan, ctx
+        self.cfg = plan.config
+        self.tcfg = self.cfg.train
+        t = self.tcfg
+        if t.optimizer not in ("adam", "sgd"):
+            raise ConfigError(f"train.optimizer must be adam or sgd, got '{t.optimizer}'")
+        self.obj_ids = list(self.cfg.objects)
+        self.device = ctx.device
+        self.collate = collate_frames
+        self.train_set = TrainingDataset(plan.train_ds, self.obj_ids, augment=t.augment, seed=t.seed)
+        self.val_set = TrainingDataset(plan.val_ds, self.obj_ids, augment=False, seed=t.seed)
+        models = plan.train_ds.models
+        self.table = ObjectTable.from_models(models, self.obj_ids, pool_size=max(2000, t.num_model_points),
+                                             symmetric_loss=t.symmetric_loss, seed=t.seed).to(self.device)
+        self.object_infos = [ObjectInfo.from_model(models[o]) for o in self.obj_ids]
+        self.class_names = [f"{o:02d}_{_tag(models[o].name)}" for o in self.obj_ids]
+
+        torch.manual_seed(t.seed)  # same initial weights on every rank (DDP also broadcasts them)
+        self.module: nn.Module = MPF6D(self.cfg.model, num_classes=len(self.obj_ids)).to(self.device)
+        if t.sync_batchnorm and ctx.distributed and self.device.type == "cuda":
+            self.module = nn.SyncBatchNorm.convert_sync_batchnorm(self.module)
+        self._forward_params = set(inspect.signature(self.module.forward).parameters)
+        self.optimizer = self._make_optimizer()
+        self.warmup = MaskWarmup.from_config(t)
+        # schedule state
+        self.lr, self.w = t.lr, t.w
+        self.decayed = False
+        self.refining = False
+        self.epoch, self.batch_in_epoch, self.step = 0, 0, 0
+        self.best_distance = math.inf  # in the current mask mode (the `best` checkpoint)
+        self.best_any = math.inf  # over the run (DenseFusion's margins)
+        self.history: list[dict[str, float]] = []
+        self.metrics: dict[str, float] = {}
+        self.best_path: Path | None = None
+        self.last_path: Path | None = None
+        torch.manual_seed(_step_seed(t.seed, 0, ctx.rank))  # per-rank stream for anything stochastic
+        if plan.resume is not None:
+            self._restore(plan.resume)
+        self.model = self._wrap()
+        self.logger = RunLogger(plan.run_dir if ctx.is_main else None,
+                                resume_step=self.step if plan.resume is not None else None)
+        self._perf = {"steps": 0, "time": 0.0, "wait": 0.0, "samples": 0}
+
+    # -- set-up
+    def _make_optimizer(self) -> torch.optim.Optimizer:
+        params = [p for p in self.module.parameters() if p.requires_grad]
+        if self.tcfg.optimizer == "sgd":
+            return torch.optim.SGD(params, lr=self.tcfg.lr, weight_decay=self.tcfg.weight_decay)
+        return torch.optim.Adam(params, lr=self.tcfg.lr, weight_decay=self.tcfg.weight_decay)
+
+    def _wrap(self) -> nn.Module:
+        if not self.ctx.distributed:
+            return self.module
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        ids = [self.device.index] if self.device.type == "cuda" else None
+        # the refiner (before it starts) and the seg-mask path (during warm-up) leave parameters unused
+        return DDP(self.module, device_ids=ids, find_unused_parameters=True)
+
+    def _restore(self, ckpt: Checkpoint) -> None:
+        s = ckpt.train_state
+        self.module.load_state_dict(ckpt.model_state)
+        self.lr, self.w = float(s["lr"]), float(s["w"])
+        self.decayed, self.refining = bool(s["decayed"]), bool(s["refining"])
+        if self.refining and self.tcfg.freeze_estimator_when_refining:
+            self._freeze_estimator()
+        self.optimizer.load_state_dict(s["optimizer"])
+        self._set_lr(self.lr)
+        self.warmup.load_state_dict(s["warmup"])
+        self.epoch, self.batch_in_epoch, self.step = int(s["epoch"]), int(s["batch_in_epoch"]), int(s["step"])
+        self.best_distance, self.best_any = float(s["best_distance"]), float(s["best_any"])
+        self.history = list(s.get("history", []))
+        self.metrics = dict(ckpt.metrics)
+        if (self.plan.run_dir / BEST).is_file():
+            self.best_path = self.plan.run_dir / BEST
+        if self.ctx.is_main and int(s.get("world_size", 1)) == self.ctx.world_size:
+            _set_rng_state(s["rng"])
+        else:  # another rank (or another world size): a fresh deterministic stream for this step
+            torch.manual_seed(_step_seed(self.tcfg.seed, self.step, self.ctx.rank))
+
+    def _set_lr(self, lr: float) -> None:
+        self.lr = lr
+        for g in self.optimizer.param_groups:
+            g["lr"] = lr
+
+    def _freeze_estimator(self) -> None:
+        refiner = getattr(self.module, "refiner", None)
+        if refiner is None:
+            raise ConfigError("train.freeze_estimator_when_refining=true but the network has no 'refiner'")
+        keep = {id(p) for p in refiner.parameters()}
+        for p in self.module.parameters():
+            p.requires_grad_(id(p) in keep)
+
+    # -- schedule
+    def _decay(self, why: str) -> None:
+        self.decayed = True
+        self._set_lr(self.lr * self.tcfg.lr_decay)
+        self.w *= self.tcfg.w_decay
+        self.logger.info(f"schedule: {why} -> lr {self.lr:.3g}, w {self.w:.3g}")
+
+    def _start_refiner(self, why: str) -> None:
+        self.refining = True
+        if self.tcfg.freeze_estimator_when_refining:
+            self._freeze_estimator()
+            self.model = self._wrap()
+        self.logger.info(f"schedule: {why} -> refiner starts ({self.cfg.model.refine_iters_train} iterations, model.refine_iters_train)")
+
+    def _epoch_events(self) -> None:
+        t = self.tcfg
+        if not self.decayed and t.decay_epoch is not None and self.epoch >= t.decay_epoch:
+            self._decay(f"epoch {self.epoch} reached decay_epoch={t.decay_epoch}")
+        if t.refine and not self.refining and t.refine_start_epoch is not None and self.epoch >= t.refine_start_epoch:
+            self._start_refiner(f"epoch {self.epoch} reached refine_start_epoch={t.refine_start_epoch}")
+
+    def _margin_events(self) -> None:
+        t = self.tcfg
+        if not self.decayed and t.decay_margin is not None and self.best_any < t.decay_margin:
+            self._decay(f"best val distance {self.best_any * 1000:.2f} mm < decay_margin {t.decay_margin * 1000:.1f} mm")
+        if t.refine and not self.refining and t.refine_margin is not None and self.best_any < t.refine_margin:
+            self._start_refiner(f"best val distance {self.best_any * 1000:.2f} mm < refine_margin "
+                                f"{t.refine_margin * 1000:.1f} mm")
+
+    # -- one forward
+    def _forward(self, model: nn.Module, batch, gen: torch.Generator, noise: torch.Tensor | None):
+        kwargs = {"inst_mask": batch.inst_mask if self.warmup.use_gt_masks else None,
+                  "refine_iters": self.cfg.model.refine_iters_train if self.refining else 0, "generator": gen}
+        if noise is not None:
+            kwargs["cloud_offset"] = noise
+        amp = self.tcfg.amp and self.device.type == "cuda"
+        with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=amp):
+            return model(batch.rgb, batch.depth, batch.K, batch.inst_frame, batch.inst_class, **kwargs)
+
+    def _losses(self, out, batch, gen: torch.Generator | None, noise: torch.Tensor | None) -> dict[str, torch.Tensor]:
+        t = self.tcfg
+        cls = batch.inst_class
+        target_t = batch.inst_t if noise is None else batch.inst_t + noise
+        x = self.table.sample_points(cls, t.num_model_points, gen if t.resample_model_points else None)
+        mode, syms = self.table.mode[cls], self.table.symmetries[cls]
+        seg = segmentation_loss(out.seg_logits.float(), batch.label)
+        pl = pose_loss(out.quat.float(), out.trans.float(), out.conf.float(), out.valid, batch.inst_R, target_t, x,
+                       mode, syms, self.w, t.nn_chunk_elements)
+        total = t.seg_loss_weight * seg + t.pose_loss_weight * pl.loss
+        res = {"seg_loss": seg.detach(), "pose_loss": pl.loss.detach(),
+               "distance": torch.nanmean(pl.distance) if bool(out.valid.any()) else seg.new_zeros(())}
+        if self.refining:
+            refined = [(R.float(), tt.float()) for R, tt in out.refined]
+            rl, rd = refiner_loss(refined, out.valid, batch.inst_R, target_t, x, mode, syms, t.nn_chunk_elements)
+            total = total + t.refine_loss_weight * rl
+            res["refine_loss"] = rl.detach()
+            if bool(out.valid.any()):
+                res["refine_distance"] = torch.nanmean(rd)
+        res["loss"] = total
+        return res
+
+    def _noise(self, n: int, gen: torch.Generator) -> torch.Tensor | None:
+        a = self.tcfg.translation_noise
+        if a <= 0 or n == 0:
+            return None
+        if "cloud_offset" not in self._forward_params:
+            raise ConfigError("train.translation_noise > 0 needs a network whose forward takes cloud_offset; "
+                              "set train.translation_noise=0")
+        return (torch.rand(n, 3, generator=gen, device=self.device) * 2 - 1) * a
+
+    def _generator(self, step: int) -> torch.Generator:
+        return torch.Generator(device=self.device).manual_seed(_step_seed(self.tcfg.seed, step, self.ctx.rank))
+
+    # -- loaders
+    def _loader(self, dataset, batch_sampler, epoch: int) -> DataLoader:
+        if hasattr(dataset, "set_epoch"):
+            dataset.set_epoch(epoch)
+        w = self.tcfg.workers
+        return DataLoader(dataset, batch_sampler=batch_sampler, collate_fn=self.collate, num_workers=w,
+                          pin_memory=self.device.type == "cuda",
+                          prefetch_factor=self.tcfg.prefetch_factor if w > 0 else None,
+                          generator=torch.Generator().manual_seed(epoch_seed(self.tcfg.seed, epoch)))
+
+    def steps_per_epoch(self) -> int:
+        return ShardedBatchSampler.batches_per_epoch(len(self.plan.train_indices), self.tcfg.batch_size,
+                                                     self.ctx.world_size)
+
+    # -- validation
+    @torch.no_grad()
+    def validate(self) -> dict[str, float]:
+        """Validation metrics (all-reduced over ranks): ``val/seg_loss``, ``val/miou``, ``val/add_mean`` (m,
+        over found instances), ``val/acc`` (ADD(-S) < threshold·d, a lost instance is a failure),
+        ``val/lost``, per object ``val/acc/<obj>`` and ``val/add/<obj>``."""
+        model = self.module
+        model.eval()
+        C1 = len(self.obj_ids) + 1
+        t = self.tcfg
+        stats = torch.zeros(C1, 4, dtype=torch.float64, device=self.device)  # n, n_found, dist_sum, n_ok
+        confusion = torch.zeros(C1, C1, dtype=torch.int64, device=self.device)
+        seg = torch.zeros(2, dtype=torch.float64, device=self.device)  # loss sum over frames, frames
+        idx = shard_evenly(self.plan.val_indices, self.ctx.rank, self.ctx.world_size)
+        if idx:
+            sampler = ShardedBatchSampler(idx, t.batch_size, shuffle=False)
+            gen = torch.Generator(device=self.device).manual_seed(_step_seed(t.seed, 0, 0) + 7)
+            for batch in self._loader(self.val_set, sampler, 0):
+                batch = batch.to(self.device)
+                out = self._forward(model, batch, gen, None)
+                B = batch.rgb.shape[0]
+                seg[0] += float(segmentation_loss(out.seg_logits.float(), batch.label)) * B
+                seg[1] += B
+                confusion += segmentation_confusion(out.seg_logits.float(), batch.label)
+                cls = batch.inst_class
+                if len(cls) == 0:
+                    continue
+                R, tt = (out.refined[-1] if (self.refining and out.refined) else (out.R, out.t))
+                x = self.table.sample_points(cls, t.num_model_points, None)
+                d = add_distance(R.float(), tt.float(), batch.inst_R, batch.inst_t, x, self.table.symmetric[cls],
+                                 t.nn_chunk_elements).double()
+                found = out.valid & torch.isfinite(d)
+                ok = found & (d < t.accuracy_threshold * self.table.diameter[cls].double())
+                upd = torch.stack([torch.ones_like(d), found.double(), torch.where(found, d, 0.0), ok.double()], 1)
+                stats.index_add_(0, cls, upd)
+        for tensor in (stats, confusion, seg):
+            all_reduce_sum(tensor, self.ctx)
+        model.train()
+        if t.freeze_batchnorm:
+            _freeze_batchnorm(model)
+        iou = iou_from_confusion(confusion.cpu())
+        obj_iou = iou[1:]
+        s = stats.cpu()
+        n, found, dsum, ok = s[:, 0], s[:, 1], s[:, 2], s[:, 3]
+        m: dict[str, float] = {
+            "val/seg_loss": float(seg[0] / seg[1].clamp_min(1)),
+            "val/miou": float(torch.nanmean(obj_iou)) if bool(torch.isfinite(obj_iou).any()) else 0.0,
+            "val/iou_background": float(iou[0]) if math.isfinite(float(iou[0])) else 0.0,
+            "val/add_mean": float(dsum.sum() / found.sum()) if found.sum() > 0 else math.inf,
+            "val/acc": float(ok.sum() / n.sum()) if n.sum() > 0 else 0.0,
+            "val/lost": float(n.sum() - found.sum()),
+            "val/instances": float(n.sum()),
+            "val/gt_masks": float(self.warmup.use_gt_masks),
+            "val/refined": float(self.refining),
+        }
+        for k, name in enumerate(self.class_names, start=1):
+            if n[k] > 0:
+                m[f"val/acc/{name}"] = float(ok[k] / n[k])
+                m[f"val/add/{name}"] = float(dsum[k] / found[k]) if found[k] > 0 else math.inf
+                m[f"val/iou/{name}"] = float(iou[k]) if math.isfinite(float(iou[k])) else 0.0
+        return m
+
+    # -- checkpoints
+    def _train_state(self) -> dict:
+        return {"optimizer": self.optimizer.state_dict(), "epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch,
+                "step": self.step, "lr": self.lr, "w": self.w, "decayed": self.decayed, "refining": self.refining,
+                "warmup": self.warmup.state_dict(), "best_distance": self.best_distance, "best_any": self.best_any,
+                "history": self.history, "rng": _rng_state(), "world_size": self.ctx.world_size}
+
+    def _save(self, name: str, with_state: bool) -> Path | None:
+        if not self.ctx.is_main:
+            return None
+        epochs_done = self.epoch
+        return save_checkpoint(self.plan.run_dir / name, model_state=self.module.state_dict(),
+                               config=config_to_dict(self.cfg), obj_ids=self.obj_ids, objects=self.object_infos,
+                               epoch=epochs_done, step=self.step, metrics=self.metrics,
+                               train_state=self._train_state() if with_state else None)
+
+    def _diverged(self, losses: dict[str, torch.Tensor], grad_norm: float) -> TrainingDivergedError:
+        parts = ", ".join(f"{k} {float(v):.4g}" for k, v in losses.items())
+        last = self.plan.run_dir / LAST
+        where = (f"the last good checkpoint {last} (step {load_checkpoint(last).step}) is intact"
+                 if last.is_file() else "no checkpoint had been written yet")
+        return TrainingDivergedError(
+            f"training diverged at step {self.step + 1} (epoch {self.epoch + 1}): non-finite loss or gradient "
+            f"({parts}, grad norm {grad_norm:.4g}); {where}; lower train.lr or set train.grad_clip_norm")
+
+    # -- the loop
+    def run(self) -> TrainResult:
+        t = self.tcfg
+        ctx = self.ctx
+        if ctx.is_main and self.plan.resume is None:
+            self.plan.run_dir.mkdir(parents=True, exist_ok=True)
+            save_config(self.cfg, self.plan.run_dir / "config.yaml")
+        spe = self.steps_per_epoch()
+        total_steps = spe * t.epochs if t.max_steps is None else min(t.max_steps, spe * t.epochs)
+        self.logger.info(
+            f"{'resuming' if self.plan.resume is not None else 'training'} '{self.cfg.name}' on "
+            f"{_describe(self.plan.train_ds)}: {len(self.plan.train_indices)} frames, {len(self.obj_ids)} objects "
+            f"{self.obj_ids}, {spe} steps/epoch x {t.epochs} epochs, batch {t.batch_size} x {ctx.world_size} "
+            f"process(es) on {self.device}; validation: {self.plan.val_source}, {len(self.plan.val_indices)} frames"
+            + (f"; from epoch {self.epoch}, step {self.step}" if self.plan.resume is not None else ""))
+        self.module.train()
+        if t.freeze_batchnorm:
+            _freeze_batchnorm(self.module)
+        stopped = False
+        try:
+            while self.epoch < t.epochs and not stopped:
+                stopped = self._run_epoch(spe, total_steps)
+                if stopped:
+                    break
+                self.epoch += 1
+                self.batch_in_epoch = 0
+                if self.epoch % t.val_every == 0 or self.epoch == t.epochs:
+                    self._end_of_epoch_validation()
+                self.last_path = self._save(LAST, with_state=True)
+                if t.max_steps is not None and self.step >= t.max_steps:
+                    break
+        finally:
+            self.logger.close()
+        perf = self._perf_summary()
+        return TrainResult(self.plan.run_dir, self.plan.run_dir / LAST, self.best_path, self.epoch, self.step,
+                           dict(self.metrics), list(self.history), perf)
+
+    def _end_of_epoch_validation(self) -> None:
+        m = self.validate()
+        was_gt = self.warmup.use_gt_masks
+        self.metrics = m
+        d = m["val/add_mean"]
+        self.best_any = min(self.best_any, d)
+        improved = d < self.best_distance
+        if improved:
+            self.best_distance = d
+            self.best_path = self._save(BEST, with_state=False) or self.plan.run_dir / BEST
+        self.logger.scalars(m, self.step, self.epoch)
+        per_obj = " ".join(f"{k.split('/')[-1]}={v * 100:.1f}%" for k, v in m.items() if k.startswith("val/acc/"))
+        self.logger.info(
+            f"epoch {self.epoch}: val mean ADD(-S) {d * 1000:.2f} mm, acc<{self.tcfg.accuracy_threshold}d "
+            f"{m['val/acc'] * 100:.1f}% ({per_obj}), lost {int(m['val/lost'])}, mIoU {m['val/miou']:.3f}, "
+            f"seg loss {m['val/seg_loss']:.4f}, {'GT' if was_gt else 'predicted'} masks"
+            + (", refined" if self.refining else "") + (" [best]" if improved else ""))
+        self.history.append({"epoch": float(self.epoch), "step": float(self.step), **m})
+        if self.tcfg.warmup:
+            line = self.warmup.update(self.epoch, m["val/seg_loss"], m["val/miou"])
+            self.logger.info(line)
+            if was_gt and not self.warmup.use_gt_masks:
+                self.best_distance = math.inf  # `best` now compares predicted-mask results only
+        self.logger.scalars({"train/gt_masks": float(self.warmup.use_gt_masks)}, self.step, self.epoch)
+        self._margin_events()
+
+    def _run_epoch(self, spe: int, total_steps: int) -> bool:
+        """Train the rest of the current epoch; True when max_steps stopped it early."""
+        from tqdm import tqdm
+
+        t, ctx = self.tcfg, self.ctx
+        self._epoch_events()
+        sampler = ShardedBatchSampler(self.plan.train_indices, t.batch_size, ctx.rank, ctx.world_size, t.seed,
+                                      self.epoch, start_batch=self.batch_in_epoch)
+        loader = self._loader(self.train_set, sampler, self.epoch)
+        bar = tqdm(total=spe, initial=self.batch_in_epoch, desc=f"epoch {self.epoch + 1}/{t.epochs}",
+                   disable=not (ctx.is_main and t.progress), dynamic_ncols=True, leave=False)
+        acc: dict[str, float] = {}
+        acc_n = 0
+        window = {"time": 0.0, "wait": 0.0, "samples": 0}
+        it = iter(loader)
+        try:
+            while True:
+                t0 = time.perf_counter()
+                try:
+                    batch = next(it)
+                except StopIteration:
+                    break
+                batch = batch.to(self.device)
+                t_data = time.perf_counter() - t0
+                losses = self._train_step(batch)
+                if self.device.type == "cuda":
+                    torch.cuda.synchronize(self.device)
+                dt = time.perf_counter() - t0
+                B = batch.rgb.shape[0] * ctx.world_size
+                self.step += 1
+                self.batch_in_epoch += 1
+                for k, v in losses.items():
+                    acc[k] = acc.get(k, 0.0) + float(v)
+                acc_n += 1
+                window["time"] += dt
+                window["wait"] += t_data
+                window["samples"] += B
+                if self.step > 3:  # the first steps include start-up costs
+                    self._perf["steps"] += 1
+                    self._perf["time"] += dt
+                    self._perf["wait"] += t_data
+                    self._perf["samples"] += B
+                sps = window["samples"] / max(window["time"], 1e-9)
+                remaining = total_steps - self.step
+                bar.set_postfix(loss=f"{float(losses['loss']):.4f}", samples_s=f"{sps:.1f}",
+                                eta=_fmt_eta(remaining * window["time"] / max(1, acc_n)))
+                bar.update(1)
+                if self.step % t.log_every == 0:
+                    self._log_train(acc, acc_n, window)
+                    acc, acc_n = {}, 0
+                    window = {"time": 0.0, "wait": 0.0, "samples": 0}
+                stop = t.max_steps is not None and self.step >= t.max_steps and self.batch_in_epoch < spe
+                if stop or (self.step % t.ckpt_every == 0 and self.batch_in_epoch < spe):
+                    self.last_path = self._save(LAST, with_state=True)
+                if stop:
+                    self.logger.info(f"stopping at max_steps={t.max_steps} (epoch {self.epoch + 1}, "
+                                     f"batch {self.batch_in_epoch}/{spe}); resume with --resume")
+                    return True
+        finally:
+            bar.close()
+            del it
+        return False
+
+    def _train_step(self, batch) -> dict[str, torch.Tensor]:
+        t = self.tcfg
+        gen = self._generator(self.step)
+        noise = self._noise(int(batch.inst_class.shape[0]), gen)
+        out = self._forward(self.model, batch, gen, noise)
+        losses = self._losses(out, batch, gen, noise)
+        self.optimizer.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        params = [p for p in self.module.parameters() if p.grad is not None]
+        max_norm = t.grad_clip_norm if t.grad_clip_norm is not None else math.inf
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm)) if params else 0.0
+        finite = math.isfinite(float(losses["loss"])) and math.isfinite(grad_norm)
+        if not all_true(finite, self.ctx):
+            self.logger.close()
+            raise self._diverged(losses, grad_norm)
+        self.optimizer.step()
+        losses["grad_norm"] = torch.tensor(grad_norm)
+        return losses
+
+    def _log_train(self, acc: dict[str, float], n: int, window: dict) -> None:
+        keys = sorted(acc)
+        vals = torch.tensor([acc[k] / n for k in keys] + [window["wait"], window["time"]], dtype=torch.float64,
+                            device=self.device)
+        all_reduce_sum(vals, self.ctx)
+        W = self.ctx.world_size
+        scalars = {f"train/{k}": float(vals[i]) / W for i, k in enumerate(keys)}
+        wait, total = float(vals[-2]), float(vals[-1])
+        scalars["train/lr"] = self.lr
+        scalars["train/w"] = self.w
+        scalars["perf/samples_per_s"] = window["samples"] / max(total / W, 1e-9)
+        scalars["perf/data_wait_frac"] = wait / max(total, 1e-9)
+        self.logger.scalars(scalars, self.step, self.epoch)
+
+    def _perf_summary(self) -> dict[str, float]:
+        p = self._perf
+        if p["steps"] == 0:
+            return {}
+        return {"samples_per_s": p["samples"] / p["time"], "data_wait_frac": p["wait"] / p["time"],
+                "step_time_s": p["time"] / p["steps"], "steps_measured": float(p["steps"])}
+
+
+def _fmt_eta(seconds: float) -> str:
+    s = int(max(0, seconds))
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
+
+
+def train(config: ExperimentConfig, data: str | Path, out: str | Path, *, split: str | None = "train",
+          val_data: str | Path | None = None, val_split: str | None = "test", resume: bool = False) -> TrainResult:
+    """Train MPF6D jointly (segmentation + pose + refiner) and write the run folder.
+
+    Runs as one process, or as one rank of a DDP group when started by ``torchrun`` (or any launcher that
+    sets RANK / WORLD_SIZE / MASTER_ADDR / MASTER_PORT). Every input is checked before any work starts
+    (:func:`plan_run`). The run folder gets ``config.yaml`` (resolved), ``last.pt``, ``best.pt``,
+    ``metrics.csv``, ``train.log`` and ``tb/`` (TensorBoard).
+
+    Args:
+        config: the experiment (e.g. from :func:`mpf6d.config.load_config`).
+        data: training dataset path (any format :func:`mpf6d.data.open_dataset` reads); split its split.
+        out: the run folder.
+        val_data, val_split: validation dataset (default: ``data``'s ``val_split`` when it has one, else a
+            hold-out of the training frames).
+        resume: continue the run in ``out`` from its ``last.pt`` exactly where it stopped.
+
+    Raises:
+        ConfigError, DataError: bad input (before any work). TrainingDivergedError: NaN/inf loss.
+    """
+    ctx = setup_distributed(config.train.device)
+    try:
+        plan = plan_run(config, data, out, split=split, val_data=val_data, val_split=val_split, resume=resume)
+        barrier(ctx)  # every rank has checked the run folder before rank 0 writes into it
+        return Trainer(plan, ctx).run()
+    finally:
+        teardown_distributed(ctx)
