@@ -122,7 +122,7 @@ def read_bop_results(path: str | Path) -> list[PoseEstimate]:
         if first:
             first = False
             names = [f.strip() for f in fields]
-            if names and names[0] == "scene_id":
+            if names and names[0] in HEADER:  # a header line (any column order)
                 if sorted(names) != sorted(HEADER):
                     raise DataError(f"line {line_no}: header must name the columns {','.join(HEADER)}, got {','.join(names)}", path)
                 columns = {name: i for i, name in enumerate(names)}
