@@ -1,0 +1,190 @@
+"""Every architectural knob of the network in one dataclass (YAML ``model:`` sections override it).
+
+The defaults are the paper's architecture at full scale (the ``paper`` config). Which fields each
+architecture reads:
+
+* both: image/segmentation/mask/crop/sampling fields, ``num_points``, ``pointnet_dims``, ``global_dims``,
+  ``head_dims``, the refiner fields, ``resnet_layers``/``rgb_width``/``resnet_output_stride``/
+  ``upsample_channels``/``rgb_feature_dim``;
+* ``architecture="mpf6d"`` only: ``mask_width``, ``mask_feature_dim``, ``resnet2_stride``,
+  ``pyramid_resnet``, ``pyramid_fuse_channels``, ``fusion``, ``fusion_levels``, ``fusion_channels``;
+* ``architecture="densefusion"`` only: ``psp_sizes``, ``psp_channels`` (DenseFusion's PSPNet module).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from mpf6d.errors import ConfigError
+
+ARCHITECTURES = ("mpf6d", "densefusion")
+FUSIONS = ("pyramid", "concat")
+NORMS = ("batch", "group")
+
+
+@dataclass
+class ModelConfig:
+    """Architecture of MPF6D (or of the DenseFusion baseline); all lengths in pixels unless noted.
+
+    Attributes:
+        architecture: "mpf6d" (the paper's network) or "densefusion" (the baseline: ResNet18-PSPNet
+            embedding + DenseFusion per-point fusion and heads, same segmentation head and refiner).
+        image_size: nominal input (H, W) used by benchmarks and export; the network accepts any size.
+        norm: normalisation of the conv nets, "batch" (as the paper / DenseFusion) or "group"
+            (GroupNorm with ``norm_groups`` groups, for tiny batches).
+        norm_groups: groups of GroupNorm when ``norm="group"``.
+        rgb_mean, rgb_std: per-channel normalisation of RGB in [0, 1] (ImageNet, as DenseFusion).
+
+        seg_input_downsample: the segmentation runs on the frame average-pooled by this integer factor
+            (1 = full resolution); its logits, masks and post-processing live on that grid.
+        seg_output_stride: DeepLabV3 backbone output stride w.r.t. the segmentation input (8 or 16).
+        seg_width: base width of the segmentation ResNet34 (stages = width × 1, 2, 4, 8; 64 = ResNet34).
+        seg_aspp_channels: channels of the ASPP branches and of the head.
+        seg_aspp_rates: the three atrous rates of ASPP (on the backbone's output grid).
+        seg_dropout: dropout after the ASPP projection (training only).
+
+        mask_median_kernel: median filter of predicted masks (MaskedFusion: 3); 1 disables it.
+        mask_dilate_kernel: dilation of predicted masks (MaskedFusion: 5); 1 disables it.
+        mask_min_pixels: a predicted object (largest component) with fewer full-resolution pixels is
+            "not found".
+
+        crop_size: side S of the square crops the pose branch sees (all objects resized to S × S).
+        crop_margin: the square box side is the mask's longer box side × (1 + margin).
+        densefusion_rounding: boxes as DenseFusion (sides rounded up to the next multiple of 40,
+            centred, shifted into the image; not square) before the resize to S × S.
+        mask_rgb: feed RGB ∧ mask (MPF6D, MaskedFusion) rather than the plain RGB crop (DenseFusion).
+        num_points: N, points sampled per object (DenseFusion: 500 LineMOD, 1000 YCB-Video).
+        sample_seed: seed of the point sampling in :meth:`MPF6D.detect` (deterministic inference).
+
+        resnet_layers: blocks per stage of the ResNets of the pose branch, (3, 4, 6, 3) = ResNet34
+            ((2, 2, 2, 2) = ResNet18 for the DenseFusion baseline).
+        rgb_width, mask_width: base widths of the RGB and mask ResNets (64 = the original).
+        resnet_output_stride: stride of F1 (ResNet #1's output) w.r.t. the crop (8: dilated stages).
+        resnet2_stride: stride of F2 w.r.t. F1 (2: ResNet #2's first conv has stride 2, no max-pool;
+            4: with its max-pool).
+        pyramid_resnet: False = ablation 1 (one ResNet34 and one upsample layer, no ResNet #2).
+        upsample_channels: output channels of the PSPNet-style ×2 upsampling blocks bringing F1 back to
+            crop size (one per factor 2 of ``resnet_output_stride``); F2's path has extra leading blocks
+            of ``upsample_channels[0]`` channels.
+        pyramid_fuse_channels: channels of the first of the two convs fusing the upsampled F1 and F2.
+        rgb_feature_dim, mask_feature_dim: per-pixel feature channels of the RGB / mask extractors.
+        psp_sizes, psp_channels: DenseFusion's pyramid pooling (bins and output channels).
+
+        pointnet_dims: channels of the per-point MLP layers of PointNet.
+        fusion: "pyramid" (Pyramid Fusion) or "concat" (ablation 3: concatenation + conv + ReLU).
+        fusion_levels: resolutions of Pyramid Fusion: 3 (scales 1, ½, ¼) or 2 (ablation 2: 1, ½).
+        fusion_channels: channels of the conv block at each fusion scale (≥ fusion_levels entries).
+        global_dims: channels of the two per-point layers before the global average pooling.
+        head_dims: hidden channels of the rotation / translation / confidence heads.
+
+        refiner_point_dims: per-point layers of the refiner (points and embedding branches).
+        refiner_global_dims: layers before the refiner's global pooling.
+        refiner_head_dims: hidden sizes of the refiner's residual-pose heads.
+        refiner_extra_layers: MPF6D's two extra pyramid-style layers (False = DenseFusion's refiner).
+        refine_iters_train: refiner iterations in training (DenseFusion: 2).
+        refine_iters_eval: refiner iterations of :meth:`MPF6D.detect` by default (DenseFusion: 4 on
+            LineMOD, 2 on YCB-Video).
+    """
+
+    architecture: str = "mpf6d"
+    image_size: tuple[int, int] = (480, 640)
+    norm: str = "batch"
+    norm_groups: int = 8
+    rgb_mean: tuple[float, float, float] = (0.485, 0.456, 0.406)
+    rgb_std: tuple[float, float, float] = (0.229, 0.224, 0.225)
+
+    seg_input_downsample: int = 1
+    seg_output_stride: int = 8
+    seg_width: int = 64
+    seg_aspp_channels: int = 256
+    seg_aspp_rates: tuple[int, int, int] = (12, 24, 36)
+    seg_dropout: float = 0.1
+
+    mask_median_kernel: int = 3
+    mask_dilate_kernel: int = 5
+    mask_min_pixels: int = 50
+
+    crop_size: int = 160
+    crop_margin: float = 0.0
+    densefusion_rounding: bool = False
+    mask_rgb: bool = True
+    num_points: int = 500
+    sample_seed: int = 0
+
+    resnet_layers: tuple[int, ...] = (3, 4, 6, 3)
+    rgb_width: int = 64
+    mask_width: int = 64
+    resnet_output_stride: int = 8
+    resnet2_stride: int = 2
+    pyramid_resnet: bool = True
+    upsample_channels: tuple[int, ...] = (256, 64, 64)
+    pyramid_fuse_channels: int = 64
+    rgb_feature_dim: int = 32
+    mask_feature_dim: int = 32
+    psp_sizes: tuple[int, ...] = (1, 2, 3, 6)
+    psp_channels: int = 1024
+
+    pointnet_dims: tuple[int, ...] = (64, 128)
+    fusion: str = "pyramid"
+    fusion_levels: int = 3
+    fusion_channels: tuple[int, ...] = (128, 256, 256)
+    global_dims: tuple[int, int] = (512, 1024)
+    head_dims: tuple[int, ...] = (640, 256, 128)
+
+    refiner_point_dims: tuple[int, int] = (64, 128)
+    refiner_global_dims: tuple[int, int] = (512, 1024)
+    refiner_head_dims: tuple[int, ...] = (512, 128)
+    refiner_extra_layers: bool = True
+    refine_iters_train: int = 2
+    refine_iters_eval: int = 4
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise :class:`ConfigError` naming the first inconsistent field."""
+
+        def bad(field: str, why: str) -> ConfigError:
+            return ConfigError(f"model.{field}: {why} (got {getattr(self, field)!r})")
+
+        if self.architecture not in ARCHITECTURES:
+            raise bad("architecture", f"must be one of {', '.join(ARCHITECTURES)}")
+        if self.fusion not in FUSIONS:
+            raise bad("fusion", f"must be one of {', '.join(FUSIONS)}")
+        if self.norm not in NORMS:
+            raise bad("norm", f"must be one of {', '.join(NORMS)}")
+        if self.seg_output_stride not in (4, 8, 16):
+            raise bad("seg_output_stride", "must be 4, 8 or 16")
+        if self.seg_input_downsample < 1:
+            raise bad("seg_input_downsample", "must be an integer ≥ 1")
+        if self.resnet_output_stride not in (4, 8, 16, 32):
+            raise bad("resnet_output_stride", "must be 4, 8, 16 or 32")
+        if self.resnet2_stride not in (2, 4):
+            raise bad("resnet2_stride", "must be 2 or 4")
+        n_up = self.resnet_output_stride.bit_length() - 1
+        if len(self.upsample_channels) != n_up:
+            raise bad("upsample_channels", f"needs one entry per ×2 block: {n_up} for output stride "
+                      f"{self.resnet_output_stride}")
+        if self.fusion_levels not in (2, 3):
+            raise bad("fusion_levels", "must be 2 or 3")
+        if len(self.fusion_channels) < self.fusion_levels:
+            raise bad("fusion_channels", f"needs at least fusion_levels={self.fusion_levels} entries")
+        if self.crop_size < 8 or self.crop_size % 4:
+            raise bad("crop_size", "must be a multiple of 4, at least 8")
+        f2_stride = self.resnet_output_stride * (self.resnet2_stride if self.pyramid_resnet and self.architecture == "mpf6d" else 1)
+        if self.crop_size % f2_stride:
+            raise bad("crop_size", f"must be a multiple of the coarsest feature stride {f2_stride}")
+        if self.num_points < 1:
+            raise bad("num_points", "must be ≥ 1")
+        for k in ("mask_median_kernel", "mask_dilate_kernel"):
+            if getattr(self, k) < 1 or getattr(self, k) % 2 == 0:
+                raise bad(k, "must be an odd integer ≥ 1")
+        if len(self.resnet_layers) != 4 or min(self.resnet_layers) < 1:
+            raise bad("resnet_layers", "needs four stages of ≥ 1 block")
+        if self.refine_iters_train < 0 or self.refine_iters_eval < 0:
+            raise ConfigError("model.refine_iters_*: must be ≥ 0")
+        if self.crop_margin < 0:
+            raise bad("crop_margin", "must be ≥ 0")
+        if self.norm == "group":
+            widths = [self.seg_width, self.rgb_width, self.mask_width]
+            if any(w % self.norm_groups for w in widths):
+                raise bad("norm_groups", "must divide seg_width, rgb_width and mask_width")

@@ -1,0 +1,134 @@
+"""Predicted-mask post-processing (MaskedFusion): median 3×3, dilation 5×5, largest component, box.
+
+All in torch and batched over masks; no OpenCV, no Python loop over objects. It runs on the grid of the
+segmentation (full resolution when ``seg_input_downsample = 1``, as in the paper).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+@dataclass
+class ProcessedMasks:
+    """Result of :class:`MaskPostprocess` for M masks on an ``h × w`` grid of stride ``stride`` pixels.
+
+    Attributes:
+        masks: ``(M, h, w)`` bool, the largest component after median filter and dilation.
+        boxes: ``(M, 4)`` float32 (x0, y0, x1, y1) in full-resolution pixel-edge coordinates (pixel u
+            spans [u, u + 1)); all zeros where not found.
+        pixels: ``(M,)`` int64, full-resolution pixels of the kept component.
+        found: ``(M,)`` bool, ``pixels ≥ min_pixels``.
+        stride: full-resolution pixels per grid cell (the segmentation's input downsampling).
+    """
+
+    masks: Tensor
+    boxes: Tensor
+    pixels: Tensor
+    found: Tensor
+    stride: int
+
+
+def median_filter_binary(masks: Tensor, kernel: int) -> Tensor:
+    """Median filter of binary masks ``(M, h, w)`` (replicated borders, as OpenCV's ``medianBlur``).
+
+    For 0/1 values the median of k² samples is their majority, so an average pool is exact.
+    """
+    if kernel == 1:
+        return masks
+    r = kernel // 2
+    x = F.pad(masks[:, None].float(), (r, r, r, r), mode="replicate")
+    return (F.avg_pool2d(x, kernel, 1) * (kernel * kernel) > (kernel * kernel) / 2)[:, 0]
+
+
+def dilate_binary(masks: Tensor, kernel: int) -> Tensor:
+    """Dilation of binary masks ``(M, h, w)`` by a ``kernel × kernel`` square (OpenCV ``dilate``)."""
+    if kernel == 1:
+        return masks
+    return F.max_pool2d(masks[:, None].float(), kernel, 1, kernel // 2)[:, 0] > 0.5
+
+
+def connected_components(masks: Tensor) -> Tensor:
+    """8-connected component labels ``(M, h, w)`` int64 of binary masks ``(M, h, w)``; 0 = background.
+
+    Label propagation by 3×3 max-pooling with pointer jumping (a label is the flat index + 1 of a
+    member pixel, so a pixel can adopt the label of the pixel its label names), iterated to the fixed
+    point; labels are unique across the batch. Converges in a few dozen iterations for compact blobs.
+    """
+    M, h, w = masks.shape
+    n = M * h * w
+    dtype = torch.float32 if n < 2**24 else torch.float64  # labels must be exact in the pooling dtype
+    idx = torch.arange(1, n + 1, device=masks.device, dtype=dtype).view(M, h, w)
+    zero = torch.zeros((), device=masks.device, dtype=dtype)
+    labels = torch.where(masks, idx, zero)
+    for _ in range(n + 1):
+        grown = torch.where(masks, F.max_pool2d(labels[:, None], 3, 1, 1)[:, 0], zero)
+        flat = grown.reshape(-1)
+        jumped = flat[(grown.reshape(-1).long() - 1).clamp_min(0)].view(M, h, w)
+        new = torch.where(masks, torch.maximum(grown, jumped), zero)
+        if torch.equal(new, labels):
+            break
+        labels = new
+    return labels.long()
+
+
+def largest_component(masks: Tensor, weights: Tensor | None = None) -> Tensor:
+    """Keep each mask's largest 8-connected component (by ``weights`` summed, default pixel count)."""
+    M, h, w = masks.shape
+    labels = connected_components(masks)
+    wts = masks.float() if weights is None else weights.float() * masks
+    sizes = torch.zeros(M * h * w + 1, device=masks.device).index_add_(0, labels.reshape(-1), wts.reshape(-1))
+    best = sizes[1:].view(M, h * w).argmax(dim=1) + 1 + torch.arange(M, device=masks.device) * (h * w)
+    return masks & (labels == best[:, None, None])
+
+
+def mask_boxes(masks: Tensor, stride: int = 1) -> tuple[Tensor, Tensor]:
+    """Tight boxes of masks ``(M, h, w)`` on a grid of ``stride`` pixels.
+
+    Returns (boxes ``(M, 4)`` float32 (x0, y0, x1, y1) in full-resolution pixel-edge coordinates,
+    nonempty ``(M,)`` bool); empty masks get a zero box.
+    """
+    M, h, w = masks.shape
+    rows, cols = masks.any(dim=2), masks.any(dim=1)
+    nonempty = rows.any(dim=1)
+    ar_h = torch.arange(h, device=masks.device)
+    ar_w = torch.arange(w, device=masks.device)
+    y0 = torch.where(rows, ar_h, h).min(dim=1).values
+    y1 = torch.where(rows, ar_h, -1).max(dim=1).values + 1
+    x0 = torch.where(cols, ar_w, w).min(dim=1).values
+    x1 = torch.where(cols, ar_w, -1).max(dim=1).values + 1
+    boxes = torch.stack([x0, y0, x1, y1], dim=1).float() * stride
+    return torch.where(nonempty[:, None], boxes, torch.zeros_like(boxes)), nonempty
+
+
+class MaskPostprocess(nn.Module):
+    """Median filter, dilation, largest connected component and box of predicted masks.
+
+    Args:
+        median_kernel: median filter size (MaskedFusion: 3; 1 = off).
+        dilate_kernel: dilation size (MaskedFusion: 5; 1 = off).
+        min_pixels: a component with fewer full-resolution pixels is "not found".
+
+    ``forward(masks (M, h, w) bool, stride)`` → :class:`ProcessedMasks`.
+    """
+
+    def __init__(self, median_kernel: int = 3, dilate_kernel: int = 5, min_pixels: int = 50) -> None:
+        super().__init__()
+        self.median_kernel = median_kernel
+        self.dilate_kernel = dilate_kernel
+        self.min_pixels = min_pixels
+
+    def forward(self, masks: Tensor, stride: int = 1) -> ProcessedMasks:
+        if masks.shape[0] == 0:
+            empty = torch.zeros(0, dtype=torch.bool, device=masks.device)
+            return ProcessedMasks(masks, torch.zeros(0, 4, device=masks.device),
+                                  torch.zeros(0, dtype=torch.long, device=masks.device), empty, stride)
+        m = dilate_binary(median_filter_binary(masks, self.median_kernel), self.dilate_kernel)
+        m = largest_component(m)
+        pixels = m.flatten(1).sum(dim=1) * (stride * stride)
+        boxes, nonempty = mask_boxes(m, stride)
+        found = nonempty & (pixels >= self.min_pixels)
+        return ProcessedMasks(m, boxes, pixels, found, stride)

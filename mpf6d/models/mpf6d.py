@@ -1,0 +1,313 @@
+"""MPF6D: the whole network, from an RGB-D frame to refined 6D poses (paper Fig. 1).
+
+Semantic segmentation (DeepLabV3) → mask post-processing → crops → Pyramid ResNet34 (RGB, mask) +
+PointNet (points) → Pyramid Fusion → rotation / translation / confidence heads → best point →
+iterative PoseRefiner. All objects of all frames go through the pose branch as one batch.
+
+Two entry points:
+
+* :meth:`MPF6D.forward` (training and evaluation with known instances): the instances are given
+  (frame, class); their masks are the ground truth (the paper's warm-up) or the network's own.
+* :meth:`MPF6D.detect` (inference): every object class the segmentation finds in a frame.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from mpf6d.geometry import quaternion_to_matrix
+from mpf6d.models.config import ModelConfig
+from mpf6d.models.crop import crop_objects, densefusion_boxes, square_boxes
+from mpf6d.models.heads import PoseHeads
+from mpf6d.models.mask_postprocess import MaskPostprocess, ProcessedMasks, mask_boxes
+from mpf6d.models.pointnet import PointNet
+from mpf6d.models.pyramid_fusion import ConcatFusion, PyramidFusion, gather_cells
+from mpf6d.models.pyramid_resnet import PyramidResNet34
+from mpf6d.models.refiner import PoseRefiner
+from mpf6d.models.segmentation import SemanticSegmentation
+
+
+@dataclass
+class MPF6DOutput:
+    """What :meth:`MPF6D.forward` returns, for B frames and I instances (N points, C objects).
+
+    Attributes:
+        seg_logits: ``(B, C + 1, h, w)`` segmentation logits (class 0 = background) on the
+            segmentation grid: ``h, w = ⌈H/d⌉, ⌈W/d⌉`` with d = ``seg_input_downsample`` (the input size
+            when d = 1). For the cross-entropy, compare with ``resize_labels(label, (h, w))``.
+        points: ``(I, N, 3)`` the sampled cloud, camera frame, metres (plus ``cloud_shift`` if given).
+        quat: ``(I, N, 4)`` unit quaternions (w, x, y, z), one per point.
+        trans: ``(I, N, 3)`` absolute camera-frame translations (metres) predicted at each point.
+        conf: ``(I, N)`` confidences in (0, 1).
+        valid: ``(I,)`` bool; False when the mask was not found / empty or no pixel had depth.
+        R: ``(I, 3, 3)``, t: ``(I, 3)`` the most confident point's pose.
+        refined: one (R ``(I, 3, 3)``, t ``(I, 3)``) per refiner iteration (input pose detached).
+        choose: ``(I, N)`` crop cells of the points; pixels: ``(I, N, 2)`` their (u, v).
+        windows: ``(I, 4)`` crop windows (x0, y0, x1, y1), pixel-edge coordinates.
+        masks: ``(I, h_m, w_m)`` bool masks used (GT at full resolution, or predicted on the
+            segmentation grid); mask_stride: pixels per cell of ``masks``.
+        mask_found: ``(I,)`` bool, the mask exists (non-empty GT, or a predicted component).
+        num_valid: ``(I,)`` int64 valid candidate pixels before wrap-padding.
+    """
+
+    seg_logits: Tensor
+    points: Tensor
+    quat: Tensor
+    trans: Tensor
+    conf: Tensor
+    valid: Tensor
+    R: Tensor
+    t: Tensor
+    refined: list[tuple[Tensor, Tensor]] = field(default_factory=list)
+    choose: Tensor | None = None
+    pixels: Tensor | None = None
+    windows: Tensor | None = None
+    masks: Tensor | None = None
+    mask_stride: int = 1
+    mask_found: Tensor | None = None
+    num_valid: Tensor | None = None
+
+    @property
+    def final_pose(self) -> tuple[Tensor, Tensor]:
+        """The last refined pose, or the network's own when no refiner iteration ran."""
+        return self.refined[-1] if self.refined else (self.R, self.t)
+
+
+@dataclass
+class Detection:
+    """One object found by :meth:`MPF6D.detect` (tensors on the input's device).
+
+    Attributes:
+        obj_class: class index in 1..C (``obj_ids[obj_class - 1]`` of the training objects).
+        R: ``(3, 3)`` rotation model → camera; t: ``(3,)`` translation in metres.
+        confidence: the chosen point's confidence in (0, 1).
+        mask: ``(H, W)`` bool post-processed predicted mask at the input resolution.
+        box: (x0, y0, x1, y1) of the mask, pixel-edge coordinates.
+    """
+
+    obj_class: int
+    R: Tensor
+    t: Tensor
+    confidence: float
+    mask: Tensor
+    box: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+
+
+class MPF6DPoseNet(nn.Module):
+    """MPF6D's pose branch: Pyramid ResNet34 ×2, PointNet, Pyramid Fusion, heads.
+
+    ``forward(rgb (I, 3, S, S) normalised, mask (I, 1, S, S), points (I, N, 3), choose (I, N), inst_class (I,))``
+    → (quat ``(I, N, 4)``, offset ``(I, N, 3)``, conf ``(I, N)``, embedding ``(I, E, N)`` for the refiner).
+    """
+
+    def __init__(self, cfg: ModelConfig, num_classes: int) -> None:
+        super().__init__()
+        common = dict(layers=cfg.resnet_layers, output_stride=cfg.resnet_output_stride,
+                      resnet2_stride=cfg.resnet2_stride, upsample_channels=cfg.upsample_channels,
+                      fuse_channels=cfg.pyramid_fuse_channels, pyramid=cfg.pyramid_resnet, norm=cfg.norm,
+                      groups=cfg.norm_groups)
+        self.rgb_extractor = PyramidResNet34(3, cfg.rgb_feature_dim, cfg.rgb_width, **common)
+        self.mask_extractor = PyramidResNet34(1, cfg.mask_feature_dim, cfg.mask_width, **common)
+        self.pointnet = PointNet(cfg.pointnet_dims)
+        dims = (cfg.rgb_feature_dim, cfg.mask_feature_dim, self.pointnet.out_dim)
+        if cfg.fusion == "pyramid":
+            self.fusion: nn.Module = PyramidFusion(*dims, cfg.fusion_channels, cfg.fusion_levels, cfg.global_dims,
+                                                   cfg.norm, cfg.norm_groups)
+        else:
+            self.fusion = ConcatFusion(*dims, sum(cfg.fusion_channels[: cfg.fusion_levels]), cfg.global_dims)
+        self.heads = PoseHeads(self.fusion.out_dim, num_classes, cfg.head_dims)
+        self.emb_dim = cfg.rgb_feature_dim + cfg.mask_feature_dim
+
+    def forward(self, rgb: Tensor, mask: Tensor, points: Tensor, choose: Tensor,
+                inst_class: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        rgb_feat = self.rgb_extractor(rgb)
+        mask_feat = self.mask_extractor(mask)
+        fused = self.fusion(rgb_feat, mask_feat, self.pointnet(points), choose)
+        quat, offset, conf = self.heads(fused, inst_class)
+        emb = torch.cat([gather_cells(rgb_feat, choose), gather_cells(mask_feat, choose)], dim=1)
+        return quat, offset, conf, emb
+
+
+class MPF6D(nn.Module):
+    """The MPF6D network built from a :class:`ModelConfig` for ``num_classes`` objects (background excluded)."""
+
+    def __init__(self, cfg: ModelConfig, num_classes: int) -> None:
+        super().__init__()
+        if num_classes < 1:
+            raise ValueError(f"num_classes must be ≥ 1, got {num_classes}")
+        self.cfg = cfg
+        self.num_classes = num_classes
+        self.segmentation = SemanticSegmentation(
+            num_classes + 1, cfg.seg_width, cfg.seg_output_stride, cfg.seg_aspp_channels, cfg.seg_aspp_rates,
+            cfg.seg_dropout, cfg.seg_input_downsample, (3, 4, 6, 3), cfg.norm, cfg.norm_groups)
+        self.mask_postprocess = MaskPostprocess(cfg.mask_median_kernel, cfg.mask_dilate_kernel, cfg.mask_min_pixels)
+        self.pose_net = self.build_pose_net()
+        self.refiner = PoseRefiner(self.pose_net.emb_dim, num_classes, cfg.refiner_point_dims,
+                                   cfg.refiner_global_dims, cfg.refiner_head_dims, cfg.refiner_extra_layers)
+        self.register_buffer("rgb_mean", torch.tensor(cfg.rgb_mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("rgb_std", torch.tensor(cfg.rgb_std).view(1, 3, 1, 1), persistent=False)
+
+    def build_pose_net(self) -> nn.Module:
+        """The pose branch (overridden by the DenseFusion baseline)."""
+        return MPF6DPoseNet(self.cfg, self.num_classes)
+
+    def normalize(self, rgb: Tensor) -> Tensor:
+        """RGB in [0, 1] ``(…, 3, H, W)`` → normalised with the config's mean / std."""
+        return (rgb - self.rgb_mean) / self.rgb_std
+
+    # ------------------------------------------------------------------ training / evaluation entry point
+    def forward(self, rgb: Tensor, depth: Tensor, K: Tensor, inst_frame: Tensor, inst_class: Tensor,
+                inst_mask: Tensor | None = None, refine_iters: int = 0, generator: torch.Generator | None = None,
+                *, cloud_shift: Tensor | None = None) -> MPF6DOutput:
+        """Segment the frames and estimate the poses of the given instances.
+
+        Args:
+            rgb: ``(B, 3, H, W)`` float in [0, 1]; depth ``(B, H, W)`` metres (0 = missing); K ``(B, 3, 3)``.
+            inst_frame: ``(I,)`` int64 frame of each instance; inst_class ``(I,)`` int64 in 1..C.
+            inst_mask: ``(I, H, W)`` bool ground-truth visible masks (warm-up), or None to use the
+                network's predicted (post-processed) masks of those classes.
+            refine_iters: refiner iterations to run (``cfg.refine_iters_train`` in training once the
+                refiner starts).
+            generator: random source of the point sampling (None: torch's global one).
+            cloud_shift: optional ``(I, 3)`` metres added to each sampled cloud (DenseFusion's translation
+                noise; add the same shift to the target translation).
+        """
+        self._check_inputs(rgb, depth, K)
+        seg_logits = self.segmentation(self.normalize(rgb))
+        if inst_mask is not None:
+            if inst_mask.shape != (inst_frame.shape[0],) + tuple(rgb.shape[-2:]):
+                raise ValueError(f"inst_mask must be (I, H, W) = ({inst_frame.shape[0]}, {rgb.shape[-2]}, "
+                                 f"{rgb.shape[-1]}), got {tuple(inst_mask.shape)}")
+            masks, stride = inst_mask.bool(), 1
+            boxes, found = mask_boxes(masks)
+        else:
+            processed = self.predict_masks(seg_logits.detach(), inst_frame, inst_class)
+            masks, stride, boxes, found = processed.masks, processed.stride, processed.boxes, processed.found
+        return self.estimate_poses(seg_logits, rgb, depth, K, inst_frame, inst_class, masks, stride, boxes, found,
+                                   refine_iters, generator, cloud_shift)
+
+    def predict_masks(self, seg_logits: Tensor, inst_frame: Tensor, inst_class: Tensor) -> ProcessedMasks:
+        """Post-processed predicted masks ``(I, h, w)`` of the given (frame, class) pairs."""
+        with torch.no_grad():
+            label = seg_logits.argmax(dim=1)
+            return self.mask_postprocess(label[inst_frame] == inst_class[:, None, None], self.cfg.seg_input_downsample)
+
+    def crop_windows(self, boxes: Tensor, image_size: tuple[int, int]) -> Tensor:
+        """Crop windows of mask boxes ``(I, 4)``: square with margin, or DenseFusion's rounding."""
+        if self.cfg.densefusion_rounding:
+            return densefusion_boxes(boxes, image_size)
+        return square_boxes(boxes, self.cfg.crop_margin)
+
+    def estimate_poses(self, seg_logits: Tensor, rgb: Tensor, depth: Tensor, K: Tensor, inst_frame: Tensor,
+                       inst_class: Tensor, masks: Tensor, mask_stride: int, boxes: Tensor, found: Tensor,
+                       refine_iters: int, generator: torch.Generator | None,
+                       cloud_shift: Tensor | None = None) -> MPF6DOutput:
+        """Crops, pose branch, best point and refiner for I instances with known masks (see ``forward``)."""
+        cfg = self.cfg
+        I, N, dev = inst_frame.shape[0], cfg.num_points, rgb.device
+        windows = self.crop_windows(boxes, (rgb.shape[-2], rgb.shape[-1]))
+        crops = crop_objects(rgb, depth, K, masks, mask_stride, inst_frame, windows, cfg.crop_size, N, cfg.mask_rgb,
+                             generator)
+        valid = found & (crops.num_valid > 0)
+        points = crops.points if cloud_shift is None else crops.points + cloud_shift[:, None, :]
+        if I == 0:
+            z = rgb.new_zeros
+            return MPF6DOutput(seg_logits, points, z(0, N, 4), z(0, N, 3), z(0, N), valid, z(0, 3, 3), z(0, 3),
+                               [(z(0, 3, 3), z(0, 3)) for _ in range(refine_iters)], crops.choose, crops.pixels,
+                               windows, masks, mask_stride, found, crops.num_valid)
+        quat, offset, conf, emb = self.pose_net(self.normalize(crops.rgb), crops.mask, points, crops.choose,
+                                                inst_class)
+        trans = points + offset
+        best = conf.argmax(dim=1)
+        ar = torch.arange(I, device=dev)
+        R, t = quaternion_to_matrix(quat[ar, best]), trans[ar, best]
+        refined = []
+        emb = emb.detach()  # DenseFusion feeds the refiner a detached embedding
+        Rk, tk = R, t
+        for _ in range(refine_iters):
+            Rk, tk = self.refiner.refine(points, emb, inst_class, Rk, tk)
+            refined.append((Rk, tk))
+        return MPF6DOutput(seg_logits, points, quat, trans, conf, valid, R, t, refined, crops.choose, crops.pixels,
+                           windows, masks, mask_stride, found, crops.num_valid)
+
+    # ------------------------------------------------------------------ inference entry point
+    def detect(self, rgb: Tensor, depth: Tensor, K: Tensor, refine_iters: int | None = None, *,
+               generator: torch.Generator | None = None) -> list[list[Detection]]:
+        """Find and estimate every known object in each frame (inference, predicted masks).
+
+        Args:
+            rgb ``(B, 3, H, W)`` [0, 1], depth ``(B, H, W)`` metres, K ``(B, 3, 3)``.
+            refine_iters: refiner iterations (default ``cfg.refine_iters_eval``).
+            generator: point-sampling randomness (default: seeded with ``cfg.sample_seed``, so
+                ``detect`` is deterministic).
+
+        Returns, per frame, one :class:`Detection` per class found (largest component of its predicted
+        mask, with valid depth); a class not found is absent. Runs in eval mode under
+        ``torch.inference_mode`` and restores the module's mode.
+        """
+        self._check_inputs(rgb, depth, K)
+        iters = self.cfg.refine_iters_eval if refine_iters is None else refine_iters
+        if generator is None:
+            generator = torch.Generator(device=rgb.device).manual_seed(self.cfg.sample_seed)
+        was_training = self.training
+        self.eval()
+        try:
+            with torch.inference_mode():
+                return self._detect(rgb, depth, K, iters, generator)
+        finally:
+            self.train(was_training)
+
+    def _detect(self, rgb: Tensor, depth: Tensor, K: Tensor, iters: int,
+                generator: torch.Generator) -> list[list[Detection]]:
+        B, _, H, W = rgb.shape
+        C, s = self.num_classes, self.cfg.seg_input_downsample
+        seg_logits = self.segmentation(self.normalize(rgb))
+        label = seg_logits.argmax(dim=1)
+        counts = torch.zeros(B, C + 1, device=rgb.device).scatter_add_(
+            1, label.view(B, -1), torch.ones(1, device=rgb.device).expand(B, label[0].numel()))
+        frame_class = torch.nonzero(counts[:, 1:] * (s * s) >= self.cfg.mask_min_pixels)
+        inst_frame, inst_class = frame_class[:, 0], frame_class[:, 1] + 1
+        processed = self.mask_postprocess(label[inst_frame] == inst_class[:, None, None], s)
+        keep = processed.found
+        inst_frame, inst_class = inst_frame[keep], inst_class[keep]
+        out = self.estimate_poses(seg_logits, rgb, depth, K, inst_frame, inst_class, processed.masks[keep], s,
+                                  processed.boxes[keep], keep[keep], iters, generator)
+        R, t = out.final_pose
+        full_masks = upsample_masks(out.masks, s, (H, W))
+        detections: list[list[Detection]] = [[] for _ in range(B)]
+        boxes = processed.boxes[keep].clamp_min(0).minimum(rgb.new_tensor([W, H, W, H])).tolist()
+        best_conf = out.conf.max(dim=1).values.tolist() if out.conf.shape[0] else []
+        for i, (f, c, ok) in enumerate(zip(inst_frame.tolist(), inst_class.tolist(), out.valid.tolist())):
+            if ok:
+                detections[f].append(Detection(c, R[i], t[i], best_conf[i], full_masks[i], tuple(boxes[i])))
+        return detections
+
+    @staticmethod
+    def _check_inputs(rgb: Tensor, depth: Tensor, K: Tensor) -> None:
+        B = rgb.shape[0]
+        if rgb.dim() != 4 or rgb.shape[1] != 3:
+            raise ValueError(f"rgb must be (B, 3, H, W), got {tuple(rgb.shape)}")
+        if depth.shape != (B,) + tuple(rgb.shape[-2:]):
+            raise ValueError(f"depth must be (B, H, W) = {(B,) + tuple(rgb.shape[-2:])}, got {tuple(depth.shape)}")
+        if K.shape != (B, 3, 3):
+            raise ValueError(f"K must be (B, 3, 3), got {tuple(K.shape)}")
+
+
+def upsample_masks(masks: Tensor, stride: int, size: tuple[int, int]) -> Tensor:
+    """Masks ``(M, h, w)`` on a grid of ``stride`` pixels → ``(M, H, W)`` bool at full resolution."""
+    if stride == 1:
+        return masks[:, : size[0], : size[1]]
+    up = F.interpolate(masks[:, None].to(torch.uint8), scale_factor=stride, mode="nearest")[:, 0]
+    return up[:, : size[0], : size[1]].bool()
+
+
+def build_model(cfg: ModelConfig, num_classes: int) -> MPF6D:
+    """The network of ``cfg.architecture``: :class:`MPF6D` or the DenseFusion baseline."""
+    if cfg.architecture == "densefusion":
+        from mpf6d.models.densefusion import DenseFusion  # densefusion.py subclasses MPF6D
+
+        return DenseFusion(cfg, num_classes)
+    return MPF6D(cfg, num_classes)
