@@ -109,7 +109,17 @@ class DenseFusionPoseNet(nn.Module):
 
     def forward(self, rgb: Tensor, mask: Tensor, points: Tensor, choose: Tensor,
                 inst_class: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        emb = gather_cells(self.cnn(rgb), choose)
+        return self.fuse_and_heads(self.extract_features(rgb, mask, points, choose), choose, inst_class)
+
+    # The two halves of ``forward`` (as MPF6DPoseNet), for per-stage timing and export in inference.
+    def extract_features(self, rgb: Tensor, mask: Tensor, points: Tensor, choose: Tensor) -> tuple[Tensor, ...]:
+        """Feature extraction: the colour embedding at the points ``(I, E, N)`` and the points themselves."""
+        return gather_cells(self.cnn(rgb), choose), points
+
+    def fuse_and_heads(self, features: tuple[Tensor, ...], choose: Tensor,
+                       inst_class: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Dense fusion and heads → (quat, offset, conf, embedding)."""
+        emb, points = features
         quat, offset, conf = self.heads(self.feat(points, emb), inst_class)
         return quat, offset, conf, emb
 

@@ -123,9 +123,19 @@ class MPF6DPoseNet(nn.Module):
 
     def forward(self, rgb: Tensor, mask: Tensor, points: Tensor, choose: Tensor,
                 inst_class: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        rgb_feat = self.rgb_extractor(rgb)
-        mask_feat = self.mask_extractor(mask)
-        fused = self.fusion(rgb_feat, mask_feat, self.pointnet(points), choose)
+        return self.fuse_and_heads(self.extract_features(rgb, mask, points, choose), choose, inst_class)
+
+    # The two halves of ``forward``, separate so that inference can time and export them as stages.
+    def extract_features(self, rgb: Tensor, mask: Tensor, points: Tensor, choose: Tensor) -> tuple[Tensor, ...]:
+        """Feature extraction: RGB features ``(I, Cr, S, S)``, mask features ``(I, Cm, S, S)``, point
+        features ``(I, Cp, N)``."""
+        return self.rgb_extractor(rgb), self.mask_extractor(mask), self.pointnet(points)
+
+    def fuse_and_heads(self, features: tuple[Tensor, ...], choose: Tensor,
+                       inst_class: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Pyramid Fusion and heads on :meth:`extract_features`' output → (quat, offset, conf, embedding)."""
+        rgb_feat, mask_feat, point_feat = features
+        fused = self.fusion(rgb_feat, mask_feat, point_feat, choose)
         quat, offset, conf = self.heads(fused, inst_class)
         emb = torch.cat([gather_cells(rgb_feat, choose), gather_cells(mask_feat, choose)], dim=1)
         return quat, offset, conf, emb
