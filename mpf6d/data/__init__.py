@@ -1,4 +1,34 @@
-"""Datasets: the common sample (:class:`Frame`, :class:`Instance`), object models, and readers."""
-from mpf6d.data.types import Frame, Instance, ObjectModel
+"""Datasets: the common sample (:class:`Frame`, :class:`Instance`), object models, readers, training batches.
 
-__all__ = ["Frame", "Instance", "ObjectModel"]
+Readers: BOP (:class:`BopDataset`), LineMOD ``Linemod_preprocessed`` (:class:`LinemodDataset`) and the
+original YCB-Video layout (:class:`YcbvDataset`), all behind :func:`open_dataset`. Everything is in
+metres once read.
+"""
+from mpf6d.data.batch import FrameBatch, collate_frames
+from mpf6d.data.bop import BopDataset
+from mpf6d.data.check import check_dataset
+from mpf6d.data.dataset import PoseDataset
+from mpf6d.data.linemod import LINEMOD_K, LinemodDataset
+from mpf6d.data.loader import make_loader
+from mpf6d.data.open import detect_format, open_dataset
+from mpf6d.data.training_dataset import TrainingDataset
+from mpf6d.data.types import Frame, Instance, ObjectModel
+from mpf6d.data.ycbv import YcbvDataset
+
+__all__ = [
+    "LINEMOD_K",
+    "BopDataset",
+    "Frame",
+    "FrameBatch",
+    "Instance",
+    "LinemodDataset",
+    "ObjectModel",
+    "PoseDataset",
+    "TrainingDataset",
+    "YcbvDataset",
+    "check_dataset",
+    "collate_frames",
+    "detect_format",
+    "make_loader",
+    "open_dataset",
+]

@@ -1,0 +1,150 @@
+"""Reading the files of a dataset, with one-line :class:`DataError` messages that name the file.
+
+Images are read as bytes and decoded with ``cv2.imdecode``: a truncated PNG or JPEG is detected from
+its missing end marker *before* decoding, so libpng never prints its own error on stderr and the user
+sees exactly one line.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import yaml
+
+from mpf6d.errors import DataError
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_END = b"IEND\xaeB`\x82"
+_JPEG_START = b"\xff\xd8"
+_JPEG_END = b"\xff\xd9"
+
+# libyaml's C loader is ~10x faster than the pure-Python one on LineMOD's gt.yml files.
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
+def _read_bytes(path: Path, what: str) -> bytes:
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise DataError(f"{what} not found", path) from None
+    except IsADirectoryError:
+        raise DataError(f"expected a {what} file, found a folder", path) from None
+    except OSError as e:
+        raise DataError(f"cannot read {what}: {e.strerror}", path) from None
+
+
+def _decode_image(path: Path, what: str, flags: int) -> np.ndarray:
+    data = _read_bytes(path, what)
+    if data.startswith(_PNG_SIGNATURE):
+        # Trailing bytes after IEND are legal but rare; the IEND chunk must be somewhere near the end.
+        if _PNG_END not in data[-64:]:
+            raise DataError(f"truncated PNG {what} ({len(data)} bytes, no IEND chunk)", path)
+    elif data.startswith(_JPEG_START):
+        if _JPEG_END not in data[-16:]:
+            raise DataError(f"truncated JPEG {what} ({len(data)} bytes, no end marker)", path)
+    elif len(data) == 0:
+        raise DataError(f"empty {what} file", path)
+    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
+    if image is None:
+        raise DataError(f"cannot decode {what} (not a valid PNG/JPEG image)", path)
+    return image
+
+
+def read_rgb(path: str | Path) -> np.ndarray:
+    """An RGB image ``(H, W, 3)`` uint8 (RGB order; grey images are replicated to 3 channels)."""
+    path = Path(path)
+    image = _decode_image(path, "RGB image", cv2.IMREAD_UNCHANGED)
+    if image.dtype != np.uint8:
+        # 16-bit colour (rare): keep the 8 most significant bits.
+        image = (image >> 8).astype(np.uint8) if image.dtype == np.uint16 else image.astype(np.uint8)
+    if image.ndim == 2:
+        return cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
+    if image.shape[2] == 4:
+        return cv2.cvtColor(image, cv2.COLOR_BGRA2RGB)
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def read_depth(
+    path: str | Path, metres_per_unit: float, shape: tuple[int, int] | None = None
+) -> np.ndarray:
+    """A depth image ``(H, W)`` float32 in metres: stored value × ``metres_per_unit``; 0 stays missing.
+
+    Args:
+        path: a 16-bit (or 8/32-bit) single-channel PNG.
+        metres_per_unit: metres per stored unit (BOP: ``depth_scale / 1000``; YCB-V: ``1 / factor_depth``).
+        shape: the expected ``(H, W)`` (the RGB image's); a different size raises :class:`DataError`.
+    """
+    path = Path(path)
+    depth = _decode_image(path, "depth image", cv2.IMREAD_UNCHANGED)
+    if depth.ndim == 3:
+        raise DataError(f"depth image has {depth.shape[2]} channels, expected 1", path)
+    if shape is not None and depth.shape[:2] != tuple(shape):
+        raise DataError(
+            f"depth image is {depth.shape[1]}x{depth.shape[0]} but the RGB image is {shape[1]}x{shape[0]}", path
+        )
+    return depth.astype(np.float32) * np.float32(metres_per_unit)
+
+
+def read_label_image(path: str | Path, shape: tuple[int, int] | None = None, what: str = "mask") -> np.ndarray:
+    """A single-channel label or mask image ``(H, W)`` (its stored integer values; 3-channel → first channel)."""
+    path = Path(path)
+    image = _decode_image(path, what, cv2.IMREAD_UNCHANGED)
+    if image.ndim == 3:
+        image = image[..., 0]
+    if shape is not None and image.shape[:2] != tuple(shape):
+        raise DataError(
+            f"{what} is {image.shape[1]}x{image.shape[0]} but the RGB image is {shape[1]}x{shape[0]}", path
+        )
+    return image
+
+
+def read_mask(path: str | Path, shape: tuple[int, int] | None = None) -> np.ndarray:
+    """A binary mask ``(H, W)`` bool: any non-zero pixel is inside (BOP/LineMOD masks are 0/255)."""
+    return read_label_image(path, shape, "mask") > 0
+
+
+def read_json(path: str | Path) -> Any:
+    """Parsed JSON, with a one-line :class:`DataError` for a missing or malformed file."""
+    path = Path(path)
+    text = _read_bytes(path, "JSON file")
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise DataError(f"malformed JSON at line {e.lineno} column {e.colno}: {e.msg}", path) from None
+    except UnicodeDecodeError:
+        raise DataError("malformed JSON: not UTF-8 text", path) from None
+
+
+def read_yaml(path: str | Path) -> Any:
+    """Parsed YAML, with a one-line :class:`DataError` for a missing or malformed file."""
+    path = Path(path)
+    text = _read_bytes(path, "YAML file")
+    try:
+        return yaml.load(text, Loader=_YAML_LOADER)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        problem = str(getattr(e, "problem", None) or e).replace("\n", " ")
+        raise DataError(f"malformed YAML{where}: {problem}", path) from None
+
+
+def read_lines(path: str | Path, what: str = "list file") -> list[str]:
+    """Non-empty, stripped lines of a text file (split lists, classes.txt)."""
+    path = Path(path)
+    text = _read_bytes(path, what)
+    try:
+        lines = text.decode("utf-8").splitlines()
+    except UnicodeDecodeError:
+        raise DataError(f"{what} is not UTF-8 text", path) from None
+    return [s.strip() for s in lines if s.strip()]
+
+
+def require_dir(path: str | Path, what: str) -> Path:
+    """``path`` as a Path, or a :class:`DataError` when it is not an existing folder."""
+    path = Path(path)
+    if not path.is_dir():
+        raise DataError(f"{what} not found" if not path.exists() else f"{what} is not a folder", path)
+    return path

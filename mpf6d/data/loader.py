@@ -1,0 +1,82 @@
+"""``make_loader``: the DataLoader of training and evaluation, sharded per rank, seeded per worker."""
+from __future__ import annotations
+
+import random
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
+
+from mpf6d.data.batch import collate_frames
+
+
+class ShardSampler(DistributedSampler):
+    """``DistributedSampler`` whose epoch advances by itself at every new pass.
+
+    Each rank gets a disjoint ``1 / world_size`` share of the (shuffled) indices; the order changes
+    every epoch without the caller having to remember ``set_epoch`` (calling it still works, e.g. to
+    resume at a given epoch). All ranks advance together since they iterate the same number of times.
+    """
+
+    def __iter__(self):
+        indices = super().__iter__()
+        self.epoch += 1
+        return indices
+
+
+def _worker_init(worker_id: int) -> None:
+    # One thread per worker: the workers are the parallelism (OpenCV would start one thread per core
+    # in each of them). Seed the global generators too, for any library that uses them.
+    cv2.setNumThreads(1)
+    seed = torch.initial_seed() % 2**32
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+def make_loader(
+    dataset: Dataset,
+    batch_size: int,
+    shuffle: bool,
+    workers: int,
+    seed: int,
+    rank: int = 0,
+    world_size: int = 1,
+    *,
+    drop_last: bool = False,
+    pin_memory: bool | None = None,
+    prefetch_factor: int = 4,
+    persistent_workers: bool = True,
+) -> DataLoader:
+    """A DataLoader of :class:`FrameBatch` over ``dataset`` (a :class:`mpf6d.data.TrainingDataset`).
+
+    Args:
+        batch_size: frames per batch (per rank).
+        shuffle: reshuffle every epoch (the order depends only on ``seed`` and the epoch).
+        workers: DataLoader worker processes (0 = load in the calling process).
+        seed: seeds the shuffling and, through the loader's generator, every worker's augmentation stream.
+        rank, world_size: this process's shard (DDP); each rank reads a disjoint share of the frames.
+        drop_last: drop the last incomplete batch (and, across ranks, the uneven tail instead of padding).
+        pin_memory: page-locked batches for fast host→GPU copies (default: when CUDA is available).
+        prefetch_factor: batches each worker prepares ahead.
+        persistent_workers: keep the workers alive between epochs (no re-fork cost per epoch).
+    """
+    sampler = ShardSampler(dataset, num_replicas=world_size, rank=rank, shuffle=shuffle, seed=seed,
+                           drop_last=drop_last)
+    generator = torch.Generator()
+    generator.manual_seed(seed * 1000 + rank)
+    kwargs = {}
+    if workers > 0:
+        kwargs = {"prefetch_factor": prefetch_factor, "persistent_workers": persistent_workers}
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        sampler=sampler,
+        num_workers=workers,
+        collate_fn=collate_frames,
+        pin_memory=torch.cuda.is_available() if pin_memory is None else pin_memory,
+        drop_last=drop_last,
+        worker_init_fn=_worker_init,
+        generator=generator,
+        **kwargs,
+    )

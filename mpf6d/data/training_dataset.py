@@ -1,0 +1,213 @@
+"""The torch ``Dataset`` of training frames on top of any :class:`PoseDataset`.
+
+Each item is a dict of tensors for one frame (see :meth:`TrainingDataset.__getitem__`);
+:func:`mpf6d.data.collate_frames` stacks them into a :class:`mpf6d.data.FrameBatch`.
+
+Augmentation (``augment=True``):
+
+* every frame: colour jitter (DenseFusion's 0.2, 0.2, 0.2, 0.05);
+* synthetic frames only (:meth:`PoseDataset.is_synthetic`, or ``synthetic=`` forced):
+  *background pasting* — pixels outside every instance mask whose depth is 0 (the renderer's empty
+  background) get a random procedural texture (or a random crop of one of ``background_images``);
+  their depth stays 0, as a real sensor's missing background. Rendered frames with a full background
+  (BOP PBR) have few such pixels and are left as they are. *Occluder pasting* — with probability
+  ``occluder_prob`` a random textured polygon is pasted over part of one instance, at a depth 5–20 cm in
+  front of it; the visible masks and labels lose the covered pixels.
+
+The random stream of each DataLoader worker is seeded from the worker's torch seed (itself derived from
+the loader's generator, see :func:`mpf6d.data.make_loader`), so a run is reproducible for a given seed
+and number of workers, and workers never share a stream.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Sequence
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset, get_worker_info
+
+from mpf6d.data.augment import ColorJitter, procedural_texture, random_occluder
+from mpf6d.data.dataset import PoseDataset, mask_bbox
+from mpf6d.data.io import read_rgb
+from mpf6d.data.types import Frame
+from mpf6d.errors import DataError
+
+OCCLUDER_DEPTH_OFFSET_M = (0.05, 0.20)  # how far in front of the occluded object a pasted occluder sits
+
+
+class TrainingDataset(Dataset):
+    """Training frames of ``pose_dataset`` for the objects ``obj_ids``.
+
+    Args:
+        pose_dataset: any reader (from :func:`mpf6d.data.open_dataset`).
+        obj_ids: the objects trained on; ``obj_ids[k]`` gets class index k + 1 (0 = background).
+        augment: apply the augmentations described in the module docstring.
+        seed: seed of the augmentation stream when loading in the main process (workers: see module doc).
+        jitter: the colour jitter (None = none).
+        synthetic: force synthetic-frame augmentation on (True) or off (False) for every frame;
+            None = ask ``pose_dataset.is_synthetic(i)``.
+        occluder_prob: probability of pasting an occluder on a synthetic frame.
+        background_images: image files to paste as backgrounds instead of procedural textures.
+        min_visible_pixels: instances with fewer visible mask pixels are left out of the instance list
+            (they still label their pixels in ``label``).
+        validate: check every frame's obj_ids against ``obj_ids`` up front (reads annotations only).
+
+    Raises:
+        DataError: a frame has an instance whose obj_id is not in ``obj_ids``, an obj_id has no model,
+            or the dataset has no visible masks.
+    """
+
+    def __init__(
+        self,
+        pose_dataset: PoseDataset,
+        obj_ids: list[int],
+        augment: bool = False,
+        seed: int = 0,
+        *,
+        jitter: ColorJitter | None = ColorJitter(),
+        synthetic: bool | None = None,
+        occluder_prob: float = 0.5,
+        background_images: Sequence[str | Path] | None = None,
+        min_visible_pixels: int = 1,
+        validate: bool = True,
+    ) -> None:
+        self.dataset = pose_dataset
+        self.obj_ids = [int(o) for o in obj_ids]
+        if len(set(self.obj_ids)) != len(self.obj_ids):
+            raise DataError(f"obj_ids has duplicates: {self.obj_ids}")
+        self.class_of = {o: k + 1 for k, o in enumerate(self.obj_ids)}
+        self.augment = augment
+        self.seed = seed
+        self.jitter = jitter
+        self.synthetic = synthetic
+        self.occluder_prob = occluder_prob
+        self.background_images = [Path(p) for p in background_images or []]
+        self.min_visible_pixels = min_visible_pixels
+        missing = [o for o in self.obj_ids if o not in pose_dataset.models]
+        if missing:
+            raise DataError(f"obj_id {missing[0]} has no model in the dataset", pose_dataset.path)
+        if validate:
+            self._validate()
+        self._rng: np.random.Generator | None = None
+        self._rng_pid = -1
+
+    @property
+    def num_classes(self) -> int:
+        """Number of object classes (background excluded)."""
+        return len(self.obj_ids)
+
+    def _validate(self) -> None:
+        for i in range(len(self.dataset)):
+            for inst in self.dataset.annotations(i).instances:
+                if inst.obj_id not in self.class_of:
+                    scene_id, im_id = self.dataset.frame_id(i)
+                    raise DataError(
+                        f"frame (scene {scene_id}, image {im_id}) has obj_id {inst.obj_id}, which is not among "
+                        f"the trained objects {self.obj_ids} (restrict the dataset with objects=)",
+                        self.dataset.path,
+                    )
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def _generator(self) -> np.random.Generator:
+        # A generator created before the DataLoader forked would be shared by every worker: re-seed
+        # once per process.
+        if self._rng is None or self._rng_pid != os.getpid():
+            info = get_worker_info()
+            seed = info.seed if info is not None else self.seed
+            self._rng = np.random.default_rng(seed)
+            self._rng_pid = os.getpid()
+        return self._rng
+
+    def __getitem__(self, index: int) -> dict:
+        """One frame as tensors.
+
+        Returns a dict with ``rgb`` (3, H, W) float32 [0, 1], ``depth`` (H, W) float32 m, ``K`` (3, 3)
+        float32, ``label`` (H, W) int64, ``inst_class`` (I,) int64, ``inst_obj_id`` (I,) int64,
+        ``inst_mask`` (I, H, W) bool, ``inst_R`` (I, 3, 3) float32, ``inst_t`` (I, 3) float32 m,
+        and ints ``scene_id``, ``im_id``, ``index``.
+        """
+        frame = self.dataset[index]
+        for inst in frame.instances:
+            if inst.obj_id not in self.class_of:
+                raise DataError(f"frame (scene {frame.scene_id}, image {frame.im_id}) has obj_id {inst.obj_id}, "
+                                f"which is not among the trained objects {self.obj_ids}", self.dataset.path)
+            if inst.mask is None:
+                raise DataError("training needs visible instance masks, and this dataset has none",
+                                self.dataset.path)
+        if self.augment:
+            rng = self._generator()
+            synthetic = self.synthetic if self.synthetic is not None else self.dataset.is_synthetic(index)
+            if synthetic:
+                self._paste_background(frame, rng)
+                if self.occluder_prob > 0 and frame.instances and rng.random() < self.occluder_prob:
+                    self._paste_occluder(frame, rng)
+            if self.jitter is not None:
+                frame.rgb = self.jitter(frame.rgb, rng)
+        return self._to_tensors(frame, index)
+
+    # -- augmentation ---------------------------------------------------------------------------------
+    def _texture(self, rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+        if not self.background_images:
+            return procedural_texture(rng, h, w)
+        image = read_rgb(self.background_images[int(rng.integers(len(self.background_images)))])
+        ih, iw = image.shape[:2]
+        scale = max(h / ih, w / iw) * rng.uniform(1.0, 1.5)
+        image = cv2.resize(image, (max(w, int(np.ceil(iw * scale))), max(h, int(np.ceil(ih * scale)))))
+        y = int(rng.integers(image.shape[0] - h + 1))
+        x = int(rng.integers(image.shape[1] - w + 1))
+        return image[y : y + h, x : x + w]
+
+    def _paste_background(self, frame: Frame, rng: np.random.Generator) -> None:
+        empty = frame.depth == 0
+        for inst in frame.instances:
+            empty &= ~inst.mask
+        if empty.any():
+            rgb = frame.rgb.copy()
+            rgb[empty] = self._texture(rng, *empty.shape)[empty]
+            frame.rgb = rgb
+
+    def _paste_occluder(self, frame: Frame, rng: np.random.Generator) -> None:
+        visible = [inst for inst in frame.instances if inst.mask.any()]
+        if not visible:
+            return
+        target = visible[int(rng.integers(len(visible)))]
+        region = random_occluder(rng, mask_bbox(target.mask), target.mask.shape)
+        z = float(target.t[2]) - rng.uniform(*OCCLUDER_DEPTH_OFFSET_M)
+        rgb = frame.rgb.copy()
+        rgb[region] = self._texture(rng, *region.shape)[region]
+        depth = frame.depth.copy()
+        depth[region] = max(z, 0.0)  # an occluder at or behind the camera: missing depth
+        frame.rgb, frame.depth = rgb, depth
+        for inst in frame.instances:
+            inst.mask = inst.mask & ~region
+
+    # -- tensors --------------------------------------------------------------------------------------
+    def _to_tensors(self, frame: Frame, index: int) -> dict:
+        h, w = frame.depth.shape
+        label = np.zeros((h, w), np.int64)
+        # Paint far to near so that the nearest object wins where visible masks overlap.
+        for inst in sorted(frame.instances, key=lambda i: -float(i.t[2])):
+            label[inst.mask] = self.class_of[inst.obj_id]
+        keep = [inst for inst in frame.instances if int(inst.mask.sum()) >= self.min_visible_pixels]
+        n = len(keep)
+        masks = np.stack([inst.mask for inst in keep]) if n else np.zeros((0, h, w), bool)
+        rgb = torch.from_numpy(np.ascontiguousarray(frame.rgb.transpose(2, 0, 1))).float().div_(255.0)
+        return {
+            "rgb": rgb,
+            "depth": torch.from_numpy(np.ascontiguousarray(frame.depth, dtype=np.float32)),
+            "K": torch.from_numpy(np.asarray(frame.K, dtype=np.float32)),
+            "label": torch.from_numpy(label),
+            "inst_class": torch.tensor([self.class_of[i.obj_id] for i in keep], dtype=torch.int64),
+            "inst_obj_id": torch.tensor([i.obj_id for i in keep], dtype=torch.int64),
+            "inst_mask": torch.from_numpy(masks),
+            "inst_R": torch.from_numpy(np.array([i.R for i in keep], dtype=np.float32).reshape(n, 3, 3)),
+            "inst_t": torch.from_numpy(np.array([i.t for i in keep], dtype=np.float32).reshape(n, 3)),
+            "scene_id": frame.scene_id,
+            "im_id": frame.im_id,
+            "index": index,
+        }
