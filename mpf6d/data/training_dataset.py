@@ -93,6 +93,7 @@ class TrainingDataset(Dataset):
             self._validate()
         self._rng: np.random.Generator | None = None
         self._rng_pid = -1
+        self.epoch: int | None = None
 
     @property
     def num_classes(self) -> int:
@@ -123,6 +124,11 @@ class TrainingDataset(Dataset):
             self._rng_pid = os.getpid()
         return self._rng
 
+    def set_epoch(self, epoch: int) -> None:
+        """From now on, draw frame ``index``'s augmentation from (seed, epoch, index) only, whatever the
+        worker layout: training resumed mid-epoch then sees exactly the augmentations it would have."""
+        self.epoch = int(epoch)
+
     def __getitem__(self, index: int) -> dict:
         """One frame as tensors.
 
@@ -140,7 +146,7 @@ class TrainingDataset(Dataset):
                 raise DataError("training needs visible instance masks, and this dataset has none",
                                 self.dataset.path)
         if self.augment:
-            rng = self._generator()
+            rng = self._generator() if self.epoch is None else np.random.default_rng((self.seed, self.epoch, index))
             synthetic = self.synthetic if self.synthetic is not None else self.dataset.is_synthetic(index)
             if synthetic:
                 self._paste_background(frame, rng)
