@@ -153,6 +153,13 @@ def test_batched_mssd_mspd_match_single():
         assert b_mssd[i] == pytest.approx(M.mssd(R_est[i], t_est[i], R_gt[i], t_gt[i], pts, syms), abs=1e-12)
         assert b_mssd_all[i] == pytest.approx(b_mssd[i], abs=1e-12)
         assert b_mspd[i] == pytest.approx(M.mspd(R_est[i], t_est[i], R_gt[i], t_gt[i], K, pts, syms), abs=1e-9)
+    # many symmetries: the branch and bound of mspd_batch is exact
+    cont = M.symmetry_transformations(flip[None], [{"axis": [0, 0, 1], "offset": [0.0, 0.0, 0.0]}])
+    b_cont = M.mspd_batch(R_est, t_est, R_gt, t_gt, K, pts, cont)
+    b_cont_mssd = M.mssd_batch(R_est, t_est, R_gt, t_gt, pts, cont)
+    for i in range(N):
+        assert b_cont[i] == pytest.approx(M.mspd(R_est[i], t_est[i], R_gt[i], t_gt[i], K, pts, cont), abs=1e-9)
+        assert b_cont_mssd[i] == pytest.approx(M.mssd(R_est[i], t_est[i], R_gt[i], t_gt[i], pts, cont), abs=1e-12)
 
 
 def test_bop_thresholds():

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 from mpf6d.errors import ConfigError, DataError
@@ -34,14 +35,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _image_width(ds) -> float:
-    """Image width in pixels, for the BOP MSPD thresholds: a reader attribute, else one decoded frame."""
-    for attr in ("image_width", "width"):
-        w = getattr(ds, attr, None)
-        if isinstance(w, (int, float)) and w > 0:
-            return float(w)
-    size = getattr(ds, "image_size", None)
-    if isinstance(size, (tuple, list)) and size:
-        return float(size[0])
+    """Image width in pixels, for the BOP MSPD thresholds: BOP's ``camera*.json`` ``width``, else the
+    width of the first frame's decoded image (the only image ``mpf6d score`` ever reads)."""
+    if ds.format == "bop":
+        for cam in sorted(Path(ds.path).glob("camera*.json")):
+            try:
+                width = json.loads(cam.read_text()).get("width")
+            except (OSError, ValueError, AttributeError):
+                continue
+            if isinstance(width, (int, float)) and width > 0:
+                return float(width)
     return float(ds[0].width)
 
 

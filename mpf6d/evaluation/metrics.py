@@ -34,6 +34,11 @@ BOP_MIN_VISIB_FRACT = 0.1
 
 # Query points per KD-tree / distance block: bounds memory to a few tens of MB.
 _BLOCK_POINTS = 1 << 19
+# MSSD / MSPD branch and bound: used above this many symmetries; symmetries evaluated in full per step;
+# points of the lower bound.
+_BNB_MIN_SYMS = 16
+_BNB_STEP = 8
+_BNB_SUBSET = 96
 
 
 def transform_points(R: np.ndarray, t: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -330,6 +335,17 @@ def adds_batch(
     return out
 
 
+def hull_indices(pts: np.ndarray) -> np.ndarray:
+    """Indices of the model points ``(P, 3)`` that are vertices of their convex hull (all if degenerate)."""
+    pts = np.asarray(pts, dtype=np.float64)
+    if len(pts) < 5:
+        return np.arange(len(pts))
+    try:
+        return np.sort(ConvexHull(pts).vertices)
+    except (QhullError, ValueError):
+        return np.arange(len(pts))
+
+
 def hull_points(pts: np.ndarray) -> np.ndarray:
     """The model points ``(H, 3)`` that are vertices of their convex hull (all points if degenerate).
 
@@ -337,12 +353,7 @@ def hull_points(pts: np.ndarray) -> np.ndarray:
     MSSD over these is exactly MSSD over all points, several times faster.
     """
     pts = np.asarray(pts, dtype=np.float64)
-    if len(pts) < 5:
-        return pts
-    try:
-        return pts[ConvexHull(pts).vertices]
-    except (QhullError, ValueError):
-        return pts
+    return pts[hull_indices(pts)]
 
 
 def mssd_batch(
@@ -356,24 +367,34 @@ def mssd_batch(
 ) -> np.ndarray:
     """MSSD ``(N,)`` in metres for N pose pairs; ``syms (S, 4, 4)`` with the identity; points ``(P, 3)``.
 
-    With ``convex_hull=True`` only the hull vertices are used (exact, see :func:`hull_points`).
+    Exact. With ``convex_hull=True`` only the hull vertices are used (see :func:`hull_points`); with many
+    symmetries the same branch and bound as :func:`mspd_batch` skips the hopeless ones.
     """
     R_est, t_est = _as_batch(R_est, t_est)
     R_gt, t_gt = _as_batch(R_gt, t_gt)
     pts = hull_points(pts) if convex_hull else np.asarray(pts, dtype=np.float64)
     syms = np.asarray(syms, dtype=np.float64).reshape(-1, 4, 4)
+    if len(syms) > _BNB_MIN_SYMS:
+        sub = _bound_subset(pts)
+        return np.array([_bnb(_mssd_full, (R_est[i], t_est[i], R_gt[i], t_gt[i]), pts, sub, syms)
+                         for i in range(len(R_est))])
+    return _mssd_full(R_est, t_est, R_gt, t_gt, pts, syms).min(axis=1)
+
+
+def _mssd_full(
+    R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray, pts: np.ndarray, syms: np.ndarray
+) -> np.ndarray:
+    """Per pose and symmetry the max surface distance ``(N, S)`` metres over ``pts``."""
     Rs, ts = syms[:, :3, :3], syms[:, :3, 3]
-    out = np.empty(len(R_est))
-    per_pose = len(syms) * len(pts)
-    block = max(1, _BLOCK_POINTS // per_pose)
+    out = np.empty((len(R_est), len(syms)))
+    block = max(1, _BLOCK_POINTS // (len(syms) * len(pts)))
     for s in range(0, len(R_est), block):
         sl = slice(s, s + block)
-        # (R̂ − R_gt Rs) x + (t̂ − R_gt ts − t_gt), shapes (n, S, 3, 3) and (n, S, 3)
+        # (R̂ − R_gt Rs) x + (t̂ − R_gt ts − t_gt): shapes (n, S, 3, 3) and (n, S, 3)
         A = R_est[sl, None] - R_gt[sl, None] @ Rs[None]
-        b = t_est[sl, None] - np.einsum("nij,sj->nsi", R_gt[sl], ts) - t_gt[sl, None]
-        diff = np.einsum("nsij,pj->nspi", A, pts) + b[:, :, None, :]
-        dist = np.sqrt(np.einsum("nspk,nspk->nsp", diff, diff))
-        out[sl] = dist.max(axis=2).min(axis=1)
+        b = t_est[sl, None] - (R_gt[sl, None] @ ts[None, :, :, None])[..., 0] - t_gt[sl, None]
+        diff = pts @ np.swapaxes(A, -1, -2) + b[:, :, None, :]  # (n, S, P, 3), batched BLAS
+        out[sl] = np.sqrt(np.einsum("nspk,nspk->nsp", diff, diff)).max(axis=2)
     return out
 
 
@@ -386,21 +407,65 @@ def mspd_batch(
     pts: np.ndarray,
     syms: np.ndarray,
 ) -> np.ndarray:
-    """MSPD ``(N,)`` in pixels for N pose pairs with intrinsics ``K (N, 3, 3)`` (or one ``(3, 3)``)."""
+    """MSPD ``(N,)`` in pixels for N pose pairs with intrinsics ``K (N, 3, 3)`` (or one ``(3, 3)``).
+
+    Exact. With many symmetries (discretised continuous ones: 315 or more) a branch and bound avoids
+    projecting all points for every symmetry: the maximum over a subset of the points (hull vertices)
+    is a lower bound of each symmetry's error; symmetries are evaluated in full in increasing bound
+    order until the next bound is no better than the best full error found.
+    """
     R_est, t_est = _as_batch(R_est, t_est)
     R_gt, t_gt = _as_batch(R_gt, t_gt)
     K = np.broadcast_to(np.asarray(K, dtype=np.float64), (len(R_est), 3, 3))
     pts = np.asarray(pts, dtype=np.float64)
     syms = np.asarray(syms, dtype=np.float64).reshape(-1, 4, 4)
-    out = np.empty(len(R_est))
+    if len(syms) > _BNB_MIN_SYMS:
+        sub = _bound_subset(pts)
+        return np.array([_bnb(_mspd_full, (R_est[i], t_est[i], R_gt[i], t_gt[i], K[i]), pts, sub, syms)
+                         for i in range(len(R_est))])
+    return _mspd_full(R_est, t_est, R_gt, t_gt, K, pts, syms).min(axis=1)
+
+
+def _mspd_full(
+    R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray, K: np.ndarray, pts: np.ndarray,
+    syms: np.ndarray,
+) -> np.ndarray:
+    """Per pose and symmetry the max projection distance ``(N, S)`` pixels (poses batched, all points)."""
+    out = np.empty((len(R_est), len(syms)))
     block = max(1, _BLOCK_POINTS // (len(syms) * len(pts)))
     for s in range(0, len(R_est), block):
         sl = slice(s, s + block)
         est = _project(transform_points(R_est[sl], t_est[sl], pts), K[sl])  # (n, P, 2)
         R_sym = R_gt[sl, None] @ syms[None, :, :3, :3]  # (n, S, 3, 3)
-        t_sym = np.einsum("nij,sj->nsi", R_gt[sl], syms[:, :3, 3]) + t_gt[sl, None]
+        t_sym = (R_gt[sl, None] @ syms[None, :, :3, 3, None])[..., 0] + t_gt[sl, None]
         gt = _project(transform_points(R_sym, t_sym, pts), K[sl, None])  # (n, S, P, 2)
         diff = gt - est[:, None]
-        dist = np.sqrt(np.einsum("nspk,nspk->nsp", diff, diff))
-        out[sl] = dist.max(axis=2).min(axis=1)
+        out[sl] = np.sqrt(np.einsum("nspk,nspk->nsp", diff, diff)).max(axis=2)
     return out
+
+
+def _bound_subset(pts: np.ndarray) -> np.ndarray:
+    """At most :data:`_BNB_SUBSET` points spread over the hull vertices: the extreme points give tight
+    lower bounds (any subset gives a valid one)."""
+    hull = hull_indices(pts)
+    return pts[hull[np.linspace(0, len(hull) - 1, min(len(hull), _BNB_SUBSET)).astype(int)]]
+
+
+def _bnb(full, pose: tuple[np.ndarray, ...], pts: np.ndarray, sub: np.ndarray, syms: np.ndarray) -> float:
+    """``min over symmetries of max over pts`` for one pose pair, exactly, by branch and bound.
+
+    ``full(*batched_pose, points, syms) -> (1, S)`` is the per-symmetry max error; its value over the
+    subset ``sub`` is a lower bound of its value over ``pts``. Symmetries are evaluated in full in
+    increasing bound order until the next bound is no better than the best full error found: a
+    symmetry whose bound is at least that cannot improve on it.
+    """
+    batched = tuple(a[None] for a in pose)
+    bound = full(*batched, sub, syms)[0]
+    order = np.argsort(bound, kind="stable")
+    best = np.inf
+    for s in range(0, len(order), _BNB_STEP):
+        cand = order[s : s + _BNB_STEP]
+        if bound[cand[0]] >= best:
+            break
+        best = min(best, float(full(*batched, pts, syms[cand])[0].min()))
+    return best
