@@ -21,7 +21,7 @@ from mpf6d.render.sensor import NoiseField, apply_depth_noise, apply_rgb_noise
 SPLIT_CODES = {"train": 0, "test": 1}
 DISTRACTOR_POOL_SIZE = 14
 DISTRACTOR_INST_ID = 65535  # in the id map: clutter, neither background nor an annotated object
-TEXTURE_SIZE = 512
+TEXTURE_SIZE = 256
 
 
 def frame_rng(seed: int, split: str, index: int) -> np.random.Generator:
@@ -161,25 +161,35 @@ class FrameRenderer:
                                   uv_scale=scene.backdrop_uv_scale))
         res = self.renderer.render(items, scene.lighting)
 
-        # Unoccluded silhouettes: only for objects whose box meets another drawn box or leaves the image;
-        # otherwise nothing can hide them (the table/backdrop is behind every object) and mask = visible.
-        boxes = [self._project_bbox(self.meshes[o.index].vertices, o.pose) for o in scene.objects]
-        boxes += [self._project_bbox(self.pool[d.index].vertices, d.pose) for d in scene.distractors]
+        # Unoccluded silhouettes (BOP mask/): rendered only when needed. Whatever hides part of an object
+        # shows its own id there (the table/backdrop is behind every object), so an object whose box holds
+        # no pixel of another instance is unoccluded and its visible mask is its silhouette. Objects
+        # leaving the image are rendered on a larger canvas to count their pixels outside it (BOP).
         instances = []
         for k, o in enumerate(scene.objects):
             visib = res.inst_id == k + 1
-            b = boxes[k]
-            overlaps = any(j != k and b[0] <= c[2] + 1 and c[0] <= b[2] + 1 and b[1] <= c[3] + 1 and c[1] <= b[3] + 1
-                           for j, c in enumerate(boxes))
+            b = self._project_bbox(self.meshes[o.index].vertices, o.pose)
             mx = int(np.clip(np.ceil(max(-b[0], b[2] - (W - 1), 0)) + 1, 0, W)) if b[0] < 0 or b[2] > W - 1 else 0
             my = int(np.clip(np.ceil(max(-b[1], b[3] - (H - 1), 0)) + 1, 0, H)) if b[1] < 0 or b[3] > H - 1 else 0
-            if overlaps or mx or my:
+            u0, v0 = int(np.clip(np.floor(b[0]), 0, W - 1)), int(np.clip(np.floor(b[1]), 0, H - 1))
+            u1, v1 = int(np.clip(np.ceil(b[2]), 0, W - 1)), int(np.clip(np.ceil(b[3]), 0, H - 1))
+            region = res.inst_id[v0:v1 + 1, u0:u1 + 1]
+            foreign = (region != 0) & (region != k + 1)
+            if mx or my:
                 big = self.renderer.silhouette(self.handles[o.index], o.pose, (mx, my))
                 full = big[my:my + H, mx:mx + W]
                 px_all = int(big.sum())
                 bbox_obj = _bbox(big, mx, my)
             else:
-                full, px_all, bbox_obj = visib, int(visib.sum()), _bbox(visib)
+                full = visib
+                if foreign.any():
+                    # only where other instances show can the silhouette differ from the visible mask
+                    fx, fy, fw, fh = _bbox(foreign)
+                    box = (u0 + fx, v0 + fy, u0 + fx + fw - 1, v0 + fy + fh - 1)
+                    part = self.renderer.silhouette(self.handles[o.index], o.pose, region=box)
+                    full = visib.copy()
+                    full[box[1]:box[3] + 1, box[0]:box[2] + 1] |= part
+                px_all, bbox_obj = int(full.sum()), _bbox(full)
             instances.append((o, full, visib, px_all, bbox_obj))
         t2 = time.perf_counter()
 

@@ -1,9 +1,10 @@
 """A fast PNG encoder for the generator's images (8-bit grey/RGB, 16-bit grey).
 
 Encoding, not rendering, is what limits a synthetic data generator on a CPU: OpenCV's encoder spends
-most of its time choosing row filters. Here each kind of image gets one fixed filter and zlib strategy
-that suits it (colour: the "Up" filter with run-length matching; depth: no filter; masks: run-length
-only), which is several times faster at a similar size. The files are standard PNGs.
+most of its time choosing row filters, and the system zlib compresses at ~60 MB/s. Here each kind of
+image gets one fixed row filter that suits it (colour: "Up"; depth and masks: none) and the deflate
+stream comes from ISA-L (the ``isal`` package, ~4× faster than zlib at level 1 for similar sizes)
+when it is installed and the level is ≤ 3, else from zlib. The files are standard PNGs.
 """
 from __future__ import annotations
 
@@ -11,6 +12,11 @@ import struct
 import zlib
 
 import numpy as np
+
+try:  # optional fast deflate; the output is a standard zlib stream either way
+    from isal import isal_zlib as _isal
+except ImportError:  # pragma: no cover - depends on the environment
+    _isal = None
 
 _SIGNATURE = b"\x89PNG\r\n\x1a\n"
 FILTER_NONE, FILTER_UP = 0, 2
@@ -24,9 +30,9 @@ def encode_png(img: np.ndarray, level: int = 1, row_filter: int = FILTER_NONE, r
     """PNG bytes of ``img``: ``(H, W)`` uint8/uint16 or ``(H, W, 3)`` uint8 **RGB**.
 
     Args:
-        level: zlib level 0–9.
+        level: compression level 0–9 (ISA-L is used for 0–3 when available).
         row_filter: FILTER_NONE or FILTER_UP (difference to the row above, good for photos).
-        rle: zlib's run-length strategy (fast; good for masks and filtered photos).
+        rle: zlib's run-length strategy when zlib is used (fast; good for masks and filtered photos).
     """
     if img.ndim == 2:
         colour_type = 0
@@ -49,8 +55,11 @@ def encode_png(img: np.ndarray, level: int = 1, row_filter: int = FILTER_NONE, r
         np.subtract(rows[1:], rows[:-1], out=out[1:, 1:])  # modulo 256, as the PNG filter is defined
     else:
         out[:, 1:] = rows
-    comp = zlib.compressobj(level, zlib.DEFLATED, 15, 9, zlib.Z_RLE if rle else zlib.Z_DEFAULT_STRATEGY)
-    data = comp.compress(out.data) + comp.flush()
+    if _isal is not None and level <= 3:
+        data = _isal.compress(out.data, level)
+    else:
+        comp = zlib.compressobj(level, zlib.DEFLATED, 15, 9, zlib.Z_RLE if rle else zlib.Z_DEFAULT_STRATEGY)
+        data = comp.compress(out.data) + comp.flush()
     header = struct.pack(">IIBBBBB", w, h, bit_depth, colour_type, 0, 0, 0)
     return _SIGNATURE + _chunk(b"IHDR", header) + _chunk(b"IDAT", data) + _chunk(b"IEND", b"")
 

@@ -313,9 +313,17 @@ class Renderer:
         ids = np.frombuffer(self.fbo.read(components=1, attachment=2, dtype="u2"), np.uint16).reshape(h, w)
         return RenderResult(rgb, depth, ids)
 
-    def silhouette(self, mesh: int, pose: np.ndarray, margin: tuple[int, int] = (0, 0)) -> np.ndarray:
-        """Unoccluded silhouette ``(H + 2 my, W + 2 mx)`` bool of one mesh, on a canvas extended by
-        ``margin`` = (mx, my) pixels on each side (to count pixels that fall outside the image)."""
+    def silhouette(self, mesh: int, pose: np.ndarray, margin: tuple[int, int] = (0, 0),
+                   region: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """Unoccluded silhouette of one mesh, bool.
+
+        Args:
+            margin: (mx, my) pixels added on each side of the image (to count the pixels of an object that
+                leaves the image); the result is ``(H + 2 my, W + 2 mx)``.
+            region: (x0, y0, x1, y1) inclusive pixel box of the image to rasterise (no margin): triangles
+                outside it are rejected early, which makes partial silhouettes cheaper; the result is the
+                box's ``(y1 - y0 + 1, x1 - x0 + 1)`` crop.
+        """
         import moderngl
 
         mx, my = margin
@@ -327,8 +335,13 @@ class Renderer:
         K = self.K.copy()
         K[0, 2] += mx
         K[1, 2] += my
-        proj = projection_matrix(K, size[0], size[1], self.near, self.far)
+        proj = projection_matrix(K, size[0], size[1], self.near, self.far) if (mx or my) else self.proj
         fbo.use()
+        box = None
+        if region is not None:
+            x0, y0, x1, y1 = region
+            box = (int(x0), int(y0), int(x1 - x0 + 1), int(y1 - y0 + 1))  # window rows are image rows
+            fbo.scissor = box
         self.ctx.disable(moderngl.DEPTH_TEST | moderngl.BLEND)
         fbo.clear(0.0)
         self.sil_prog["proj"].write(proj.T.astype("f4").tobytes())
@@ -336,7 +349,11 @@ class Renderer:
         m = self._meshes[mesh]
         self._set_culling(m["orient"], pose)
         m["sil"].render(moderngl.TRIANGLES)
-        buf = np.frombuffer(fbo.read(components=1), np.uint8).reshape(size[1], size[0])
+        if box is None:
+            buf = np.frombuffer(fbo.read(components=1), np.uint8).reshape(size[1], size[0])
+        else:
+            buf = np.frombuffer(fbo.read(components=1, viewport=box), np.uint8).reshape(box[3], box[2])
+            fbo.scissor = None
         return buf > 0
 
     def release(self) -> None:

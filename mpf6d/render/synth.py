@@ -51,13 +51,15 @@ class ModelSet:
 @dataclass
 class SynthSummary:
     """What a run did: frames rendered now and skipped (already there), seconds per stage (summed over
-    workers), wall time, and the output folder."""
+    workers), wall time (all of it, loading and process start included), and the steady rate: frames
+    per second from the first finished chunk to the last (the start-up excluded)."""
 
     out: Path
     rendered: int
     skipped: int
     wall_s: float
     stage_s: dict[str, float] = field(default_factory=dict)
+    steady_frames_per_s: float | None = None
 
     @property
     def frames_per_s(self) -> float:
@@ -247,6 +249,7 @@ def synthesize(models: str | Path, out: str | Path, cfg: SynthConfig, units: str
     workers = max(1, min(workers or os.cpu_count() or 1, max(1, len(todo))))
     stage: dict[str, float] = {}
     rendered = 0
+    first: tuple[float, int] | None = None  # (time, frames) when the first chunk came back
     chunks = [todo[i:i + CHUNK_FRAMES] for i in range(0, len(todo), CHUNK_FRAMES)]
 
     from tqdm import tqdm
@@ -272,6 +275,9 @@ def synthesize(models: str | Path, out: str | Path, cfg: SynthConfig, units: str
                 if not scenes[key]:
                     merge_scene(out, split, key[1])
             bar.update(len(chunk))
+            if first is None:
+                first = (time.perf_counter(), rendered)
+        end = time.perf_counter()
     finally:
         bar.close()
         if pool is not None:
@@ -281,4 +287,7 @@ def synthesize(models: str | Path, out: str | Path, cfg: SynthConfig, units: str
             _WORKER.pop("renderer").release()
         for split, scene_id in scenes:  # record whatever finished, also after an interruption
             merge_scene(out, split, scene_id)
-    return SynthSummary(out, rendered, skipped, time.perf_counter() - start, stage)
+    steady = None
+    if first is not None and rendered > first[1] and end > first[0]:
+        steady = (rendered - first[1]) / (end - first[0])
+    return SynthSummary(out, rendered, skipped, time.perf_counter() - start, stage, steady)
