@@ -60,13 +60,14 @@ def table_rows(metrics: Mapping) -> tuple[list[str], list[list[str]], list[str]]
     all_row = fmt("All instances (pooled)", metrics["all"])
     if protocol == "ycbv":
         rows += [all_row, mean_row]  # PoseCNN / DenseFusion report "ALL" = pooled
-        notes.append("YCB-Video papers' ALL / Average row = pooled over instances (the first average row).")
+        notes.append("Published YCB-Video averages: PoseCNN / DenseFusion 'ALL' = pooled; the MPF6D, PVN3D and "
+                     "MaskedFusion 'Average' = class mean (docs/evaluation.md).")
     else:
         rows += [mean_row, all_row]
         if protocol == "linemod":
             notes.append("LineMOD papers' Average row = mean over objects (class mean).")
     if protocol != "bop":
-        notes.append("Objects in italics are symmetric, scored with ADD-S; the others with ADD.")
+        notes.append("Symmetric objects (in italics, or marked (sym)) are scored with ADD-S; the others with ADD.")
     a = metrics["all"]
     notes.append(f"Not found (counted as failures): {a.get('not_found', 0)} of {a.get('n', 0)} instances.")
     if protocol == "linemod" and metrics.get("settings", {}).get("faithful_densefusion"):
