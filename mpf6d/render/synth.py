@@ -193,6 +193,14 @@ def _render_chunk(tasks: list[tuple[str, int]]) -> list[tuple[str, int, dict[str
     return done
 
 
+def available_cores() -> int:
+    """CPU cores this process may run on (the affinity mask, which containers restrict)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
 # ---- the run ------------------------------------------------------------------------------------------
 
 def synthesize(models: str | Path, out: str | Path, cfg: SynthConfig, units: str = "auto",
@@ -200,7 +208,8 @@ def synthesize(models: str | Path, out: str | Path, cfg: SynthConfig, units: str
     """Render (or complete) the BOP dataset ``out`` from the meshes in ``models`` (or ``"default"``).
 
     Everything is validated before anything is written: bad input raises Mpf6dError and leaves ``out``
-    untouched. ``workers`` defaults to the number of CPU cores; 1 renders in this process.
+    untouched. ``workers`` defaults to the number of CPU cores (:func:`available_cores`); 1 renders in
+    this process.
     """
     start = time.perf_counter()
     cfg.validate()
@@ -246,7 +255,7 @@ def synthesize(models: str | Path, out: str | Path, cfg: SynthConfig, units: str
             missing = sorted(ids - done)
             todo += [(split, i) for i in missing]
             scenes[(split, scene_id)] = set(missing)
-    workers = max(1, min(workers or os.cpu_count() or 1, max(1, len(todo))))
+    workers = max(1, min(workers or available_cores(), max(1, len(todo))))
     stage: dict[str, float] = {}
     rendered = 0
     first: tuple[float, int] | None = None  # (time, frames) when the first chunk came back
