@@ -199,7 +199,7 @@ def load_mesh(path: str | Path, units: str = "auto") -> RenderMesh:
     f = np.asarray(mesh.faces, dtype=np.int64)
     if not np.isfinite(v).all():
         raise DataError("mesh has non-finite vertex coordinates", path)
-    scale = detect_scale(mesh_diameter(v), units, path)
+    scale = detect_scale(mesh_diameter(v) if units == "auto" else 0.0, units, path)
 
     uv, texture = None, None
     colors = np.ones((len(v), 3), dtype=np.float32)
@@ -298,12 +298,13 @@ def sample_texture(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return texture[rows, cols].astype(np.float32) / 255.0
 
 
-def models_info_entry(mesh: RenderMesh, symmetries: dict | None = None) -> dict:
-    """The BOP ``models_info.json`` entry (mm) of ``mesh``: diameter, ``min_*``, ``size_*`` and the
-    symmetry keys of ``symmetries`` (``symmetries_discrete`` / ``symmetries_continuous``, mm) when given."""
+def models_info_entry(mesh: RenderMesh, symmetries: dict | None = None, diameter_m: float | None = None) -> dict:
+    """The BOP ``models_info.json`` entry (mm) of ``mesh``: diameter (computed unless ``diameter_m`` is
+    given), ``min_*``, ``size_*`` and the symmetry keys of ``symmetries`` (``symmetries_discrete`` /
+    ``symmetries_continuous``, mm) when given."""
     v = mesh.vertices.astype(np.float64) * MM_PER_M
     lo, hi = v.min(0), v.max(0)
-    info = {"diameter": mesh_diameter(v)}
+    info = {"diameter": mesh_diameter(v) if diameter_m is None else float(diameter_m) * MM_PER_M}
     for k, a in enumerate("xyz"):
         info[f"min_{a}"] = float(lo[k])
     for k, a in enumerate("xyz"):

@@ -103,13 +103,15 @@ def load_models(models: str | Path, units: str = "auto") -> ModelSet:
         if units == "auto" and "diameter" in given:
             # models_info.json is in mm (BOP): the mesh's own size tells the mesh's unit
             mesh = load_mesh(path, units="m")
-            ratio = mesh_diameter(mesh.vertices) / float(given["diameter"])
+            diameter = mesh_diameter(mesh.vertices)
+            ratio = diameter / float(given["diameter"])
             file_units = "mm" if abs(ratio - 1) < 0.05 else ("m" if abs(ratio * 1000 - 1) < 0.05 else "auto")
             if file_units == "mm":
                 mesh.vertices = mesh.vertices / np.float32(1000.0)
+                diameter /= 1000.0
             if file_units != "auto":
                 meshes.append(mesh)
-                info[obj_id] = models_info_entry(mesh, given)
+                info[obj_id] = models_info_entry(mesh, given, diameter)
                 continue
         mesh = load_mesh(path, units=file_units)
         meshes.append(mesh)
