@@ -3,9 +3,11 @@ BOP file written), and where the time goes.
 
     .venv/bin/python bench/synth_speed.py [--frames 200] [--workers N] [--models DIR] [--keep DIR]
 
-Prints frames/s (overall, start-up included, and steady: after the first chunk) and per-stage
-milliseconds per frame per worker: scene sampling + background, rendering (main pass + silhouettes +
-read-back), sensor noise, PNG encoding, file writing. Also times the PNG encoders on one frame (our
+Prints frames/s (overall, start-up included, and steady: after the first chunk) and per-stage CPU
+milliseconds per frame (each worker's own CPU time, so the split is meaningful on a shared machine):
+scene sampling + background, rendering (main pass + silhouettes + read-back), sensor noise, PNG
+encoding, file writing; and the rate those CPU times allow on this machine's cores when nothing else
+runs. Also times the PNG encoders on one frame (our
 fixed-filter zlib encoder against OpenCV's cv2.imencode at level 1).
 """
 from __future__ import annotations
@@ -76,7 +78,8 @@ def main() -> int:
         print(f"overall: {s.frames_per_s:.1f} frames/s ({s.wall_s:.1f} s including model loading and process start)")
         if s.steady_frames_per_s:
             print(f"steady:  {s.steady_frames_per_s:.1f} frames/s")
-        print("| stage | ms per frame per worker | share |")
+        print(f"CPU-bound rate on {args.workers} idle cores: {args.workers * 1000 / total:.1f} frames/s")
+        print("| stage | CPU ms per frame | share |")
         print("|---|---|---|")
         for k in STAGES:
             print(f"| {k} | {per[k]:.1f} | {per[k] / total:.0%} |")

@@ -66,5 +66,5 @@ def run(args: argparse.Namespace) -> int:
     s = synthesize(args.models, args.out, cfg, units=args.units, workers=args.workers, progress=not args.no_progress)
     per = ", ".join(f"{k} {v / max(s.rendered, 1) * 1000:.1f}" for k, v in s.stage_s.items())
     print(f"mpf6d synth: {s.out}: rendered {s.rendered} frames, skipped {s.skipped} already there, "
-          f"{s.wall_s:.1f} s ({s.frames_per_s:.1f} frames/s)" + (f"; ms per frame per worker: {per}" if per else ""))
+          f"{s.wall_s:.1f} s ({s.frames_per_s:.1f} frames/s)" + (f"; CPU ms per frame: {per}" if per else ""))
     return 0

@@ -58,21 +58,21 @@ def frame_annotations(frame: FrameResult, K: np.ndarray, depth_scale: float) -> 
 
 def write_frame(out: Path, split: str, scene_id: int, im_id: int, frame: FrameResult, K: np.ndarray,
                 depth_scale: float, png_compression: int = 1) -> dict[str, float]:
-    """Write one frame's images and then its sidecar; returns seconds spent encoding and writing."""
+    """Write one frame's images and then its sidecar; returns CPU seconds spent encoding and writing."""
     d = scene_dir(out, split, scene_id)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     files = {d / "rgb" / f"{im_id:06d}.png": encode_rgb(frame.rgb, png_compression),
              d / "depth" / f"{im_id:06d}.png": encode_depth(depth_to_png_units(frame.depth, depth_scale),
                                                             png_compression)}
     for k, g in enumerate(frame.instances):
         files[d / "mask" / f"{im_id:06d}_{k:06d}.png"] = encode_mask(g.mask, png_compression)
         files[d / "mask_visib" / f"{im_id:06d}_{k:06d}.png"] = encode_mask(g.mask_visib, png_compression)
-    t1 = time.perf_counter()
+    t1 = time.process_time()
     for path, data in files.items():
         path.write_bytes(data)
     side = d / SIDECAR_DIR / f"{im_id:06d}.json"
     atomic_write_text(side, json.dumps(frame_annotations(frame, K, depth_scale)))
-    t2 = time.perf_counter()
+    t2 = time.process_time()
     return {"encode": t1 - t0, "write": t2 - t1}
 
 

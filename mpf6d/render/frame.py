@@ -54,7 +54,8 @@ class InstanceGT:
 @dataclass
 class FrameResult:
     """rgb ``(H, W, 3)`` uint8; depth ``(H, W)`` float32 m after the sensor model (0 = missing);
-    depth_exact: the rendered depth before noise; camera pose world → camera; per-stage seconds."""
+    depth_exact: the rendered depth before noise; camera pose world → camera; per-stage CPU seconds
+    of this process (robust to other load on the machine)."""
 
     rgb: np.ndarray
     depth: np.ndarray
@@ -130,7 +131,7 @@ class FrameRenderer:
         self.backdrop = self.renderer.add_mesh(_backdrop_quad(), textured=True)
         self.backdrop_tex = self.renderer.add_texture(np.zeros((TEXTURE_SIZE, TEXTURE_SIZE, 3), np.uint8))
         self.backgrounds = BackgroundSource(cfg.backgrounds, seed=cfg.seed, size=TEXTURE_SIZE)
-        self.rgb_noise = NoiseField(cam.height, cam.width, 3, cfg.seed)
+        self.rgb_noise = NoiseField(cam.height, cam.width, 3, cfg.seed, as_bytes=True)
         self.depth_noise = NoiseField(cam.height, cam.width, 1, cfg.seed)
 
     def _project_bbox(self, vertices: np.ndarray, pose: np.ndarray) -> np.ndarray:
@@ -146,12 +147,12 @@ class FrameRenderer:
         """Render frame ``index`` of ``split`` with its ground truth."""
         cfg, cam = self.cfg, self.cfg.camera
         W, H = cam.width, cam.height
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         rng = frame_rng(cfg.seed, split, index)
         scene: Scene = sample_scene(rng, cfg, self.geometry, self.pool_geometry)
         backdrop_img = self.backgrounds.sample(rng)
         far_img = self.backgrounds.sample(rng)
-        t1 = time.perf_counter()
+        t1 = time.process_time()
 
         items = [DrawItem(self.handles[o.index], o.pose, k + 1) for k, o in enumerate(scene.objects)]
         items += [DrawItem(self.pool_handles[d.index], d.pose, DISTRACTOR_INST_ID, d.tint) for d in scene.distractors]
@@ -191,7 +192,7 @@ class FrameRenderer:
                     full[box[1]:box[3] + 1, box[0]:box[2] + 1] |= part
                 px_all, bbox_obj = int(full.sum()), _bbox(full)
             instances.append((o, full, visib, px_all, bbox_obj))
-        t2 = time.perf_counter()
+        t2 = time.process_time()
 
         # Composite the far background where nothing was drawn.
         import cv2
@@ -203,7 +204,7 @@ class FrameRenderer:
             rgb = np.where(empty[:, :, None], far, rgb)
         rgb = apply_rgb_noise(rgb, cfg.rgb_noise, rng, self.rgb_noise)
         depth = apply_depth_noise(res.depth, rgb, cfg.depth_noise, rng, self.depth_noise)
-        t3 = time.perf_counter()
+        t3 = time.process_time()
 
         gts = []
         for o, full, visib, px_all, bbox_obj in instances:

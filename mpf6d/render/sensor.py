@@ -12,13 +12,21 @@ import numpy as np
 from mpf6d.render.config import DepthNoise
 
 
-class NoiseField:
-    """Unit Gaussian noise ``(2H, 2W, C)`` float32 from which each frame takes a random ``(H, W, C)`` window."""
+# uint8 noise fields store 128 + BYTE_NOISE_SCALE · N(0, 1) (clipped at ±7.9 σ)
+BYTE_NOISE_SCALE = 16.0
 
-    def __init__(self, height: int, width: int, channels: int, seed: int) -> None:
+
+class NoiseField:
+    """Unit Gaussian noise ``(2H, 2W, C)`` from which each frame takes a random ``(H, W, C)`` window;
+    float32, or uint8 (``128 + 16 N(0, 1)``) for the colour image, which OpenCV adds in one pass."""
+
+    def __init__(self, height: int, width: int, channels: int, seed: int, as_bytes: bool = False) -> None:
         rng = np.random.default_rng(np.random.SeedSequence([int(seed), 13, channels]))
         self.h, self.w = height, width
-        self.field = rng.standard_normal((2 * height, 2 * width, channels), dtype=np.float32)
+        field = rng.standard_normal((2 * height, 2 * width, channels), dtype=np.float32)
+        if as_bytes:
+            field = np.clip(np.rint(128 + BYTE_NOISE_SCALE * field), 0, 255).astype(np.uint8)
+        self.field = field
 
     def window(self, rng: np.random.Generator) -> np.ndarray:
         y, x = int(rng.integers(self.h)), int(rng.integers(self.w))
@@ -51,13 +59,20 @@ def apply_depth_noise(depth: np.ndarray, rgb: np.ndarray, model: DepthNoise, rng
     if not model.enabled:
         return depth
     valid = depth > 0
-    z = depth.astype(np.float32)
-    sigma = np.float32(model.sigma_base) + np.float32(model.sigma_z2) * z * z
-    noisy = z + sigma * noise.window(rng)[:, :, 0]
-    if model.disparity_step > 0:
-        step = np.float32(model.disparity_step)
-        q = np.round(np.float32(1.0) / np.maximum(noisy, np.float32(1e-3)) / step) * step
-        noisy = np.float32(1.0) / np.maximum(q, step)
+    z = depth.astype(np.float32, copy=False)
+    # in-place float32 arithmetic: a handful of passes over the image, no temporaries
+    noisy = z * z
+    noisy *= np.float32(model.sigma_z2)
+    noisy += np.float32(model.sigma_base)
+    noisy *= noise.window(rng)[:, :, 0]
+    noisy += z
+    if model.disparity_step > 0:  # z -> 1/z in steps of disparity_step -> z
+        inv_step = np.float32(1.0 / model.disparity_step)
+        np.maximum(noisy, np.float32(1e-3), out=noisy)
+        np.divide(inv_step, noisy, out=noisy)
+        np.rint(noisy, out=noisy)
+        np.maximum(noisy, np.float32(1.0), out=noisy)
+        np.divide(inv_step, noisy, out=noisy)
     drop = ~valid
     if model.edge_dropout > 0:
         drop |= _dropout(depth_edges(depth, model.edge_threshold), model.edge_dropout, rng)
@@ -69,14 +84,15 @@ def apply_depth_noise(depth: np.ndarray, rgb: np.ndarray, model: DepthNoise, rng
 
 
 def apply_rgb_noise(rgb: np.ndarray, max_sigma: float, rng: np.random.Generator, noise: NoiseField) -> np.ndarray:
-    """Colour image with a slight random blur (like optics) and Gaussian pixel noise of std up to ``max_sigma``."""
+    """Colour image with a slight random blur (like optics) and Gaussian pixel noise of std up to
+    ``max_sigma``; ``noise`` is a uint8 field (``NoiseField(..., as_bytes=True)``)."""
     out = rgb
     if rng.random() < 0.5:
         out = cv2.GaussianBlur(out, (3, 3), float(rng.uniform(0.3, 0.8)))
     if max_sigma > 0:
-        sigma = float(rng.uniform(0, max_sigma))
-        out = cv2.scaleAdd(noise.window(rng), sigma, out.astype(np.float32))
-        out = cv2.convertScaleAbs(np.maximum(out, 0))  # saturating conversion to uint8
+        beta = float(rng.uniform(0, max_sigma)) / BYTE_NOISE_SCALE
+        # saturate(rgb + beta (n - 128)) with n = 128 + 16 N(0, 1): one pass, no float image
+        out = cv2.addWeighted(out, 1.0, noise.window(rng), beta, -128.0 * beta, dtype=cv2.CV_8U)
     return out
 
 

@@ -50,8 +50,8 @@ class ModelSet:
 
 @dataclass
 class SynthSummary:
-    """What a run did: frames rendered now and skipped (already there), seconds per stage (summed over
-    workers), wall time (all of it, loading and process start included), and the steady rate: frames
+    """What a run did: frames rendered now and skipped (already there), CPU seconds per stage (summed
+    over workers), wall time (all of it, loading and process start included), and the steady rate: frames
     per second from the first finished chunk to the last (the start-up excluded)."""
 
     out: Path
