@@ -143,6 +143,11 @@ def crop_objects(rgb: Tensor, depth: Tensor, K: Tensor, masks: Tensor, mask_stri
     B, _, H, W = rgb.shape
     S, N = crop_size, num_points
     dev = rgb.device
+    if I == 0:
+        z = rgb.new_zeros
+        zl = torch.zeros(0, N, dtype=torch.long, device=dev)
+        return ObjectCrops(z(0, 3, S, S), z(0, 1, S, S), z(0, 1, S, S), z(0, 4), z(0, N, 3), zl,
+                           torch.zeros(0, N, 2, dtype=torch.long, device=dev), torch.zeros(0, dtype=torch.long, device=dev))
     rois = torch.cat([inst_frame.to(rgb.dtype)[:, None], windows.to(rgb.dtype)], dim=1)
     rgb_crop = roi_align(rgb, rois, S, 1.0, -1, True)
     depth_crop = roi_align(depth[:, None], rois, S, 1.0, -1, True)

@@ -1,0 +1,156 @@
+"""Parameter counts, multiply-accumulates and latency of each network config at 640×480 on the CPU.
+
+For every config: parameters (segmentation / pose branch / refiner), MACs (segmentation per frame,
+pose branch per object, refiner per iteration), and the latency of the full inference path
+(``MPF6D.detect``: segmentation, argmax, mask post-processing, crops, pose branch, refiner with the
+config's evaluation iterations) for frames with one and with three objects. Random weights cannot
+segment, so a hook replaces the computed logits by ones that show 1 or 3 LineMOD-sized objects (120×120
+px) — every stage still runs at its real size. For the CPU-sized configs also the training step
+(forward + backward, 4 frames × 2 GT-mask instances, 2 refiner iterations) that the small config
+targets (≤ ~0.3 s).
+
+    .venv/bin/python bench/network_latency.py                 # all configs, 2 threads
+    .venv/bin/python bench/network_latency.py --configs small densefusion --repeats 5
+"""
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import time
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from mpf6d.config import load_config
+from mpf6d.models import build_model, count_parameters
+
+CONFIGS = ["paper", "densefusion_full", "small", "ablation1_no_pyramid_resnet", "ablation2_two_level_fusion",
+           "ablation3_no_pyramid_fusion", "densefusion"]
+CPU_SIZED = {"small", "ablation1_no_pyramid_resnet", "ablation2_two_level_fusion", "ablation3_no_pyramid_fusion",
+             "densefusion"}
+OBJECT_PX = 120  # side of the synthetic objects, a typical LineMOD box at 640×480
+NUM_CLASSES = 13  # LineMOD
+
+
+def frame(H: int, W: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    rgb = torch.rand(1, 3, H, W, generator=g)
+    depth = 0.8 + 0.2 * torch.rand(1, H, W, generator=g)
+    K = torch.tensor([[[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]]])
+    return rgb, depth, K
+
+
+def object_boxes(n: int, H: int, W: int) -> list[tuple[int, int, int, int]]:
+    """n non-overlapping 120×120 boxes spread over the frame."""
+    xs = [int((i + 0.5) * W / n - OBJECT_PX / 2) for i in range(n)]
+    y = H // 2 - OBJECT_PX // 2
+    return [(x, y, x + OBJECT_PX, y + OBJECT_PX) for x in xs]
+
+
+def fake_segmentation(model: torch.nn.Module, n: int, H: int, W: int) -> torch.utils.hooks.RemovableHandle:
+    """Replace the segmentation's logits (after computing them) by n objects of classes 1..n."""
+    d = model.cfg.seg_input_downsample
+
+    def hook(module, args, logits):
+        fake = torch.zeros_like(logits)
+        fake[:, 0] = 1.0
+        for c, (x0, y0, x1, y1) in enumerate(object_boxes(n, H, W), start=1):
+            fake[:, c, y0 // d : y1 // d, x0 // d : x1 // d] = 2.0
+        return fake
+
+    return model.segmentation.register_forward_hook(hook)
+
+
+def timed(fn, repeats: int) -> float:
+    fn()  # warm-up (oneDNN primitive creation)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def macs(fn) -> float:
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops() / 2
+
+
+def bench_config(name: str, repeats: int, train_repeats: int) -> dict:
+    cfg = load_config(name).model
+    H, W = cfg.image_size
+    torch.manual_seed(0)
+    model = build_model(cfg, NUM_CLASSES).eval()
+    S, N = cfg.crop_size, cfg.num_points
+    row: dict = {"name": name, "arch": cfg.architecture, "S": S, "N": N, "refine": cfg.refine_iters_eval,
+                 "params": count_parameters(model), "p_seg": count_parameters(model.segmentation),
+                 "p_pose": count_parameters(model.pose_net), "p_ref": count_parameters(model.refiner)}
+    rgb, depth, K = frame(H, W)
+    with torch.inference_mode():
+        row["mac_seg"] = macs(lambda: model.segmentation(model.normalize(rgb)))
+        crop = (torch.rand(1, 3, S, S), torch.ones(1, 1, S, S), torch.rand(1, N, 3), torch.randint(0, S * S, (1, N)),
+                torch.tensor([1]))
+        row["mac_pose"] = macs(lambda: model.pose_net(*crop))
+        row["mac_ref"] = macs(lambda: model.refiner(crop[2], torch.rand(1, model.pose_net.emb_dim, N), crop[4]))
+        row["t_seg"] = timed(lambda: model.segmentation(model.normalize(rgb)), repeats)
+    for n in (1, 3):
+        handle = fake_segmentation(model, n, H, W)
+        dets = model.detect(rgb, depth, K)
+        assert len(dets[0]) == n, f"{name}: expected {n} detections, got {len(dets[0])}"
+        row[f"t_det{n}"] = timed(lambda: model.detect(rgb, depth, K), repeats)
+        handle.remove()
+    if name in CPU_SIZED:
+        B = 4
+        rgb4, depth4, K4 = (x.expand(B, *x.shape[1:]).contiguous() for x in (rgb, depth, K))
+        boxes = object_boxes(2, H, W)
+        masks = torch.zeros(2 * B, H, W, dtype=torch.bool)
+        for i in range(2 * B):
+            x0, y0, x1, y1 = boxes[i % 2]
+            masks[i, y0:y1, x0:x1] = True
+        inst_frame = torch.arange(B).repeat_interleave(2)
+        inst_class = torch.arange(2 * B) % NUM_CLASSES + 1
+        model.train()
+
+        def step() -> None:
+            out = model(rgb4, depth4, K4, inst_frame, inst_class, masks, refine_iters=cfg.refine_iters_train)
+            loss = out.seg_logits.mean() + out.trans.mean() + out.conf.mean()
+            loss = loss + sum(t.mean() for _, t in out.refined)
+            model.zero_grad(set_to_none=True)
+            loss.backward()
+
+        row["t_train"] = timed(step, train_repeats)
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--configs", nargs="+", default=CONFIGS)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs per measurement (median)")
+    ap.add_argument("--train-repeats", type=int, default=3)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    print(f"torch {torch.__version__}, {args.threads} threads, {platform.processor() or platform.machine()}, "
+          f"median of {args.repeats}; detect = seg + post-processing + crops + pose + refiner (eval iterations)")
+    rows = [bench_config(n, args.repeats, args.train_repeats) for n in args.configs]
+    print("\n| config | arch | S | N | params (seg / pose / refiner) | GMAC seg / pose per obj / refiner iter "
+          "| seg s | detect 1 obj s | detect 3 obj s | frames/s (1 obj) | train step s (4×2) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        train = f"{r['t_train']:.3f}" if "t_train" in r else "–"
+        print(f"| {r['name']} | {r['arch']} | {r['S']} | {r['N']} | {r['params'] / 1e6:.2f} M "
+              f"({r['p_seg'] / 1e6:.2f} / {r['p_pose'] / 1e6:.2f} / {r['p_ref'] / 1e6:.2f}) "
+              f"| {r['mac_seg'] / 1e9:.2f} / {r['mac_pose'] / 1e9:.3f} / {r['mac_ref'] / 1e9:.4f} "
+              f"| {r['t_seg']:.3f} | {r['t_det1']:.3f} | {r['t_det3']:.3f} | {1 / r['t_det1']:.1f} | {train} |")
+    by = {r["name"]: r for r in rows}
+    for a, b in (("paper", "densefusion_full"), ("small", "densefusion")):
+        if a in by and b in by:
+            print(f"{a} / {b} detect time: 1 obj ×{by[a]['t_det1'] / by[b]['t_det1']:.2f}, "
+                  f"3 obj ×{by[a]['t_det3'] / by[b]['t_det3']:.2f} (paper: MPF6D 0.12 s / DenseFusion 0.06 s = ×2.0, "
+                  "GTX 1080 Ti)")
+
+
+if __name__ == "__main__":
+    main()

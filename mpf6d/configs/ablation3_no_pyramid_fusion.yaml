@@ -1,0 +1,5 @@
+# Paper ablation 3: no Pyramid Fusion — concatenation of the per-point features, one conv and a ReLU.
+name: ablation3_no_pyramid_fusion
+base: small
+model:
+  fusion: concat

@@ -1,0 +1,17 @@
+# DenseFusion baseline at `small`'s scale: ResNet18-PSPNet colour embedding of the plain RGB crop,
+# DenseFusion's dense per-point fusion and heads; same segmentation, crops, points and refiner as
+# `small`, so that benchmark comparisons differ only in the pose branch.
+name: densefusion
+base: small
+model:
+  architecture: densefusion
+  mask_rgb: false
+  resnet_layers: [2, 2, 2, 2]
+  rgb_width: 16
+  upsample_channels: [32, 16, 16]
+  psp_sizes: [1, 2, 3, 6]
+  psp_channels: 64
+  rgb_feature_dim: 16
+  pointnet_dims: [32, 64]
+  global_dims: [128, 256]
+  head_dims: [64, 32]

@@ -1,0 +1,223 @@
+"""The MPF6D network and the DenseFusion baseline: shapes, gradients, both mask paths, empty frames."""
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from mpf6d.config import load_config
+from mpf6d.errors import ConfigError
+from mpf6d.geometry import apply_pose, quaternion_to_matrix, random_rotations
+from mpf6d.models import MPF6D, ModelConfig, build_model, count_parameters, resize_labels
+from mpf6d.models.densefusion import DenseFusion
+
+SMALL_FAMILY = ["small", "ablation1_no_pyramid_resnet", "ablation2_two_level_fusion", "ablation3_no_pyramid_fusion",
+                "densefusion"]
+FULL_SCALE = ["paper", "densefusion_full"]
+H, W = 96, 128
+C = 3
+
+
+def tiny(name: str = "small", **over) -> ModelConfig:
+    """A shipped config's architecture, narrowed further to keep the tests fast."""
+    cfg = load_config(name).model
+    narrow = dict(seg_width=8, seg_aspp_channels=8, crop_size=32, num_points=48, rgb_width=8, mask_width=8,
+                  upsample_channels=(8, 8, 8), pyramid_fuse_channels=8, rgb_feature_dim=8, mask_feature_dim=8,
+                  pointnet_dims=(8, 16), fusion_channels=(8, 8, 16), global_dims=(16, 32), head_dims=(16,),
+                  refiner_point_dims=(8, 16), refiner_global_dims=(16, 32), refiner_head_dims=(16,), psp_channels=16)
+    narrow.update(over)
+    return dataclasses.replace(cfg, **narrow)
+
+
+def frames(B: int = 2, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    rgb = torch.rand(B, 3, H, W, generator=g)
+    depth = 0.6 + 0.4 * torch.rand(B, H, W, generator=g)
+    K = torch.tensor([[100.0, 0, W / 2], [0, 100.0, H / 2], [0, 0, 1]]).expand(B, 3, 3).clone()
+    return rgb, depth, K
+
+
+def boxes_mask(boxes: list[tuple[int, int, int, int]]) -> torch.Tensor:
+    m = torch.zeros(len(boxes), H, W, dtype=torch.bool)
+    for i, (x0, y0, x1, y1) in enumerate(boxes):
+        m[i, y0:y1, x0:x1] = True
+    return m
+
+
+def force_segmentation(model: MPF6D, cls: int) -> None:
+    """Make the segmentation predict class ``cls`` everywhere (a trained net's stand-in)."""
+    last = model.segmentation.head[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.fill_(-10.0)
+        last.bias[cls] = 10.0
+
+
+@pytest.mark.parametrize("name", SMALL_FAMILY)
+def test_output_shapes_and_unit_quaternions(name: str) -> None:
+    torch.manual_seed(0)
+    cfg = tiny(name)
+    model = build_model(cfg, C)
+    assert isinstance(model, DenseFusion) == (cfg.architecture == "densefusion")
+    rgb, depth, K = frames()
+    inst_frame, inst_class = torch.tensor([0, 0, 1]), torch.tensor([1, 3, 2])
+    masks = boxes_mask([(10, 10, 50, 40), (60, 50, 70, 90), (0, 0, 128, 96)])
+    out = model(rgb, depth, K, inst_frame, inst_class, masks, refine_iters=2)
+    N, d = cfg.num_points, cfg.seg_input_downsample
+    assert out.seg_logits.shape == (2, C + 1, H // d, W // d)
+    assert out.points.shape == (3, N, 3) and out.trans.shape == (3, N, 3) and out.quat.shape == (3, N, 4)
+    assert out.conf.shape == (3, N) and ((out.conf > 0) & (out.conf < 1)).all()
+    assert out.R.shape == (3, 3, 3) and out.t.shape == (3, 3) and out.valid.tolist() == [True] * 3
+    torch.testing.assert_close(out.quat.norm(dim=-1), torch.ones(3, N))
+    assert len(out.refined) == 2
+    for R, t in out.refined:
+        assert R.shape == (3, 3, 3) and t.shape == (3, 3)
+        torch.testing.assert_close(R @ R.transpose(1, 2), torch.eye(3).expand(3, 3, 3), atol=1e-5, rtol=0)
+    # the pose is the most confident point's; the translation is that point + its offset
+    best = out.conf.argmax(dim=1)
+    ar = torch.arange(3)
+    torch.testing.assert_close(out.R, quaternion_to_matrix(out.quat[ar, best]))
+    torch.testing.assert_close(out.t, out.trans[ar, best])
+    assert resize_labels(torch.zeros(2, H, W, dtype=torch.long), out.seg_logits.shape[-2:]).shape == (2, H // d, W // d)
+
+
+@pytest.mark.parametrize("name", FULL_SCALE)
+def test_full_scale_configs_build(name: str) -> None:
+    cfg = load_config(name).model
+    model = build_model(cfg, 13)
+    n = count_parameters(model)
+    assert 20e6 < n < 200e6  # full-width ResNet34s / ResNet18 + DeepLabV3
+    assert cfg.image_size == (480, 640) and cfg.num_points == 500 and cfg.crop_size == 160
+
+
+def test_full_scale_pose_branch_runs() -> None:
+    """The paper's pose branch on one full-size crop (the segmentation is skipped to save time)."""
+    cfg = load_config("paper").model
+    torch.manual_seed(0)
+    model = build_model(cfg, 2).eval()
+    S, N = cfg.crop_size, cfg.num_points
+    with torch.inference_mode():
+        quat, offset, conf, emb = model.pose_net(torch.randn(1, 3, S, S), torch.ones(1, 1, S, S),
+                                                 torch.randn(1, N, 3), torch.randint(0, S * S, (1, N)),
+                                                 torch.tensor([2]))
+    assert quat.shape == (1, N, 4) and offset.shape == (1, N, 3) and conf.shape == (1, N)
+    assert emb.shape == (1, cfg.rgb_feature_dim + cfg.mask_feature_dim, N)
+
+
+@pytest.mark.parametrize("name", ["small", "densefusion"])
+def test_gradients_reach_every_parameter(name: str) -> None:
+    torch.manual_seed(0)
+    model = build_model(tiny(name), C).train()
+    rgb, depth, K = frames()
+    masks = boxes_mask([(10, 10, 50, 40), (60, 30, 100, 90)])
+    out = model(rgb, depth, K, torch.tensor([0, 1]), torch.tensor([1, 2]), masks, refine_iters=1)
+    R1, t1 = out.refined[0]
+    loss = (out.seg_logits.logsumexp(1).mean() + out.trans.mean() + out.quat[..., 1:].mean()
+            + torch.log(out.conf).mean() + R1.sum() + t1.sum())
+    loss.backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None]
+    assert not missing, missing
+    # the refiner's input pose is detached: no gradient path from refined poses to the pose branch
+    model.zero_grad(set_to_none=True)
+    out = model(rgb, depth, K, torch.tensor([0, 1]), torch.tensor([1, 2]), masks, refine_iters=1)
+    out.refined[0][1].sum().backward()
+    assert all(p.grad is None for p in model.pose_net.parameters())
+
+
+def test_predicted_mask_path_and_not_found_classes() -> None:
+    torch.manual_seed(0)
+    model = build_model(tiny(), C).eval()
+    force_segmentation(model, 2)
+    rgb, depth, K = frames()
+    with torch.no_grad():
+        out = model(rgb, depth, K, torch.tensor([0, 1, 1]), torch.tensor([2, 1, 2]), None, refine_iters=1)
+    assert out.mask_found.tolist() == [True, False, True] and out.valid.tolist() == [True, False, True]
+    assert out.mask_stride == 4 and out.masks.shape == (3, H // 4, W // 4)
+    assert out.points.shape == (3, tiny().num_points, 3) and (out.points[1] == 0).all()
+
+
+def test_gt_mask_path_flags_empty_masks_and_missing_depth() -> None:
+    torch.manual_seed(0)
+    model = build_model(tiny(), C).eval()
+    rgb, depth, K = frames()
+    depth[1, 40:80, 40:80] = 0.0
+    masks = boxes_mask([(10, 10, 50, 40), (0, 0, 0, 0), (40, 40, 80, 80)])
+    with torch.inference_mode():
+        out = model(rgb, depth, K, torch.tensor([0, 0, 1]), torch.tensor([1, 2, 3]), masks)
+    assert out.valid.tolist() == [True, False, False]
+    assert out.mask_found.tolist() == [True, False, True] and out.num_valid[2] == 0
+
+
+def test_detect_empty_frame_and_no_instances() -> None:
+    torch.manual_seed(0)
+    model = build_model(tiny(), C)
+    force_segmentation(model, 0)  # background everywhere
+    rgb, depth, K = frames()
+    assert model.detect(rgb, depth, K) == [[], []]
+    assert model.training  # detect restores the mode
+    out = model(rgb, depth, K, torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.long))
+    assert out.points.shape == (0, tiny().num_points, 3) and out.R.shape == (0, 3, 3)
+
+
+@pytest.mark.parametrize("name", ["small", "densefusion"])
+def test_detect_finds_the_segmented_object(name: str) -> None:
+    torch.manual_seed(0)
+    model = build_model(tiny(name), C)
+    force_segmentation(model, 3)
+    rgb, depth, K = frames()
+    depth[1] = 0.0  # no depth in frame 1: the object is not found there
+    dets = model.detect(rgb, depth, K, refine_iters=2)
+    assert len(dets) == 2 and len(dets[0]) == 1 and dets[1] == []
+    d = dets[0][0]
+    assert d.obj_class == 3 and 0 < d.confidence < 1 and d.mask.shape == (H, W) and d.mask.all()
+    assert d.R.shape == (3, 3) and d.t.shape == (3,) and d.box == (0.0, 0.0, float(W), float(H))
+    again = model.detect(rgb, depth, K, refine_iters=2)[0][0]
+    torch.testing.assert_close(again.R, d.R)  # deterministic sampling
+    torch.testing.assert_close(again.t, d.t)
+
+
+def test_refiner_composes_residual_poses() -> None:
+    """A refiner predicting the identity keeps the pose; the cloud is expressed in the estimate's frame."""
+    torch.manual_seed(0)
+    model = build_model(tiny(), C)
+    ref = model.refiner
+    with torch.no_grad():
+        for head, bias in ((ref.rotation, [1.0, 0, 0, 0] * C), (ref.translation, [0.0] * (3 * C))):
+            head[-1].weight.zero_()
+            head[-1].bias.copy_(torch.tensor(bias))
+    R, t = random_rotations(2), torch.tensor([[0.1, 0.0, 0.8], [0.0, -0.1, 1.0]])
+    model_points = torch.randn(2, 30, 3) * 0.05
+    cloud = apply_pose(R, t, model_points)
+    emb = torch.randn(2, model.pose_net.emb_dim, 30)
+    R2, t2 = ref.refine(cloud, emb, torch.tensor([1, 2]), R, t)
+    torch.testing.assert_close(R2, R)
+    torch.testing.assert_close(t2, t)
+    # what the refiner sees is the cloud in the estimate's frame: here, the model points themselves
+    seen: dict[str, torch.Tensor] = {}
+
+    def keep_input(module, args, out) -> None:
+        seen["points"] = args[0]
+
+    ref.register_forward_hook(keep_input)
+    ref.refine(cloud, emb, torch.tensor([1, 2]), R, t)
+    torch.testing.assert_close(seen["points"], model_points, atol=1e-6, rtol=1e-5)
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ConfigError, match="fusion"):
+        ModelConfig(fusion="sum")
+    with pytest.raises(ConfigError, match="upsample_channels"):
+        ModelConfig(resnet_output_stride=16)
+    with pytest.raises(ConfigError, match="crop_size"):
+        ModelConfig(crop_size=100)
+    with pytest.raises(ConfigError, match="architecture"):
+        ModelConfig(architecture="pvn3d")
+    assert load_config("ablation1_no_pyramid_resnet").model.pyramid_resnet is False
+    assert load_config("ablation2_two_level_fusion").model.fusion_levels == 2
+    assert load_config("ablation3_no_pyramid_fusion").model.fusion == "concat"
+    small = load_config("small").model
+    for name in ("ablation1_no_pyramid_resnet", "ablation2_two_level_fusion", "ablation3_no_pyramid_fusion"):
+        diff = {f.name for f in dataclasses.fields(ModelConfig)
+                if getattr(load_config(name).model, f.name) != getattr(small, f.name)}
+        assert len(diff) == 1, (name, diff)
