@@ -65,6 +65,11 @@ def build(n_estimates: int, n_points: int, n_objects: int, seed: int = 0):
     return frames, models, estimates
 
 
+def _load() -> str:
+    with open("/proc/loadavg") as f:
+        return f.read().split()[0]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--estimates", type=int, default=10_000)
@@ -73,6 +78,7 @@ def main() -> None:
     ap.add_argument("--protocols", nargs="+", default=["ycbv", "linemod"], choices=["ycbv", "linemod", "bop"])
     args = ap.parse_args()
 
+    print(f"load average before: {_load()}")
     t0 = time.perf_counter()
     frames, models, estimates = build(args.estimates, args.points, args.objects)
     print(f"built {sum(len(f.instances) for f in frames)} GT instances, {len(estimates)} estimates, "
@@ -87,13 +93,15 @@ def main() -> None:
         t_read = time.perf_counter() - t0
     print(f"BOP CSV: write {t_write:.2f} s, read + validate {t_read:.2f} s")
     for protocol in args.protocols:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         r = score(frames, models, estimates, protocol, image_width=640)
-        dt = time.perf_counter() - t0
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         a = r.metrics["all"]
         main_key = {"ycbv": "auc_adds", "linemod": "accuracy_add_s_0.1d", "bop": "ar_mssd"}[protocol]
-        print(f"{protocol:8s}: {dt:6.1f} s for {len(estimates)} estimates ({len(estimates) / dt:,.0f} /s); "
+        print(f"{protocol:8s}: {dt:6.1f} s wall, {cpu:6.1f} s CPU (all threads) for {len(estimates)} estimates "
+              f"({len(estimates) / dt:,.0f} /s); "
               f"{main_key} = {a[main_key]:.4f}, not found {a['not_found']}")
+    print(f"load average after: {_load()}")
 
 
 if __name__ == "__main__":

@@ -310,7 +310,7 @@ def _score_add(
         Rg, tg = targets.R[pair_gt[sel]], targets.t[pair_gt[sel]]
         err["add"][sel] = M.add_batch(R_est[sel], t_est[sel], Rg, tg, pts)
         err["adds"][sel] = M.adds_batch(R_est[sel], t_est[sel], Rg, tg, pts, reverse=adds_reverse,
-                                        tree=cKDTree(pts), workers=workers)
+                                        tree=cKDTree(pts, leafsize=M.KDTREE_LEAFSIZE), workers=workers)
         err["add_s"][sel] = err["adds"][sel] if models[int(o)].symmetric else err["add"][sel]
 
     matched = _match(groups, err["add_s"], G)
