@@ -172,6 +172,9 @@ def test_depth_noise_model(tmp_path):
     edge = noisy[60:, 158:162]
     assert 0.2 < (edge == 0).mean() < 0.8  # dropout at the depth edge
     assert (noisy[:40] == 0).mean() > 0.8 and (noisy[60:, 10:150] == 0).mean() < 0.01
+    rgb[:40] = 255  # now highlights instead of dark pixels
+    spec = apply_depth_noise(depth, rgb, DepthNoise(specular_dropout=0.9), rng, NoiseField(240, 320, 1, 0))
+    assert (spec[:40] == 0).mean() > 0.8 and (spec[60:, 10:150] == 0).mean() < 0.01
 
 
 def test_deterministic_and_independent_of_workers(tmp_path):

@@ -35,6 +35,8 @@ def register(subparsers) -> None:
                         "a number: the z² noise coefficient in 1/m")
     p.add_argument("--dark-dropout", type=float, default=0.0,
                    help="probability that a dark pixel has no depth (default 0: off)")
+    p.add_argument("--specular-dropout", type=float, default=0.0,
+                   help="probability that a saturated (specular highlight) pixel has no depth (default 0: off)")
     p.add_argument("--occluders", type=float, default=0.3,
                    help="probability of a clutter shape floating in front of an object (default 0.3)")
     p.add_argument("--depth-scale", type=float, default=0.1, help="BOP depth_scale: mm per depth unit (default 0.1)")
@@ -54,7 +56,7 @@ def config_from_args(args: argparse.Namespace) -> SynthConfig:
         distractors=parse_range(args.distractors, int, "--distractors"),
         distance=parse_range(args.distance, float, "--distance"),
         elevation=parse_range(elevation, float, "--elevation"), layout=args.layout,
-        occluder_prob=args.occluders, depth_noise=DepthNoise.parse(args.depth_noise, args.dark_dropout),
+        occluder_prob=args.occluders, depth_noise=DepthNoise.parse(args.depth_noise, args.dark_dropout, args.specular_dropout),
         depth_scale=args.depth_scale, frames_per_scene=args.frames_per_scene, backgrounds=args.backgrounds,
         png_compression=args.png_compression)
 

@@ -67,6 +67,9 @@ class DepthNoise:
         edge_dropout: probability for an edge pixel to have no depth.
         dark_dropout: probability for a dark pixel (luma below ``dark_threshold``) to have no depth (0 = off).
         dark_threshold: luma (0–255) under which a pixel counts as dark.
+        specular_dropout: probability for a saturated pixel (a specular highlight, luma at or above
+            ``specular_threshold``) to have no depth (0 = off).
+        specular_threshold: luma (0–255) from which a pixel counts as a highlight.
     """
 
     enabled: bool = True
@@ -77,21 +80,26 @@ class DepthNoise:
     edge_dropout: float = 0.5
     dark_dropout: float = 0.0
     dark_threshold: int = 25
+    specular_dropout: float = 0.0
+    specular_threshold: int = 250
 
     @classmethod
-    def parse(cls, spec: str, dark_dropout: float = 0.0) -> "DepthNoise":
+    def parse(cls, spec: str, dark_dropout: float = 0.0, specular_dropout: float = 0.0) -> "DepthNoise":
         """``none``, ``kinect`` (the defaults) or a number: ``sigma_z2`` in m⁻¹ with the other defaults."""
+        for name, p in (("--dark-dropout", dark_dropout), ("--specular-dropout", specular_dropout)):
+            if not 0.0 <= p <= 1.0:
+                raise ConfigError(f"{name} {p}: a probability in [0, 1]")
         if spec == "none":
-            return cls(enabled=False, dark_dropout=dark_dropout)
+            return cls(enabled=False, dark_dropout=dark_dropout, specular_dropout=specular_dropout)
         if spec == "kinect":
-            return cls(dark_dropout=dark_dropout)
+            return cls(dark_dropout=dark_dropout, specular_dropout=specular_dropout)
         try:
             k = float(spec)
         except ValueError:
             raise ConfigError(f"--depth-noise {spec!r}: expected none, kinect or a number (sigma per z², 1/m)") from None
         if k < 0:
             raise ConfigError(f"--depth-noise {spec!r}: must be >= 0")
-        return cls(sigma_z2=k, dark_dropout=dark_dropout)
+        return cls(sigma_z2=k, dark_dropout=dark_dropout, specular_dropout=specular_dropout)
 
 
 @dataclass

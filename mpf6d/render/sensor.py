@@ -54,7 +54,7 @@ def apply_depth_noise(depth: np.ndarray, rgb: np.ndarray, model: DepthNoise, rng
     """Noisy depth ``(H, W)`` float32 metres (0 = missing) from the exact depth and the colour image.
 
     Gaussian noise with std ``sigma_base + sigma_z2 z²``, disparity quantisation (steps growing with z²),
-    dropout at depth discontinuities and, optionally, on dark pixels.
+    dropout at depth discontinuities and, optionally, on dark pixels and on specular highlights.
     """
     if not model.enabled:
         return depth
@@ -76,9 +76,12 @@ def apply_depth_noise(depth: np.ndarray, rgb: np.ndarray, model: DepthNoise, rng
     drop = ~valid
     if model.edge_dropout > 0:
         drop |= _dropout(depth_edges(depth, model.edge_threshold), model.edge_dropout, rng)
-    if model.dark_dropout > 0:
+    if model.dark_dropout > 0 or model.specular_dropout > 0:
         luma = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-        drop |= _dropout(luma < model.dark_threshold, model.dark_dropout, rng)
+        if model.dark_dropout > 0:
+            drop |= _dropout(luma < model.dark_threshold, model.dark_dropout, rng)
+        if model.specular_dropout > 0:
+            drop |= _dropout(luma >= model.specular_threshold, model.specular_dropout, rng)
     noisy[drop] = 0.0
     return noisy
 
