@@ -52,27 +52,35 @@ def box_points(half: np.ndarray, n: int = 24) -> np.ndarray:
 
 def render(boxes: list[Box], K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
     """Exact depth ``(H, W)`` m (0 = background), visible instance index map ``(H, W)`` (-1 = none) and
-    the full (unoccluded) silhouette of each box, by ray casting the pixel centres."""
-    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
-    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3)
-    depth = np.full(len(rays), np.inf)
-    index = np.full(len(rays), -1)
+    the full (unoccluded) silhouette of each box, by ray casting the pixel centres (within each box's
+    projected bounding rectangle)."""
+    depth = np.full((height, width), np.inf)
+    index = np.full((height, width), -1)
     full = []
     for k, box in enumerate(boxes):
+        corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * box.half @ box.R.T + box.t
+        uv = corners[:, :2] / corners[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+        u0, v0 = np.maximum(np.floor(uv.min(0)).astype(int) - 1, 0)
+        u1, v1 = np.minimum(np.ceil(uv.max(0)).astype(int) + 2, [width, height])
+        v, u = np.mgrid[v0:v1, u0:u1].astype(np.float64)
+        rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3)
         o = -box.R.T @ box.t  # camera centre in the box frame
         d = rays @ box.R  # ray directions in the box frame (R^T d)
         with np.errstate(divide="ignore", invalid="ignore"):
             t1 = (-box.half - o) / d
             t2 = (box.half - o) / d
-        tmin = np.nanmax(np.minimum(t1, t2), axis=1)
-        tmax = np.nanmin(np.maximum(t1, t2), axis=1)
+        tmin = np.nanmax(np.minimum(t1, t2), axis=1).reshape(v.shape)
+        tmax = np.nanmin(np.maximum(t1, t2), axis=1).reshape(v.shape)
         hit = (tmax >= tmin) & (tmin > 0)
-        full.append(hit.reshape(height, width))
-        closer = hit & (tmin < depth)
-        depth[closer] = tmin[closer]  # the ray has z = 1, so the ray parameter is the depth
-        index[closer] = k
+        silhouette = np.zeros((height, width), bool)
+        silhouette[v0:v1, u0:u1] = hit
+        full.append(silhouette)
+        region_depth, region_index = depth[v0:v1, u0:u1], index[v0:v1, u0:u1]
+        closer = hit & (tmin < region_depth)
+        region_depth[closer] = tmin[closer]  # the ray has z = 1, so the ray parameter is the depth
+        region_index[closer] = k
     depth[~np.isfinite(depth)] = 0
-    return depth.reshape(height, width), index.reshape(height, width), full
+    return depth, index, full
 
 
 def shade(index: np.ndarray, seed: int) -> np.ndarray:

@@ -7,6 +7,7 @@ sees exactly one line.
 from __future__ import annotations
 
 import json
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +18,6 @@ import yaml
 from mpf6d.errors import DataError
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_PNG_END = b"IEND\xaeB`\x82"
 _JPEG_START = b"\xff\xd8"
 _JPEG_END = b"\xff\xd9"
 
@@ -36,18 +36,42 @@ def _read_bytes(path: Path, what: str) -> bytes:
         raise DataError(f"cannot read {what}: {e.strerror}", path) from None
 
 
+def _check_png_chunks(data: bytes, path: Path, what: str) -> None:
+    """Walk the PNG chunks and verify their CRCs (~1 ms for a 640x480 image), so that a truncated or
+    corrupt file gets a precise one-line error instead of libpng's own message on stderr."""
+    pos, first = len(_PNG_SIGNATURE), True
+    while pos + 12 <= len(data):
+        length = int.from_bytes(data[pos : pos + 4], "big")
+        kind = data[pos + 4 : pos + 8]
+        end = pos + 12 + length
+        if first and kind != b"IHDR":
+            raise DataError(f"cannot decode {what} (malformed PNG: the first chunk is not IHDR)", path)
+        if end > len(data):
+            break
+        if zlib.crc32(data[pos + 4 : pos + 8 + length]) != int.from_bytes(data[end - 4 : end], "big"):
+            raise DataError(f"corrupt PNG {what} (CRC error in the {kind.decode('latin-1')} chunk at byte {pos})", path)
+        if kind == b"IEND":
+            return
+        pos, first = end, False
+    raise DataError(f"truncated PNG {what} ({len(data)} bytes, the file ends before its IEND chunk)", path)
+
+
 def _decode_image(path: Path, what: str, flags: int) -> np.ndarray:
     data = _read_bytes(path, what)
     if data.startswith(_PNG_SIGNATURE):
-        # Trailing bytes after IEND are legal but rare; the IEND chunk must be somewhere near the end.
-        if _PNG_END not in data[-64:]:
-            raise DataError(f"truncated PNG {what} ({len(data)} bytes, no IEND chunk)", path)
+        _check_png_chunks(data, path, what)
     elif data.startswith(_JPEG_START):
         if _JPEG_END not in data[-16:]:
             raise DataError(f"truncated JPEG {what} ({len(data)} bytes, no end marker)", path)
     elif len(data) == 0:
         raise DataError(f"empty {what} file", path)
-    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
+    # OpenCV logs its own warnings on stderr for broken files; the DataError below says it in one line.
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    try:
+        image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
+    finally:
+        cv2.utils.logging.setLogLevel(level)
     if image is None:
         raise DataError(f"cannot decode {what} (not a valid PNG/JPEG image)", path)
     return image

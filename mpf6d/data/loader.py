@@ -1,6 +1,7 @@
 """``make_loader``: the DataLoader of training and evaluation, sharded per rank, seeded per worker."""
 from __future__ import annotations
 
+import multiprocessing
 import random
 
 import cv2
@@ -25,9 +26,28 @@ class ShardSampler(DistributedSampler):
         return indices
 
 
+# Modules the fork server imports once, so that each worker starts in a fraction of a second.
+_PRELOAD = ["torch", "cv2", "numpy", "mpf6d.data"]
+
+
+def _context(name: str) -> multiprocessing.context.BaseContext:
+    """The multiprocessing context of the workers.
+
+    ``fork`` from a process whose OpenCV or OpenMP thread pools have run can deadlock the child (we
+    measured it: a worker hung in OpenCV's pool after a fork). ``forkserver`` forks the workers from a
+    clean single-threaded server that imported only :data:`_PRELOAD`: safe, and ~0.3 s a worker once
+    the server runs (the server itself starts in a few seconds, once per program).
+    """
+    ctx = multiprocessing.get_context(name)
+    if name == "forkserver":
+        ctx.set_forkserver_preload(_PRELOAD)
+    return ctx
+
+
 def _worker_init(worker_id: int) -> None:
     # One thread per worker: the workers are the parallelism (OpenCV would start one thread per core
-    # in each of them). Seed the global generators too, for any library that uses them.
+    # in each of them; safe here since the worker was not forked from a process with a running pool).
+    # Seed the global generators too, for any library that uses them.
     cv2.setNumThreads(1)
     seed = torch.initial_seed() % 2**32
     np.random.seed(seed)
@@ -47,6 +67,7 @@ def make_loader(
     pin_memory: bool | None = None,
     prefetch_factor: int = 4,
     persistent_workers: bool = True,
+    start_method: str = "forkserver",
 ) -> DataLoader:
     """A DataLoader of :class:`FrameBatch` over ``dataset`` (a :class:`mpf6d.data.TrainingDataset`).
 
@@ -60,6 +81,9 @@ def make_loader(
         pin_memory: page-locked batches for fast host→GPU copies (default: when CUDA is available).
         prefetch_factor: batches each worker prepares ahead.
         persistent_workers: keep the workers alive between epochs (no re-fork cost per epoch).
+        start_method: how workers start (``forkserver``, ``spawn`` or ``fork``; see :func:`_context`).
+            With ``forkserver``/``spawn`` a script that calls this must guard its entry point with
+            ``if __name__ == "__main__":``.
     """
     sampler = ShardSampler(dataset, num_replicas=world_size, rank=rank, shuffle=shuffle, seed=seed,
                            drop_last=drop_last)
@@ -67,7 +91,8 @@ def make_loader(
     generator.manual_seed(seed * 1000 + rank)
     kwargs = {}
     if workers > 0:
-        kwargs = {"prefetch_factor": prefetch_factor, "persistent_workers": persistent_workers}
+        kwargs = {"prefetch_factor": prefetch_factor, "persistent_workers": persistent_workers,
+                  "multiprocessing_context": _context(start_method)}
     return DataLoader(
         dataset,
         batch_size=batch_size,

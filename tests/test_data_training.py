@@ -1,0 +1,132 @@
+"""TrainingDataset samples, augmentation, collate_frames → FrameBatch, and make_loader sharding."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from mpf6d.data import FrameBatch, TrainingDataset, collate_frames, make_loader, open_dataset
+from mpf6d.data.augment import ColorJitter, procedural_texture
+from mpf6d.errors import DataError
+from test_data_fixtures import SMALL_K, render, write_bop
+
+
+@pytest.fixture(scope="module")
+def bop(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bop")
+    truth = write_bop(root, n_images=4)
+    return open_dataset(root), truth
+
+
+def test_sample_tensors_labels_and_targets(bop):
+    ds, truth = bop
+    sample = TrainingDataset(ds, [2, 1])[1]  # class 1 = obj 2, class 2 = obj 1
+    _, index, _ = render(truth[1], SMALL_K, 160, 120)
+    assert sample["rgb"].shape == (3, 120, 160) and sample["rgb"].dtype == torch.float32
+    assert 0 <= sample["rgb"].min() and sample["rgb"].max() <= 1
+    assert sample["depth"].shape == (120, 160) and sample["K"].dtype == torch.float32
+    label = sample["label"].numpy()
+    assert sample["label"].dtype == torch.int64
+    np.testing.assert_array_equal(label == 2, index == 0)  # obj 1 was written first
+    np.testing.assert_array_equal(label == 1, index == 1)
+    assert sample["inst_class"].tolist() == [2, 1] and sample["inst_obj_id"].tolist() == [1, 2]
+    np.testing.assert_array_equal(sample["inst_mask"].numpy(), np.stack([index == 0, index == 1]))
+    np.testing.assert_allclose(sample["inst_R"][0].numpy(), truth[1][0].R, atol=1e-7)
+    np.testing.assert_allclose(sample["inst_t"][1].numpy(), truth[1][1].t, atol=1e-7)
+    assert (sample["scene_id"], sample["im_id"], sample["index"]) == (1, 1, 1)
+
+
+def test_objects_outside_obj_ids_or_without_model_raise(bop):
+    ds, _ = bop
+    with pytest.raises(DataError, match=r"has obj_id 2, which is not among the trained objects \[1\]"):
+        TrainingDataset(ds, [1])
+    with pytest.raises(DataError, match="obj_id 5 has no model"):
+        TrainingDataset(ds, [1, 2, 5])
+
+
+def test_background_pasting_changes_only_empty_background(bop):
+    ds, _ = bop
+    plain = TrainingDataset(ds, [1, 2])[0]
+    aug = TrainingDataset(ds, [1, 2], augment=True, synthetic=True, jitter=None, occluder_prob=0.0)[0]
+    objects = plain["label"].numpy() > 0
+    same = (aug["rgb"] == plain["rgb"]).all(0).numpy()
+    assert same[objects].all()  # object pixels untouched
+    assert (~same[~objects]).mean() > 0.9  # the empty (depth 0) background is replaced
+    torch.testing.assert_close(aug["depth"], plain["depth"])
+    real = TrainingDataset(ds, [1, 2], augment=True, synthetic=False, jitter=None)[0]
+    torch.testing.assert_close(real["rgb"], plain["rgb"])  # real frames: no pasting
+
+
+def test_occluder_pasting_updates_masks_labels_and_depth(bop):
+    ds, _ = bop
+    plain = TrainingDataset(ds, [1, 2])[2]
+    aug = TrainingDataset(ds, [1, 2], augment=True, synthetic=True, jitter=None, occluder_prob=1.0, seed=3)[2]
+    before, after = plain["inst_mask"].numpy(), aug["inst_mask"].numpy()
+    assert (after <= before).all() and after.sum() < before.sum()
+    covered = before & ~after
+    np.testing.assert_array_equal(aug["label"].numpy() > 0, after.any(0))
+    d0, d1 = plain["depth"].numpy(), aug["depth"].numpy()
+    assert (d1[covered.any(0)] < d0[covered.any(0)]).all()  # the occluder is in front
+
+
+def test_augmentation_is_reproducible_per_seed(bop):
+    ds, _ = bop
+    a = TrainingDataset(ds, [1, 2], augment=True, synthetic=True, seed=7)[0]["rgb"]
+    b = TrainingDataset(ds, [1, 2], augment=True, synthetic=True, seed=7)[0]["rgb"]
+    c = TrainingDataset(ds, [1, 2], augment=True, synthetic=True, seed=8)[0]["rgb"]
+    torch.testing.assert_close(a, b)
+    assert not torch.equal(a, c)
+
+
+def test_color_jitter():
+    rng = np.random.default_rng(0)
+    img = rng.integers(30, 220, (40, 50, 3), dtype=np.uint8)
+    np.testing.assert_array_equal(ColorJitter(0, 0, 0, 0)(img, rng), img)
+    for _ in range(5):
+        out = ColorJitter(brightness=0.2, contrast=0, saturation=0, hue=0)(img, rng).astype(float)
+        ratio = out.mean() / img.mean()
+        assert 0.79 < ratio < 1.21 and np.corrcoef(out.ravel(), img.ravel())[0, 1] > 0.99
+    gray = np.full((8, 8, 3), 128, np.uint8)  # no hue or saturation to change
+    np.testing.assert_array_equal(ColorJitter(0, 0, 0.2, 0.05)(gray, rng), gray)
+    tex = procedural_texture(rng, 120, 160)
+    assert tex.shape == (120, 160, 3) and tex.dtype == np.uint8
+
+
+def test_collate_frames_batch(bop):
+    ds, _ = bop
+    tds = TrainingDataset(ds, [1, 2])
+    batch = collate_frames([tds[0], tds[3]])
+    assert isinstance(batch, FrameBatch) and batch.batch_size == 2 and batch.num_instances == 4
+    assert batch.rgb.shape == (2, 3, 120, 160) and batch.depth.shape == (2, 120, 160)
+    assert batch.K.shape == (2, 3, 3) and batch.label.shape == (2, 120, 160) and batch.label.dtype == torch.int64
+    assert batch.inst_frame.tolist() == [0, 0, 1, 1] and batch.inst_class.tolist() == [1, 2, 1, 2]
+    assert batch.inst_mask.shape == (4, 120, 160) and batch.inst_mask.dtype == torch.bool
+    assert batch.inst_R.shape == (4, 3, 3) and batch.inst_t.shape == (4, 3) and batch.im_id.tolist() == [0, 3]
+    moved = batch.to("cpu")
+    assert torch.equal(moved.inst_t, batch.inst_t)
+    if torch.cuda.is_available():
+        assert batch.pin_memory().rgb.is_pinned()
+    small = dict(tds[1])
+    small["depth"] = small["depth"][:100]
+    with pytest.raises(DataError, match="same size"):
+        collate_frames([tds[0], small])
+
+
+def test_make_loader_shards_and_reshuffles(bop):
+    ds, _ = bop
+    tds = TrainingDataset(ds, [1, 2])
+    shards = [make_loader(tds, 1, True, 0, seed=5, rank=r, world_size=2) for r in range(2)]
+    epoch1 = [[int(b.index) for b in loader] for loader in shards]
+    assert sorted(epoch1[0] + epoch1[1]) == [0, 1, 2, 3] and not set(epoch1[0]) & set(epoch1[1])
+    loader = make_loader(tds, 4, True, 0, seed=5)
+    orders = [tuple(b.index.tolist()) for _ in range(4) for b in loader]
+    assert len(set(orders)) > 1  # the epoch advances by itself
+
+
+def test_make_loader_with_workers_matches_in_process(bop):
+    ds, _ = bop
+    tds = TrainingDataset(ds, [1, 2])
+    ref = next(iter(make_loader(tds, 2, False, 0, seed=0)))
+    got = next(iter(make_loader(tds, 2, False, 2, seed=0, pin_memory=False)))
+    torch.testing.assert_close(got.rgb, ref.rgb)
+    assert torch.equal(got.inst_mask, ref.inst_mask) and got.index.tolist() == [0, 1]
