@@ -85,15 +85,17 @@ def test_output_shapes_and_unit_quaternions(name: str) -> None:
 @pytest.mark.parametrize("name", FULL_SCALE)
 def test_full_scale_configs_build(name: str) -> None:
     cfg = load_config(name).model
-    model = build_model(cfg, 13)
+    with torch.device("meta"):  # sizes only: no memory, no init
+        model = build_model(cfg, 13)
     n = count_parameters(model)
     assert 20e6 < n < 200e6  # full-width ResNet34s / ResNet18 + DeepLabV3
     assert cfg.image_size == (480, 640) and cfg.num_points == 500 and cfg.crop_size == 160
 
 
-def test_full_scale_pose_branch_runs() -> None:
-    """The paper's pose branch on one full-size crop (the segmentation is skipped to save time)."""
-    cfg = load_config("paper").model
+@pytest.mark.parametrize("name", FULL_SCALE)
+def test_full_width_pose_branch_runs(name: str) -> None:
+    """The full-width pose branch on a small crop (the segmentation is skipped to save time)."""
+    cfg = dataclasses.replace(load_config(name).model, crop_size=32, num_points=40)
     torch.manual_seed(0)
     model = build_model(cfg, 2).eval()
     S, N = cfg.crop_size, cfg.num_points
@@ -102,7 +104,7 @@ def test_full_scale_pose_branch_runs() -> None:
                                                  torch.randn(1, N, 3), torch.randint(0, S * S, (1, N)),
                                                  torch.tensor([2]))
     assert quat.shape == (1, N, 4) and offset.shape == (1, N, 3) and conf.shape == (1, N)
-    assert emb.shape == (1, cfg.rgb_feature_dim + cfg.mask_feature_dim, N)
+    assert emb.shape == (1, model.pose_net.emb_dim, N)
 
 
 @pytest.mark.parametrize("name", ["small", "densefusion"])

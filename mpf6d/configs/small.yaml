@@ -8,13 +8,13 @@ model:
   norm: batch
   seg_input_downsample: 4
   seg_output_stride: 8
-  seg_width: 10
+  seg_width: 8
   seg_aspp_channels: 32
   seg_aspp_rates: [2, 4, 6]
   mask_median_kernel: 3
   mask_dilate_kernel: 3
   mask_min_pixels: 50
-  crop_size: 64
+  crop_size: 48
   crop_margin: 0.0
   densefusion_rounding: false
   mask_rgb: true
@@ -35,8 +35,8 @@ model:
   fusion_channels: [8, 32, 64]
   global_dims: [64, 128]
   head_dims: [64, 32]
-  refiner_point_dims: [32, 64]
-  refiner_global_dims: [128, 256]
+  refiner_point_dims: [32, 32]
+  refiner_global_dims: [64, 128]
   refiner_head_dims: [64, 32]
   refiner_extra_layers: true
   refine_iters_train: 2

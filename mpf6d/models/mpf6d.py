@@ -202,7 +202,7 @@ class MPF6D(nn.Module):
     def predict_masks(self, seg_logits: Tensor, inst_frame: Tensor, inst_class: Tensor) -> ProcessedMasks:
         """Post-processed predicted masks ``(I, h, w)`` of the given (frame, class) pairs."""
         with torch.no_grad():
-            label = seg_logits.argmax(dim=1)
+            label = segmentation_labels(seg_logits)
             return self.mask_postprocess(label[inst_frame] == inst_class[:, None, None], self.cfg.seg_input_downsample)
 
     def crop_windows(self, boxes: Tensor, image_size: tuple[int, int]) -> Tensor:
@@ -275,7 +275,7 @@ class MPF6D(nn.Module):
         B, _, H, W = rgb.shape
         C, s = self.num_classes, self.cfg.seg_input_downsample
         seg_logits = self.segmentation(self.normalize(rgb))
-        label = seg_logits.argmax(dim=1)
+        label = segmentation_labels(seg_logits)
         counts = torch.zeros(B, C + 1, device=rgb.device).scatter_add_(
             1, label.view(B, -1), torch.ones(1, device=rgb.device).expand(B, label[0].numel()))
         frame_class = torch.nonzero(counts[:, 1:] * (s * s) >= self.cfg.mask_min_pixels)
@@ -304,6 +304,12 @@ class MPF6D(nn.Module):
             raise ValueError(f"depth must be (B, H, W) = {(B,) + tuple(rgb.shape[-2:])}, got {tuple(depth.shape)}")
         if K.shape != (B, 3, 3):
             raise ValueError(f"K must be (B, 3, 3), got {tuple(K.shape)}")
+
+
+def segmentation_labels(seg_logits: Tensor) -> Tensor:
+    """Label maps ``(B, h, w)`` int64 of logits ``(B, C + 1, h, w)`` (``max().indices``: on CPU several
+    times faster than ``argmax`` over the channel dimension, same result up to exact ties)."""
+    return seg_logits.max(dim=1).indices
 
 
 def upsample_masks(masks: Tensor, stride: int, size: tuple[int, int]) -> Tensor:
