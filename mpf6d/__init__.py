@@ -10,6 +10,20 @@ Conventions used everywhere in the package:
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 __version__ = "0.1.0"
 
-__all__ = ["__version__"]
+__all__ = ["Estimator", "__version__"]
+
+if TYPE_CHECKING:
+    from mpf6d.inference.estimator import Estimator
+
+
+def __getattr__(name: str):
+    # Lazy: ``import mpf6d`` stays light (no torch) until the Estimator is asked for.
+    if name == "Estimator":
+        from mpf6d.inference.estimator import Estimator
+
+        return Estimator
+    raise AttributeError(f"module 'mpf6d' has no attribute {name!r}")

@@ -1,0 +1,71 @@
+"""``mpf6d bench``: per-stage latency of the inference path, frames/s and peak memory."""
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "bench",
+        help="per-stage inference latency (median / p90), frames/s, peak memory",
+        description="Time the inference pipeline (segmentation, mask post-processing + crop, feature extraction, "
+        "fusion + heads, refinement, total) on a synthetic RGB-D frame with K objects, after warm-up. With "
+        "--config the network has random weights; the segmentation output is replaced by K object masks so the "
+        "pose branch always does K objects' work (also with --checkpoint). See docs/benchmarks.md.",
+    )
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--config", help="shipped config name or YAML (random weights)")
+    src.add_argument("--checkpoint", help="trained checkpoint (.pt)")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides (with --config)")
+    p.add_argument("--frames", type=int, default=20, help="timed frames (default 20)")
+    p.add_argument("--warmup", type=int, default=3, help="warm-up frames, not timed (default 3)")
+    p.add_argument("--objects", type=int, default=1, help="objects per frame (default 1)")
+    p.add_argument("--backend", default="torch", choices=("torch", "onnxruntime"), help="execution backend")
+    p.add_argument("--onnx", default=None, help="exported bundle (model.json) for --backend onnxruntime --checkpoint")
+    p.add_argument("--threads", type=int, default=None, help="CPU threads (torch.set_num_threads and onnxruntime)")
+    p.add_argument("--device", default=None, help="torch device (default: cuda when available)")
+    p.add_argument("--refine-iters", type=int, default=None, help="refiner iterations (default: the config's)")
+    p.add_argument("--image-size", default="480x640", metavar="HxW", help="frame size (default 480x640)")
+    p.add_argument("--channels-last", action="store_true", help="channels-last memory format (torch backend)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+
+    import torch
+
+    from mpf6d.errors import Mpf6dError
+    from mpf6d.inference import Estimator
+    from mpf6d.inference.bench import random_weight_estimator, run_benchmark
+
+    try:
+        h, w = (int(v) for v in args.image_size.lower().split("x"))
+    except ValueError:
+        raise Mpf6dError(f"--image-size must look like 480x640, got '{args.image_size}'") from None
+    if args.threads is not None:
+        if args.threads < 1:
+            raise Mpf6dError(f"--threads must be ≥ 1, got {args.threads}")
+        torch.set_num_threads(args.threads)
+    if args.config:
+        est, name = random_weight_estimator(args.config, args.set, backend=args.backend, device=args.device,
+                                            refine_iters=args.refine_iters, objects=args.objects,
+                                            threads=args.threads)
+        weights = "random weights"
+        if args.channels_last and args.backend == "torch":
+            est._backend.__init__(est._backend.model, channels_last=True)
+    else:
+        if args.set:
+            raise Mpf6dError("--set applies to --config only")
+        est = Estimator.from_checkpoint(args.checkpoint, device=args.device, backend=args.backend,
+                                        refine_iters=args.refine_iters, onnx=args.onnx, threads=args.threads,
+                                        channels_last=args.channels_last)
+        name, weights = str(est.config.get("name", "?")), f"checkpoint {args.checkpoint}"
+    res = run_benchmark(est, config=name, weights=weights, frames=args.frames, warmup=args.warmup,
+                        objects=args.objects, image_size=(h, w), threads=args.threads)
+    if args.json:
+        print(json.dumps(res.to_dict()))
+    else:
+        print(res.format())
+    return 0

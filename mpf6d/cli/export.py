@@ -1,0 +1,44 @@
+"""``mpf6d export``: the network stages of a checkpoint as ONNX graphs, checked against PyTorch."""
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "export",
+        help="export a checkpoint's network stages to ONNX (checked against PyTorch)",
+        description="Export the segmentation, feature extraction, fusion + heads and refiner stages of a "
+        "checkpoint to ONNX (the Python glue between them stays in mpf6d). --out model.onnx writes "
+        "model.<stage>.onnx for each stage and the manifest model.json (use it with `mpf6d predict --backend "
+        "onnxruntime --onnx model.json` or Estimator.from_onnx). Each graph is run with onnxruntime on inputs "
+        "of another size than the export example and compared with PyTorch; the max abs differences are printed.",
+    )
+    p.add_argument("--checkpoint", required=True, help="trained checkpoint (.pt)")
+    p.add_argument("--out", required=True, help="bundle name, e.g. model.onnx")
+    p.add_argument("--exporter", default="auto", choices=("auto", "torchscript", "dynamo"),
+                   help="torch.onnx exporter (auto: TorchScript, dynamo where TorchScript cannot)")
+    p.add_argument("--image-size", default=None, metavar="HxW", help="export example size (default: the config's)")
+    p.add_argument("--tolerance", type=float, default=1e-4,
+                   help="largest accepted difference relative to the outputs' magnitude (default 1e-4)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from mpf6d.errors import Mpf6dError
+    from mpf6d.inference.export import export_checkpoint
+
+    size = None
+    if args.image_size:
+        try:
+            h, w = (int(v) for v in args.image_size.lower().split("x"))
+        except ValueError:
+            raise Mpf6dError(f"--image-size must look like 480x640, got '{args.image_size}'") from None
+        size = (h, w)
+    res = export_checkpoint(args.checkpoint, args.out, exporter=args.exporter, image_size=size,
+                            tolerance=args.tolerance)
+    for stage, path in res.files.items():
+        print(f"{stage:13s} {path}  max abs diff vs PyTorch {res.max_abs_diff[stage]:.3g} "
+              f"(outputs up to {res.output_scale[stage]:.3g})")
+    print(f"manifest      {res.manifest}")
+    return 0

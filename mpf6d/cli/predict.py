@@ -1,0 +1,64 @@
+"""``mpf6d predict``: poses of the known objects in RGB-D frames, as JSON, BOP CSV and overlay PNGs."""
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "predict",
+        help="estimate object poses in RGB-D frames (poses.json, BOP CSV, overlay PNGs)",
+        description="Run a trained MPF6D checkpoint on one RGB-D frame (--rgb/--depth), a folder of pairs "
+        "(--frames: rgb/ + depth/ subfolders, or NAME-color.png + NAME-depth.png) or a dataset split "
+        "(--data/--split). Writes OUT/<frame>/poses.json and OUT/<frame>/overlay.png per frame, and for "
+        "dataset input a BOP results CSV OUT/mpf6d_<dataset>-<split>.csv (t in mm, time per image).",
+    )
+    p.add_argument("--checkpoint", required=True, help="trained checkpoint (.pt)")
+    src = p.add_argument_group("input (one of)")
+    src.add_argument("--rgb", help="colour image of a single frame")
+    src.add_argument("--depth", help="depth image of that frame (16-bit PNG, or float TIFF in metres)")
+    src.add_argument("--frames", help="folder of RGB-D pairs")
+    src.add_argument("--data", help="dataset root (BOP, LineMOD or YCB-Video layout): uses its cameras and depth units")
+    src.add_argument("--split", help="split of --data (default: the only one)")
+    src.add_argument("--max-frames", type=int, default=None, metavar="N", help="stop after N frames")
+    cam = p.add_argument_group("camera (for --rgb/--frames)")
+    cam.add_argument("--camera", help="BOP camera.json (fx, fy, cx, cy; its depth_scale is mm per unit)")
+    cam.add_argument("--K", help="intrinsics fx,fy,cx,cy in pixels")
+    cam.add_argument("--depth-scale", type=float, default=None, metavar="S",
+                     help="metres per depth unit (0.001 for millimetre PNGs); overrides camera.json's")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
+    p.add_argument("--backend", default="torch", choices=("torch", "onnxruntime"), help="execution backend")
+    p.add_argument("--onnx", default=None, help="exported ONNX bundle (model.json from `mpf6d export`) for --backend onnxruntime")
+    p.add_argument("--refine-iters", type=int, default=None, help="refiner iterations (default: the checkpoint's)")
+    p.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's)")
+    p.add_argument("--no-overlay", action="store_true", help="do not write overlay PNGs")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from mpf6d.errors import Mpf6dError
+    from mpf6d.inference import Estimator
+    from mpf6d.inference.predict import predict_to_folder, resolve_source
+
+    if args.threads is not None:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    source, camera, dataset = resolve_source(
+        rgb=args.rgb, depth=args.depth, frames=args.frames, data=args.data, split=args.split,
+        camera=args.camera, K=args.K, depth_scale=args.depth_scale,
+    )
+    if args.max_frames is not None and args.max_frames < 1:
+        raise Mpf6dError(f"--max-frames must be ≥ 1, got {args.max_frames}")
+    est = Estimator.from_checkpoint(args.checkpoint, device=args.device, backend=args.backend,
+                                    refine_iters=args.refine_iters, onnx=args.onnx, threads=args.threads)
+    if dataset is not None:
+        est.set_models(dataset.models, only_missing=True)
+    summary = predict_to_folder(est, source, Path(args.out), camera=camera, dataset=dataset,
+                                max_frames=args.max_frames, overlays=not args.no_overlay, progress=True)
+    print(f"{summary.frames} frames, {summary.detections} poses, {summary.fps:.2f} frames/s; wrote {args.out}/"
+          + (f" and {summary.csv_path}" if summary.csv_path else ""))
+    return 0

@@ -1,0 +1,192 @@
+"""Per-stage latency of the inference path (``mpf6d bench``).
+
+The benchmark runs :class:`~mpf6d.inference.estimator.Estimator`'s own pipeline — the same code as
+``predict`` — on a synthetic 640×480 RGB-D frame (random colours, depth 0.8–1.0 m, LineMOD's K) and
+times each stage of :mod:`mpf6d.inference.stages`: segmentation, mask post-processing + crop, feature
+extraction, fusion + heads, refinement; ``total`` is the whole ``predict`` call (input checks, tensor
+conversion, stages, results). The segmentation runs in full, then its label map is replaced by one that
+shows K objects (120×120 px squares, a typical LineMOD box at 640×480, classes 1..K), so that the pose
+branch always does K objects' work — random weights cannot segment, and a trained network finds nothing
+in random colours. Medians and 90th percentiles are over N frames after W warm-up frames.
+
+Peak memory is the process's peak resident set (``getrusage``; it includes loading the model and any
+earlier work of the process — run one configuration per process to compare them) or, on a GPU, PyTorch's
+peak allocated CUDA memory during the timed frames.
+"""
+from __future__ import annotations
+
+import platform
+import resource
+import statistics
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+
+from mpf6d.errors import Mpf6dError
+from mpf6d.inference.estimator import Estimator, StageTimer
+from mpf6d.inference.inputs import prepare_frame
+from mpf6d.inference.stages import STAGES
+
+OBJECT_PX = 120  # side of the synthetic objects (a LineMOD box at 640×480)
+LINEMOD_K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
+LINEMOD_CLASSES = 13  # classes of a random-weight network when the config lists no objects
+
+
+@dataclass
+class BenchResult:
+    """Latency figures of one configuration (milliseconds; ``--json`` prints :meth:`to_dict`)."""
+
+    config: str
+    backend: str
+    device: str
+    threads: int
+    frames: int
+    warmup: int
+    objects: int
+    image_size: tuple[int, int]
+    refine_iters: int
+    weights: str
+    stages_ms: dict[str, float]
+    stages_ms_p90: dict[str, float]
+    total_ms_median: float
+    total_ms_p90: float
+    fps: float
+    peak_memory_mb: float
+    peak_memory_kind: str
+    posed_objects: int
+    machine: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["image_size"] = list(self.image_size)
+        return d
+
+    def format(self) -> str:
+        """A human-readable table of the figures."""
+        lines = [f"config {self.config} ({self.weights}), backend {self.backend}, device {self.device}, "
+                 f"{self.threads} threads, {self.image_size[1]}x{self.image_size[0]}, {self.objects} object(s), "
+                 f"{self.refine_iters} refiner iterations; {self.frames} frames after {self.warmup} warm-up",
+                 f"{'stage':<28}{'median ms':>10}{'p90 ms':>10}"]
+        names = {"segmentation": "segmentation", "mask_crop": "mask post-processing + crop",
+                 "features": "feature extraction", "fusion_heads": "fusion + heads", "refinement": "refinement"}
+        for s in STAGES:
+            lines.append(f"{names[s]:<28}{self.stages_ms[s]:>10.1f}{self.stages_ms_p90[s]:>10.1f}")
+        lines.append(f"{'total (predict call)':<28}{self.total_ms_median:>10.1f}{self.total_ms_p90:>10.1f}")
+        lines.append(f"{self.fps:.2f} frames/s; peak memory {self.peak_memory_mb:.0f} MB ({self.peak_memory_kind})")
+        if self.posed_objects != self.objects:
+            lines.append(f"note: {self.posed_objects} of {self.objects} objects were posed per frame")
+        return "\n".join(lines)
+
+
+def synthetic_frame(image_size: tuple[int, int] = (480, 640), seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A random RGB-D frame: rgb ``(H, W, 3)`` uint8, depth ``(H, W)`` float32 in [0.8, 1.0] m, LineMOD's K."""
+    H, W = image_size
+    rng = np.random.default_rng(seed)
+    rgb = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+    depth = (0.8 + 0.2 * rng.random((H, W))).astype(np.float32)
+    K = LINEMOD_K.copy()
+    K[0, 2], K[1, 2] = LINEMOD_K[0, 2] * W / 640.0, LINEMOD_K[1, 2] * H / 480.0
+    return rgb, depth, K
+
+
+def object_label_map(objects: int, num_classes: int, image_size: tuple[int, int], stride: int) -> torch.Tensor:
+    """``(1, h, w)`` int64 labels on the segmentation grid with ``objects`` squares of classes 1..objects,
+    side :data:`OBJECT_PX` pixels, spread along the frame's middle row."""
+    if objects > num_classes:
+        raise Mpf6dError(f"--objects {objects} exceeds the network's {num_classes} classes (one pose per class)")
+    H, W = image_size
+    h, w = -(-H // stride), -(-W // stride)
+    label = torch.zeros(1, h, w, dtype=torch.int64)
+    side = min(OBJECT_PX, H, max(8, W // max(objects, 1)))
+    for c in range(1, objects + 1):
+        x0 = int((c - 0.5) * W / objects - side / 2)
+        y0 = H // 2 - side // 2
+        label[0, y0 // stride:(y0 + side) // stride, max(0, x0) // stride:(x0 + side) // stride] = c
+    return label
+
+
+def _peak_rss_mb() -> float:
+    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return kb / 1024.0 if sys.platform != "darwin" else kb / 2**20  # macOS reports bytes
+
+
+def run_benchmark(est: Estimator, *, config: str, weights: str, frames: int = 20, warmup: int = 3,
+                  objects: int = 1, image_size: tuple[int, int] = (480, 640), threads: int | None = None
+                  ) -> BenchResult:
+    """Time ``frames`` predict calls after ``warmup`` (see the module docstring)."""
+    if frames < 1 or warmup < 0 or objects < 0:
+        raise Mpf6dError(f"need frames ≥ 1, warmup ≥ 0, objects ≥ 0 (got {frames}, {warmup}, {objects})")
+    rgb, depth, K = synthetic_frame(image_size)
+    label = object_label_map(objects, len(est.obj_ids), image_size, est.model_config.seg_input_downsample)
+    cuda = est.device.type == "cuda"
+    per_stage: dict[str, list[float]] = {s: [] for s in STAGES}
+    totals: list[float] = []
+    posed = 0
+    for i in range(warmup + frames):
+        if i == warmup and cuda:
+            torch.cuda.reset_peak_memory_stats(est.device)
+        timer = StageTimer(est.device)
+        if cuda:
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        poses = est._run([prepare_frame(rgb, depth, K)], timer=timer, label_override=label)[0]
+        if cuda:
+            torch.cuda.synchronize()
+        total = 1000.0 * (time.perf_counter() - t0)
+        if i >= warmup:
+            totals.append(total)
+            for s in STAGES:
+                per_stage[s].append(timer.ms[s])
+            posed = len(poses)
+
+    def p90(x: list[float]) -> float:
+        return float(np.percentile(np.asarray(x), 90))
+
+    if cuda:
+        peak, kind = torch.cuda.max_memory_allocated(est.device) / 2**20, "CUDA max allocated"
+    else:
+        peak, kind = _peak_rss_mb(), "process peak RSS"
+    med = statistics.median(totals)
+    return BenchResult(
+        config=config, backend=est.backend, device=str(est.device), threads=int(threads or torch.get_num_threads()),
+        frames=frames, warmup=warmup, objects=objects, image_size=tuple(image_size), refine_iters=est.refine_iters,
+        weights=weights, stages_ms={s: statistics.median(v) for s, v in per_stage.items()},
+        stages_ms_p90={s: p90(v) for s, v in per_stage.items()}, total_ms_median=med, total_ms_p90=p90(totals),
+        fps=1000.0 / med if med > 0 else 0.0, peak_memory_mb=peak, peak_memory_kind=kind, posed_objects=posed,
+        machine={"cpu": platform.processor() or platform.machine(), "python": platform.python_version(),
+                 "torch": torch.__version__, "cuda": torch.cuda.get_device_name(est.device) if cuda else None},
+    )
+
+
+def random_weight_estimator(config_name: str, overrides: list[str] | None = None, *, backend: str = "torch",
+                            device: str | None = None, refine_iters: int | None = None, objects: int = 1,
+                            threads: int | None = None, seed: int = 0) -> tuple[Estimator, str]:
+    """An estimator on a freshly initialised network of a shipped config (for latency only).
+
+    The network knows ``len(config.objects)`` classes, or LineMOD's 13 (at least ``objects``) when the
+    config lists none. Returns the estimator and the resolved config name.
+    """
+    from mpf6d.config import config_to_dict, load_config
+    from mpf6d.models import build_model
+
+    cfg = load_config(config_name, overrides)
+    C = len(cfg.objects) or max(LINEMOD_CLASSES, objects)
+    torch.manual_seed(seed)
+    model = build_model(cfg.model, C).eval()
+    obj_ids = list(cfg.objects) or list(range(1, C + 1))
+    if backend == "torch":
+        return Estimator.from_model(model, obj_ids, device=device, refine_iters=refine_iters,
+                                    config=config_to_dict(cfg)), cfg.name
+    import tempfile
+
+    from mpf6d.inference.export import export_onnx
+
+    tmp = tempfile.TemporaryDirectory(prefix="mpf6d-bench-onnx-")
+    manifest = export_onnx(model, f"{tmp.name}/model.onnx", config=config_to_dict(cfg), obj_ids=obj_ids,
+                           objects=[]).manifest
+    est = Estimator.from_onnx(manifest, device=device, refine_iters=refine_iters, threads=threads)
+    est._tmp = tmp
+    return est, cfg.name

@@ -1,0 +1,448 @@
+"""The inference API: :class:`Estimator` — RGB-D frames in, 6D poses of the known objects out.
+
+::
+
+    from mpf6d import Estimator
+    est = Estimator.from_checkpoint("runs/lm/best.pt")            # device="cuda" / backend="onnxruntime"
+    for pose in est.predict(rgb, depth, K, depth_scale=0.001):    # uint16 mm depth; float depth is metres
+        print(pose.name, pose.confidence, pose.pose)              # 4×4 model → camera, metres
+
+Inputs are checked and converted by :mod:`mpf6d.inference.inputs` (numpy or torch; grayscale is repeated
+to three channels, RGBA loses its alpha; depth in metres, or integer units with ``depth_scale`` in
+metres per unit). Results are :class:`ObjectPose` objects (numpy, float64, metres).
+
+The network runs as the stages of :mod:`mpf6d.inference.stages` (segmentation → mask post-processing
+and crops → feature extraction → fusion and heads → refinement), on PyTorch or onnxruntime, under
+``torch.inference_mode``, with all objects of all frames of a call in one batch. For a frame,
+:meth:`Estimator.predict` computes exactly what :meth:`mpf6d.models.MPF6D.detect` does (the point
+sampling is seeded with the config's ``sample_seed`` at every call, so results are deterministic).
+An :class:`Estimator` can be shared between threads: calls are serialised by a lock.
+"""
+from __future__ import annotations
+
+import logging
+import tempfile
+import threading
+import time
+from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from mpf6d import __version__
+from mpf6d.errors import ConfigError, Mpf6dError
+from mpf6d.inference.backends import BACKENDS, OnnxBackend, TorchBackend
+from mpf6d.inference.frames import InputFrame, iter_frames
+from mpf6d.inference.inputs import PreparedFrame, prepare_frame
+from mpf6d.inference.stages import STAGES, Glue
+from mpf6d.models.config import ModelConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ObjectPose:
+    """One object found in a frame, with its estimated pose.
+
+    Attributes:
+        obj_id: the dataset's object id; name: its name (from the checkpoint).
+        R: ``(3, 3)`` float64 rotation model → camera.
+        t: ``(3,)`` float64 translation model → camera, **metres**.
+        confidence: the network's confidence of the chosen point, in (0, 1).
+        mask: ``(H, W)`` bool post-processed predicted mask at the frame's resolution.
+        box: the mask's box ``(x, y, w, h)`` in pixels.
+    """
+
+    obj_id: int
+    name: str
+    R: np.ndarray
+    t: np.ndarray
+    confidence: float
+    mask: np.ndarray = field(repr=False)
+    box: tuple[int, int, int, int] = (0, 0, 0, 0)
+
+    @property
+    def pose(self) -> np.ndarray:
+        """Homogeneous ``(4, 4)`` pose model → camera (translation in metres)."""
+        T = np.eye(4)
+        T[:3, :3] = self.R
+        T[:3, 3] = self.t
+        return T
+
+    def to_dict(self) -> dict:
+        """JSON-ready: obj_id, name, confidence, R (row-major 3×3), t (m), pose (4×4), box, mask pixels."""
+        return {"obj_id": int(self.obj_id), "name": self.name, "confidence": float(self.confidence),
+                "R": self.R.tolist(), "t": self.t.tolist(), "pose": self.pose.tolist(),
+                "box_xywh": [int(v) for v in self.box], "mask_pixels": int(self.mask.sum())}
+
+
+@dataclass
+class ObjectInfoLite:
+    """Name, size and a few model points of an object, for results and overlays (metres)."""
+
+    obj_id: int
+    name: str
+    diameter: float
+    points: np.ndarray
+    symmetric: bool = False
+
+
+class StageTimer:
+    """Wall-clock milliseconds per stage of one call (CUDA is synchronised at each stage boundary)."""
+
+    def __init__(self, device: torch.device) -> None:
+        self.cuda = device.type == "cuda"
+        self.ms: dict[str, float] = {s: 0.0 for s in STAGES}
+        self._t = 0.0
+
+    def start(self) -> None:
+        if self.cuda:
+            torch.cuda.synchronize()
+        self._t = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        if self.cuda:
+            torch.cuda.synchronize()
+        now = time.perf_counter()
+        self.ms[stage] += 1000.0 * (now - self._t)
+        self._t = now
+
+
+class _NoTimer:
+    def start(self) -> None:
+        pass
+
+    def lap(self, stage: str) -> None:
+        pass
+
+
+def default_device() -> str:
+    """"cuda" when PyTorch sees a GPU, else "cpu"."""
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def _model_config(config: dict, where: Path, written_by: str) -> ModelConfig:
+    from mpf6d.configtools import from_dict
+
+    try:
+        return from_dict(ModelConfig, dict(config.get("model", {})), "model")
+    except ConfigError as e:
+        note = "" if written_by == __version__ else f" (written by mpf6d {written_by}; this is mpf6d {__version__})"
+        raise ConfigError(f"its model config does not fit this mpf6d: {e}{note}", where) from None
+
+
+def _check_weights(model: nn.Module, state: Mapping[str, Tensor], where: Path, cfg_name: str, written_by: str) -> None:
+    """Raise :class:`ConfigError` naming the first tensors that do not fit ``model``."""
+    own = model.state_dict()
+    missing = [k for k in own if k not in state]
+    unexpected = [k for k in state if k not in own]
+    shapes = [f"{k} {tuple(state[k].shape)} vs {tuple(v.shape)}" for k, v in own.items()
+              if k in state and tuple(state[k].shape) != tuple(v.shape)]
+    if not (missing or unexpected or shapes):
+        return
+    parts = []
+    if shapes:
+        parts.append(f"{len(shapes)} tensors of another shape (checkpoint vs network), e.g. {'; '.join(shapes[:2])}")
+    if missing:
+        parts.append(f"{len(missing)} missing, e.g. {', '.join(missing[:2])}")
+    if unexpected:
+        parts.append(f"{len(unexpected)} unexpected, e.g. {', '.join(unexpected[:2])}")
+    version = f"written by mpf6d {written_by}, this is mpf6d {__version__}"
+    raise ConfigError(f"weights do not fit the network of its config '{cfg_name}' ({version}): " + "; ".join(parts),
+                      where)
+
+
+def load_network(path: str | Path, expect_config: dict | None = None) -> tuple[nn.Module, Any]:
+    """The network of a checkpoint (any architecture, eval mode, CPU) and the loaded checkpoint.
+
+    Raises :class:`ConfigError` naming what differs when the model config or the weights do not fit
+    this version of mpf6d, or when ``expect_config`` differs from the checkpoint's config.
+    """
+    from mpf6d.checkpoint import check_config, load_checkpoint
+    from mpf6d.models import build_model
+
+    ckpt = load_checkpoint(path)
+    if expect_config is not None:
+        check_config(ckpt, expect_config)
+    mcfg = _model_config(ckpt.config, ckpt.path, ckpt.mpf6d_version)
+    if ckpt.num_classes < 1:
+        raise ConfigError("checkpoint lists no objects (obj_ids is empty)", ckpt.path)
+    model = build_model(mcfg, ckpt.num_classes)
+    _check_weights(model, ckpt.model_state, ckpt.path, str(ckpt.config.get("name", "?")), ckpt.mpf6d_version)
+    model.load_state_dict(ckpt.model_state)
+    return model.eval(), ckpt
+
+
+class Estimator:
+    """6D pose estimation of known objects in RGB-D frames (see the module docstring).
+
+    Build one with :meth:`from_checkpoint` (a trained network), :meth:`from_onnx` (an exported bundle)
+    or :meth:`from_model` (a network in memory, e.g. random weights for benchmarks).
+
+    Attributes:
+        obj_ids: class k+1 of the network → ``obj_ids[k]``.
+        objects: obj_id → :class:`ObjectInfoLite` (name, diameter, model points for overlays).
+        config: the resolved experiment config (dict); model_config: its :class:`ModelConfig`.
+        device: where tensors live (the torch backend's device; CPU for onnxruntime).
+        backend: "torch" or "onnxruntime"; refine_iters: refiner iterations per call.
+    """
+
+    def __init__(self, backend: TorchBackend | OnnxBackend, model_config: ModelConfig, obj_ids: list[int],
+                 objects: Mapping[int, ObjectInfoLite], config: dict | None = None, device: str | torch.device = "cpu",
+                 refine_iters: int | None = None, source: str = "") -> None:
+        if refine_iters is not None and refine_iters < 0:
+            raise Mpf6dError(f"refine_iters must be ≥ 0, got {refine_iters}")
+        self._backend = backend
+        self.model_config = model_config
+        self.obj_ids = [int(o) for o in obj_ids]
+        self.objects: dict[int, ObjectInfoLite] = dict(objects)
+        self.config = config or {}
+        self.device = torch.device(device)
+        self.refine_iters = model_config.refine_iters_eval if refine_iters is None else int(refine_iters)
+        self.source = source
+        self._glue = Glue(model_config, len(self.obj_ids))
+        self._lock = threading.Lock()
+        self._tmp: tempfile.TemporaryDirectory | None = None  # an on-the-fly ONNX export, removed with us
+
+    # ------------------------------------------------------------------------------------ construction
+    @property
+    def backend(self) -> str:
+        return self._backend.name
+
+    @classmethod
+    def from_model(cls, model: nn.Module, obj_ids: list[int] | None = None,
+                   objects: Mapping[int, Any] | None = None, *, device: str | torch.device | None = None,
+                   refine_iters: int | None = None, config: dict | None = None, channels_last: bool = False,
+                   ) -> "Estimator":
+        """An estimator on a network in memory (PyTorch backend).
+
+        Args:
+            model: an :class:`~mpf6d.models.MPF6D` (any architecture); moved to ``device``, eval mode.
+            obj_ids: the obj_id of each class (default 1..C); objects: obj_id → anything with ``name``,
+                ``diameter``, ``points`` (metres), for names and overlays.
+        """
+        dev = torch.device(device or default_device())
+        obj_ids = list(obj_ids) if obj_ids is not None else list(range(1, model.num_classes + 1))
+        if len(obj_ids) != model.num_classes:
+            raise Mpf6dError(f"{len(obj_ids)} obj_ids for a network of {model.num_classes} classes")
+        backend = TorchBackend(model.to(dev).eval(), channels_last=channels_last)
+        return cls(backend, model.cfg, obj_ids, _object_infos(obj_ids, objects), config, dev, refine_iters,
+                   source="model in memory")
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, *, device: str | torch.device | None = None, backend: str = "torch",
+                        refine_iters: int | None = None, onnx: str | Path | None = None, threads: int | None = None,
+                        expect_config: dict | None = None, channels_last: bool = False) -> "Estimator":
+        """Load a trained checkpoint (``mpf6d train``'s ``best.pt`` / ``last.pt``).
+
+        Args:
+            path: the checkpoint file.
+            device: "cpu", "cuda", "cuda:1" … (default: cuda when available).
+            backend: "torch", or "onnxruntime" (the bundle ``onnx`` from ``mpf6d export``; without one the
+                checkpoint is exported to a temporary folder first, which takes a while).
+            refine_iters: refiner iterations (default: the config's ``refine_iters_eval``).
+            threads: onnxruntime intra-op threads (PyTorch's are the process's: ``torch.set_num_threads``).
+            expect_config: a resolved config dict the checkpoint must match (differences are named).
+            channels_last: channels-last memory format on the torch backend.
+
+        Raises:
+            Mpf6dError / ConfigError: missing or foreign file, a newer format, a model config or weights
+                that do not fit this version of mpf6d (the message names what differs), a bad backend.
+        """
+        if backend not in BACKENDS:
+            raise Mpf6dError(f"unknown backend '{backend}' (known: {', '.join(BACKENDS)})")
+        model, ckpt = load_network(path, expect_config)
+        mcfg = model.cfg
+        objects = {o: ObjectInfoLite(i.obj_id, i.name, i.diameter, np.asarray(i.points, np.float64), i.symmetric)
+                   for o, i in ckpt.objects.items()}
+        source = f"{ckpt.path} (config '{ckpt.config.get('name', '?')}', epoch {ckpt.epoch}, step {ckpt.step})"
+        if backend == "torch":
+            dev = torch.device(device or default_device())
+            est = cls(TorchBackend(model.to(dev), channels_last=channels_last), mcfg, ckpt.obj_ids, objects,
+                      ckpt.config, dev, refine_iters, source)
+            return est
+        tmp = None
+        if onnx is None:
+            from mpf6d.inference.export import export_onnx, objects_for_manifest
+
+            tmp = tempfile.TemporaryDirectory(prefix="mpf6d-onnx-")
+            log.info("exporting %s to ONNX for onnxruntime (run `mpf6d export` once to skip this)", ckpt.path)
+            onnx = export_onnx(model, Path(tmp.name) / "model.onnx", config=ckpt.config, obj_ids=ckpt.obj_ids,
+                               objects=objects_for_manifest(ckpt.objects)).manifest
+        est = cls.from_onnx(onnx, device=device, refine_iters=refine_iters, threads=threads)
+        if est.obj_ids != ckpt.obj_ids or est.model_config != mcfg:
+            raise ConfigError(f"ONNX bundle {onnx} was not exported from this checkpoint (objects or model config "
+                              "differ)", ckpt.path)
+        est._tmp = tmp
+        est.source = source + f", ONNX {onnx}"
+        return est
+
+    @classmethod
+    def from_onnx(cls, path: str | Path, *, device: str | torch.device | None = None, refine_iters: int | None = None,
+                  threads: int | None = None) -> "Estimator":
+        """An onnxruntime estimator from an exported bundle (``model.json`` or ``model.onnx`` of ``mpf6d export``)."""
+        from mpf6d.inference.export import read_manifest
+
+        doc = read_manifest(path)
+        mcfg = _model_config(doc["config"], doc["path"], str(doc.get("mpf6d_version", "?")))
+        objects = {int(o["obj_id"]): ObjectInfoLite(int(o["obj_id"]), str(o["name"]), float(o["diameter"]),
+                                                    np.asarray(o["points"], np.float64).reshape(-1, 3),
+                                                    bool(o.get("symmetric", False))) for o in doc["objects"]}
+        dev = str(device or "cpu")
+        backend = OnnxBackend(doc["files"], threads=threads, device=dev)
+        return cls(backend, mcfg, doc["obj_ids"], objects, doc["config"], "cpu", refine_iters, source=str(doc["path"]))
+
+    def set_models(self, models: Mapping[int, Any], only_missing: bool = False) -> None:
+        """Use these object models (e.g. a dataset's, all vertices) for names and overlays."""
+        for obj_id, m in _object_infos(list(models), models).items():
+            if not (only_missing and obj_id in self.objects):
+                self.objects[obj_id] = m
+
+    # ------------------------------------------------------------------------------------ inference
+    def predict(self, rgb: Any, depth: Any, K: Any, depth_scale: float | None = None) -> list[ObjectPose]:
+        """Poses of the known objects found in one RGB-D frame.
+
+        Args:
+            rgb: ``(H, W, 3)`` uint8 RGB (or float in [0, 1], torch ``(3, H, W)``, grayscale, RGBA).
+            depth: ``(H, W)`` float metres, or integer units with ``depth_scale``.
+            K: ``(3, 3)`` intrinsics in pixels, or ``(fx, fy, cx, cy)``.
+            depth_scale: metres per depth unit (0.001 for millimetre PNGs; BOP ``camera.json``'s
+                ``depth_scale`` × 0.001).
+
+        Returns one :class:`ObjectPose` per object found, most confident first. A frame without valid
+        depth gives no poses (and an :class:`~mpf6d.inference.inputs.InputWarning`).
+        """
+        return self.predict_prepared(rgb, depth, K, depth_scale)[0]
+
+    def predict_prepared(self, rgb: Any, depth: Any, K: Any,
+                         depth_scale: float | None = None) -> tuple[list[ObjectPose], PreparedFrame]:
+        """As :meth:`predict`, also returning the checked frame (uint8 RGB, depth in metres, K)."""
+        frame = prepare_frame(rgb, depth, K, depth_scale)
+        return self._run([frame])[0], frame
+
+    def predict_batch(self, frames: Iterable[Any], depth_scale: float | None = None) -> list[list[ObjectPose]]:
+        """Poses in several frames at once (``(rgb, depth, K)`` tuples, dicts, :class:`InputFrame` or
+        dataset ``Frame`` objects); frames of the same size go through the network as one batch.
+
+        The point sampling draws for the whole batch at once, so a frame's poses can differ from
+        :meth:`predict`'s on it by the sampling noise (both are deterministic).
+        """
+        prepared = []
+        for f in iter_frames(frames):
+            scale = f.depth_scale if f.depth_scale is not None else depth_scale
+            if f.K is None:
+                raise Mpf6dError(f"frame '{f.name}' has no K")
+            prepared.append(prepare_frame(f.rgb, f.depth, f.K, scale))
+        results: list[list[ObjectPose] | None] = [None] * len(prepared)
+        groups: dict[tuple[int, int], list[int]] = {}
+        for i, f in enumerate(prepared):
+            groups.setdefault(f.rgb.shape[:2], []).append(i)
+        for idx in groups.values():
+            for i, r in zip(idx, self._run([prepared[i] for i in idx])):
+                results[i] = r
+        return [r or [] for r in results]
+
+    def stream(self, source: Iterable[Any], K: Any = None, depth_scale: float | None = None
+               ) -> Iterator[tuple[PreparedFrame, list[ObjectPose]]]:
+        """``(frame, poses)`` for each frame of ``source`` (a camera generator of ``(rgb, depth)``, a folder
+        via :func:`~mpf6d.inference.frames.frames_from_folder`, a dataset …); ``K`` and ``depth_scale`` are
+        the defaults for frames that do not carry their own."""
+        for f in iter_frames(source):
+            k = f.K if f.K is not None else K
+            if k is None:
+                raise Mpf6dError(f"frame '{f.name}' has no K: pass K= to stream()")
+            scale = f.depth_scale if f.depth_scale is not None else depth_scale
+            poses, prepared = self.predict_prepared(f.rgb, f.depth, k, scale)
+            yield prepared, poses
+
+    def draw(self, frame: PreparedFrame | InputFrame, poses: list[ObjectPose], **kwargs: Any) -> np.ndarray:
+        """The frame's RGB with the poses drawn (:func:`~mpf6d.inference.visualize.draw_poses`)."""
+        from mpf6d.inference.inputs import prepare_K, prepare_rgb
+        from mpf6d.inference.visualize import draw_poses
+
+        return draw_poses(prepare_rgb(frame.rgb), poses, prepare_K(frame.K), self.objects, **kwargs)
+
+    # ------------------------------------------------------------------------------------ the pipeline
+    def _tensors(self, frames: list[PreparedFrame]) -> tuple[Tensor, Tensor, Tensor]:
+        dev = self.device
+        rgb = torch.from_numpy(np.stack([f.rgb for f in frames])).to(dev).permute(0, 3, 1, 2).float().div_(255.0)
+        depth = torch.from_numpy(np.stack([f.depth for f in frames])).to(dev)
+        K = torch.from_numpy(np.stack([f.K for f in frames]).astype(np.float32)).to(dev)
+        return rgb.contiguous(), depth, K
+
+    def _run(self, frames: list[PreparedFrame], timer: StageTimer | None = None,
+             label_override: Tensor | None = None) -> list[list[ObjectPose]]:
+        """The staged network on B prepared frames of one size; ``label_override (B, h, w)`` replaces the
+        segmentation's label map after it ran (benchmarks: a fixed number of objects with random weights)."""
+        with self._lock, torch.inference_mode():
+            return self._run_locked(frames, timer or _NoTimer(), label_override)
+
+    def _run_locked(self, frames: list[PreparedFrame], timer: StageTimer | _NoTimer,
+                    label_override: Tensor | None) -> list[list[ObjectPose]]:
+        B = len(frames)
+        H, W = frames[0].rgb.shape[:2]
+        be = self._backend
+        rgb, depth, K = self._tensors(frames)
+        timer.start()
+        label = be.segment(rgb).to(self.device)
+        if label_override is not None:
+            label = label_override.to(self.device)
+        timer.lap("segmentation")
+        generator = torch.Generator(device=self.device).manual_seed(self.model_config.sample_seed)
+        props = self._glue.propose_and_crop(label, rgb, depth, K, generator)
+        props = props.select(props.valid)  # no depth under the mask: not posed (DenseFusion's "lost")
+        timer.lap("mask_crop")
+        results: list[list[ObjectPose]] = [[] for _ in range(B)]
+        if props.inst_frame.shape[0] == 0:
+            for s in ("features", "fusion_heads", "refinement"):
+                timer.lap(s)
+            return results
+        feats = be.features(props.rgb, props.mask, props.points, props.choose)
+        timer.lap("features")
+        R, t, conf, emb = be.fusion_heads(feats, props.points, props.choose, props.inst_class)
+        timer.lap("fusion_heads")
+        for _ in range(self.refine_iters):
+            R, t = be.refine(props.points, emb, props.inst_class, R.to(self.device), t.to(self.device))
+        timer.lap("refinement")
+        masks = _upsample_masks(props.masks, props.stride, (H, W)).cpu().numpy()
+        R_np = R.double().cpu().numpy()
+        t_np = t.double().cpu().numpy()
+        conf_np = conf.double().cpu().numpy()
+        boxes = props.boxes.cpu().numpy()
+        for i, (f, c) in enumerate(zip(props.inst_frame.tolist(), props.inst_class.tolist())):
+            obj_id = self.obj_ids[c - 1]
+            info = self.objects.get(obj_id)
+            x0, y0 = max(0, int(boxes[i, 0])), max(0, int(boxes[i, 1]))
+            x1, y1 = min(W, int(np.ceil(boxes[i, 2]))), min(H, int(np.ceil(boxes[i, 3])))
+            results[f].append(ObjectPose(obj_id, info.name if info else f"obj_{obj_id:06d}", R_np[i], t_np[i],
+                                         float(conf_np[i]), masks[i], (x0, y0, x1 - x0, y1 - y0)))
+        for r in results:
+            r.sort(key=lambda p: -p.confidence)
+        return results
+
+    def __repr__(self) -> str:
+        return (f"Estimator({self.model_config.architecture}, {len(self.obj_ids)} objects, backend={self.backend}, "
+                f"device={self.device}, refine_iters={self.refine_iters}, from {self.source})")
+
+
+def _upsample_masks(masks: Tensor, stride: int, size: tuple[int, int]) -> Tensor:
+    from mpf6d.models.mpf6d import upsample_masks
+
+    return upsample_masks(masks, stride, size)
+
+
+def _object_infos(obj_ids: list[int], objects: Mapping[int, Any] | None) -> dict[int, ObjectInfoLite]:
+    out: dict[int, ObjectInfoLite] = {}
+    for o in obj_ids:
+        m = (objects or {}).get(o)
+        if m is None:
+            continue
+        pts = np.asarray(getattr(m, "points"), np.float64).reshape(-1, 3)
+        diameter = float(getattr(m, "diameter", 0.0) or np.linalg.norm(pts.max(0) - pts.min(0)))
+        out[int(o)] = ObjectInfoLite(int(o), str(getattr(m, "name", f"obj_{int(o):06d}")), diameter, pts,
+                                     bool(getattr(m, "symmetric", False)))
+    return out

@@ -1,0 +1,206 @@
+"""Where frames come from: image pairs on disk, a dataset split, or any iterable (a camera loop).
+
+A camera loop is three lines::
+
+    est = Estimator.from_checkpoint("run/best.pt")
+    for frame, poses in est.stream(camera, K=K, depth_scale=0.001):   # camera yields (rgb, depth)
+        cv2.imshow("mpf6d", est.draw(frame, poses)[..., ::-1]); cv2.waitKey(1)
+
+:func:`iter_frames` turns any supported source into :class:`InputFrame` objects: an
+:class:`InputFrame`, a dataset :class:`~mpf6d.data.types.Frame`, a ``(rgb, depth)`` or
+``(rgb, depth, K)`` tuple, or a dict with keys ``rgb``, ``depth`` and optionally ``K``,
+``depth_scale``, ``name``.
+"""
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from mpf6d.errors import Mpf6dError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+# Flat folders: "<stem><sep><role>.<ext>", e.g. 000001-color.png / 000001-depth.png, frame_rgb.png / frame_depth.png.
+_FLAT_PATTERN = re.compile(r"^(?P<stem>.+?)[-_.](?P<role>color|colour|rgb|depth)$", re.IGNORECASE)
+
+
+@dataclass
+class Camera:
+    """A pinhole camera: K ``(3, 3)`` in pixels and, when known, the depth scale in **metres per unit**."""
+
+    K: np.ndarray
+    depth_scale: float | None = None
+    width: int | None = None
+    height: int | None = None
+
+
+@dataclass
+class InputFrame:
+    """One frame as given by a source, before checking (see :mod:`mpf6d.inference.inputs`).
+
+    Attributes:
+        rgb: colour image (any accepted layout; files are read as RGB order).
+        depth: depth image, metres (float) or integer units with ``depth_scale``.
+        K: ``(3, 3)`` intrinsics, or ``None`` to use the stream's default camera.
+        depth_scale: metres per depth unit, or ``None`` (float metres / stream default).
+        name: a name for output files (image stem, or ``{scene_id:06d}_{im_id:06d}``).
+        scene_id, im_id: BOP identifiers when the frame comes from a dataset, else ``None``.
+    """
+
+    rgb: Any
+    depth: Any
+    K: Any = None
+    depth_scale: float | None = None
+    name: str = "frame"
+    scene_id: int | None = None
+    im_id: int | None = None
+
+
+def parse_K(text: str) -> np.ndarray:
+    """``"fx,fy,cx,cy"`` (pixels) → ``(3, 3)`` K."""
+    try:
+        fx, fy, cx, cy = (float(v) for v in text.replace(" ", "").split(","))
+    except ValueError:
+        raise Mpf6dError(f"--K must be four numbers fx,fy,cx,cy, got '{text}'") from None
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def read_camera(path: str | Path) -> Camera:
+    """A BOP ``camera.json`` (``fx, fy, cx, cy``, optional ``depth_scale`` in mm per unit, ``width``,
+    ``height``); also accepts ``cam_K`` (9 values, row-major). The depth scale is returned in metres per unit."""
+    path = Path(path)
+    if not path.is_file():
+        raise Mpf6dError("camera file not found", path)
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise Mpf6dError(f"malformed JSON at line {e.lineno}: {e.msg}", path) from None
+    if not isinstance(data, dict):
+        raise Mpf6dError("expected a JSON object with fx, fy, cx, cy", path)
+    try:
+        if "cam_K" in data:
+            K = np.asarray(data["cam_K"], dtype=np.float64).reshape(3, 3)
+        else:
+            K = np.array([[data["fx"], 0.0, data["cx"]], [0.0, data["fy"], data["cy"]], [0.0, 0.0, 1.0]], dtype=np.float64)
+    except KeyError as e:
+        raise Mpf6dError(f"missing key {e.args[0]!r} (BOP camera.json needs fx, fy, cx, cy)", path) from None
+    except (TypeError, ValueError):
+        raise Mpf6dError("fx, fy, cx, cy (or cam_K) must be numbers", path) from None
+    scale = data.get("depth_scale")
+    return Camera(
+        K=K,
+        depth_scale=None if scale is None else float(scale) * 1e-3,  # BOP: mm per unit → metres per unit
+        width=data.get("width"),
+        height=data.get("height"),
+    )
+
+
+def read_rgb(path: str | Path) -> np.ndarray:
+    """A colour image file as RGB(A) or grayscale uint8 (channel order converted from OpenCV's BGR)."""
+    path = Path(path)
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise Mpf6dError("cannot read image (missing or not an image)", path)
+    if img.dtype == np.uint16:
+        img = (img // 257).astype(np.uint8)  # 16-bit colour → 8-bit
+    if img.ndim == 3 and img.shape[2] == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    elif img.ndim == 3 and img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA)
+    return img
+
+
+def read_depth(path: str | Path) -> np.ndarray:
+    """A depth image file as stored (uint16 PNG units, or float for TIFF/EXR)."""
+    path = Path(path)
+    d = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_UNCHANGED)
+    if d is None:
+        raise Mpf6dError("cannot read depth image (missing or not an image)", path)
+    if d.ndim == 3:
+        raise Mpf6dError(f"depth image has {d.shape[2]} channels; expected a single-channel (16-bit) image", path)
+    return d
+
+
+def find_pairs(folder: str | Path) -> list[tuple[str, Path, Path]]:
+    """``(name, rgb_path, depth_path)`` of the RGB-D pairs of a folder, sorted by name.
+
+    Layouts: ``rgb/`` (or ``color/``) and ``depth/`` subfolders with the same file stems (BOP-like), or a
+    flat folder of ``<stem>-color.png`` / ``<stem>-depth.png`` (also ``_rgb``, ``_depth``, ...).
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise Mpf6dError("frames folder not found", folder)
+
+    def images(d: Path) -> dict[str, Path]:
+        return {p.stem: p for p in sorted(d.iterdir()) if p.suffix.lower() in IMAGE_SUFFIXES}
+
+    rgb_dir = next((folder / n for n in ("rgb", "color", "colour") if (folder / n).is_dir()), None)
+    if rgb_dir is not None and (folder / "depth").is_dir():
+        rgbs, depths = images(rgb_dir), images(folder / "depth")
+    else:
+        rgbs, depths = {}, {}
+        for stem, p in images(folder).items():
+            m = _FLAT_PATTERN.match(stem)
+            if m:
+                (depths if m["role"].lower() == "depth" else rgbs)[m["stem"]] = p
+    missing = sorted(set(rgbs) - set(depths))
+    if missing:
+        raise Mpf6dError(f"no depth image for colour image '{missing[0]}' ({len(missing)} unpaired)", folder)
+    if not rgbs:
+        raise Mpf6dError("no RGB-D pairs found (expected rgb/ + depth/ subfolders, or <name>-color.png + "
+                         "<name>-depth.png)", folder)
+    return [(n, rgbs[n], depths[n]) for n in sorted(rgbs)]
+
+
+def frames_from_folder(folder: str | Path, camera: Camera | None = None) -> Iterator[InputFrame]:
+    """The RGB-D pairs of a folder (see :func:`find_pairs`), read lazily one at a time."""
+    for name, rgb_path, depth_path in find_pairs(folder):
+        yield InputFrame(
+            rgb=read_rgb(rgb_path),
+            depth=read_depth(depth_path),
+            K=None if camera is None else camera.K,
+            depth_scale=None if camera is None else camera.depth_scale,
+            name=name,
+        )
+
+
+def frames_from_dataset(dataset: Any, indices: Iterable[int] | None = None) -> Iterator[InputFrame]:
+    """The frames of an :func:`mpf6d.data.open_dataset` split (depth already in metres, per-frame K)."""
+    for i in range(len(dataset)) if indices is None else indices:
+        f = dataset[i]
+        yield InputFrame(rgb=f.rgb, depth=f.depth, K=f.K, name=f"{f.scene_id:06d}_{f.im_id:06d}",
+                         scene_id=f.scene_id, im_id=f.im_id)
+
+
+def as_input_frame(item: Any, index: int = 0) -> InputFrame:
+    """One item of a frame source (see the module docstring) as an :class:`InputFrame`."""
+    if isinstance(item, InputFrame):
+        return item
+    if isinstance(item, dict):
+        unknown = set(item) - {"rgb", "depth", "K", "depth_scale", "name", "scene_id", "im_id"}
+        if unknown or "rgb" not in item or "depth" not in item:
+            raise Mpf6dError(f"frame {index}: a dict frame needs keys rgb and depth "
+                             f"(optional K, depth_scale, name); unknown: {sorted(unknown)}")
+        item = dict(item)
+        item.setdefault("name", f"frame_{index:06d}")
+        return InputFrame(**item)
+    if isinstance(item, (tuple, list)) and len(item) in (2, 3):
+        return InputFrame(rgb=item[0], depth=item[1], K=item[2] if len(item) == 3 else None, name=f"frame_{index:06d}")
+    if hasattr(item, "rgb") and hasattr(item, "depth") and hasattr(item, "K"):  # a dataset Frame
+        scene_id, im_id = getattr(item, "scene_id", None), getattr(item, "im_id", None)
+        name = f"{scene_id:06d}_{im_id:06d}" if scene_id is not None and im_id is not None else f"frame_{index:06d}"
+        return InputFrame(rgb=item.rgb, depth=item.depth, K=item.K, name=name, scene_id=scene_id, im_id=im_id)
+    raise Mpf6dError(f"frame {index}: expected (rgb, depth), (rgb, depth, K), a dict or a Frame, "
+                     f"got {type(item).__name__}")
+
+
+def iter_frames(source: Iterable[Any]) -> Iterator[InputFrame]:
+    """Normalise any frame source (an iterable of the items :func:`as_input_frame` accepts)."""
+    for i, item in enumerate(source):
+        yield as_input_frame(item, i)

@@ -1,0 +1,162 @@
+"""Checking and normalising a user's RGB-D frame and camera before the network sees them.
+
+Accepted inputs (numpy arrays or torch tensors, any device):
+
+* **RGB**: ``(H, W, 3)`` uint8 in RGB order, or float in [0, 1]; a torch ``(3, H, W)`` tensor is also
+  accepted. **Grayscale** ``(H, W)`` or ``(H, W, 1)`` is converted by repeating the channel (the
+  network was trained on colour: expect lower accuracy). **RGBA** ``(H, W, 4)`` has its alpha channel
+  dropped (alpha is not used for masking).
+* **Depth**: ``(H, W)`` (or ``(H, W, 1)``) of the RGB's size. Float depth is in **metres**; integer
+  depth (uint16 PNGs) needs ``depth_scale`` = **metres per stored unit** (0.001 for millimetre PNGs;
+  for a BOP ``camera.json`` that is its ``depth_scale`` × 0.001). A float depth with ``depth_scale``
+  is multiplied by it too. 0, NaN, inf and negative values mean "no depth".
+* **K**: ``(3, 3)`` intrinsics in pixels, or ``(fx, fy, cx, cy)``; all finite, fx, fy > 0.
+"""
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from mpf6d.errors import Mpf6dError
+
+# A float depth whose median valid value exceeds this is almost surely millimetres, not metres.
+_MAX_PLAUSIBLE_MEDIAN_DEPTH_M = 20.0
+
+
+class InputWarning(UserWarning):
+    """An input that is usable but probably not what the user meant (all-zero depth, grayscale RGB)."""
+
+
+@dataclass
+class PreparedFrame:
+    """One frame in the network's units.
+
+    Attributes:
+        rgb: ``(H, W, 3)`` uint8, RGB order.
+        depth: ``(H, W)`` float32 metres, 0 where missing.
+        K: ``(3, 3)`` float64 pixels.
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    K: np.ndarray
+
+    @property
+    def has_depth(self) -> bool:
+        return bool((self.depth > 0).any())
+
+
+def _to_numpy(x: Any, what: str) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().numpy()
+    if isinstance(x, np.ndarray):
+        return x
+    try:
+        return np.asarray(x)
+    except Exception as e:  # noqa: BLE001 - any conversion failure is a user input error
+        raise Mpf6dError(f"{what} must be a numpy array or torch tensor, got {type(x).__name__} ({e})") from None
+
+
+def prepare_rgb(rgb: Any) -> np.ndarray:
+    """``(H, W, 3)`` uint8 RGB from the accepted layouts (see the module docstring)."""
+    is_torch = isinstance(rgb, torch.Tensor)
+    a = _to_numpy(rgb, "rgb")
+    if a.ndim == 3 and is_torch and a.shape[0] in (1, 3, 4) and a.shape[-1] not in (1, 3, 4):
+        a = np.moveaxis(a, 0, -1)  # torch CHW -> HWC
+    if a.ndim == 3 and a.shape[-1] == 1:
+        a = a[..., 0]
+    if a.ndim == 2:
+        warnings.warn("grayscale image: repeating it into 3 channels (the network expects colour)", InputWarning,
+                      stacklevel=3)
+        a = np.repeat(a[..., None], 3, axis=-1)
+    elif a.ndim == 3 and a.shape[-1] == 4:
+        a = a[..., :3]  # RGBA: drop alpha
+    if a.ndim != 3 or a.shape[-1] != 3:
+        raise Mpf6dError(f"rgb must be (H, W, 3) (or grayscale (H, W), RGBA (H, W, 4)), got shape {tuple(a.shape)}")
+    if a.shape[0] < 8 or a.shape[1] < 8:
+        raise Mpf6dError(f"rgb is too small: {a.shape[1]}x{a.shape[0]} pixels")
+    if a.dtype == np.uint8:
+        return np.ascontiguousarray(a)
+    if np.issubdtype(a.dtype, np.floating):
+        if not np.isfinite(a).all():
+            raise Mpf6dError("rgb has NaN or infinite values")
+        if a.min() < 0.0 or a.max() > 1.0 + 1e-6:
+            raise Mpf6dError(f"float rgb must be in [0, 1], got values in [{a.min():.3g}, {a.max():.3g}] "
+                             "(pass uint8 for 0..255 images)")
+        return np.ascontiguousarray(np.round(a * 255.0).astype(np.uint8))
+    if np.issubdtype(a.dtype, np.integer):
+        if a.min() < 0 or a.max() > 255:
+            raise Mpf6dError(f"integer rgb must be in 0..255, got values in [{a.min()}, {a.max()}]")
+        return np.ascontiguousarray(a.astype(np.uint8))
+    raise Mpf6dError(f"rgb has unsupported dtype {a.dtype}")
+
+
+def prepare_depth(depth: Any, depth_scale: float | None, size_hw: tuple[int, int]) -> np.ndarray:
+    """``(H, W)`` float32 depth in metres (0 = missing) from metres or scaled integer units."""
+    a = _to_numpy(depth, "depth")
+    if a.ndim == 3 and a.shape[-1] == 1:
+        a = a[..., 0]
+    if a.ndim == 3 and a.shape[0] == 1:
+        a = a[0]
+    if a.ndim != 2:
+        raise Mpf6dError(f"depth must be (H, W), got shape {tuple(a.shape)}")
+    if tuple(a.shape) != tuple(size_hw):
+        raise Mpf6dError(f"depth is {a.shape[1]}x{a.shape[0]} but rgb is {size_hw[1]}x{size_hw[0]} "
+                         "(register depth to the colour camera first)")
+    if depth_scale is not None:
+        if not (isinstance(depth_scale, (int, float)) and math.isfinite(depth_scale) and depth_scale > 0):
+            raise Mpf6dError(f"depth_scale must be a positive number of metres per depth unit, got {depth_scale!r}")
+    if np.issubdtype(a.dtype, np.integer) or a.dtype == bool:
+        if depth_scale is None:
+            raise Mpf6dError(f"depth has integer type {a.dtype}: pass depth_scale in metres per unit "
+                             "(0.001 for millimetre PNGs), or give float depth in metres")
+        d = a.astype(np.float32) * np.float32(depth_scale)
+    elif np.issubdtype(a.dtype, np.floating):
+        d = a.astype(np.float32, copy=True)
+        if depth_scale is not None:
+            d *= np.float32(depth_scale)
+    else:
+        raise Mpf6dError(f"depth has unsupported dtype {a.dtype}")
+    d[~np.isfinite(d) | (d < 0)] = 0.0
+    valid = d > 0
+    if depth_scale is None and valid.any():
+        med = float(np.median(d[valid]))
+        if med > _MAX_PLAUSIBLE_MEDIAN_DEPTH_M:
+            raise Mpf6dError(f"float depth has median {med:.1f}: that looks like millimetres, but float depth must "
+                             "be in metres (divide by 1000, or pass depth_scale=0.001)")
+    return d
+
+
+def prepare_K(K: Any) -> np.ndarray:
+    """``(3, 3)`` float64 intrinsics from a 3×3 matrix or ``(fx, fy, cx, cy)``; checked finite and positive."""
+    a = _to_numpy(K, "K").astype(np.float64)
+    if a.shape == (4,):
+        fx, fy, cx, cy = a
+        a = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    elif a.shape == (9,):
+        a = a.reshape(3, 3)
+    if a.shape != (3, 3):
+        raise Mpf6dError(f"K must be 3x3 or (fx, fy, cx, cy), got shape {tuple(a.shape)}")
+    if not np.isfinite(a).all():
+        raise Mpf6dError(f"K has non-finite values: {a.tolist()}")
+    if a[0, 0] <= 0 or a[1, 1] <= 0:
+        raise Mpf6dError(f"K must have positive focal lengths, got fx={a[0, 0]}, fy={a[1, 1]}")
+    if not np.allclose(a[2], [0.0, 0.0, 1.0]):
+        raise Mpf6dError(f"K's last row must be [0, 0, 1], got {a[2].tolist()}")
+    return a
+
+
+def prepare_frame(rgb: Any, depth: Any, K: Any, depth_scale: float | None = None) -> PreparedFrame:
+    """Check and convert one frame; warns (:class:`InputWarning`) when the depth has no valid pixel."""
+    rgb_u8 = prepare_rgb(rgb)
+    d = prepare_depth(depth, depth_scale, rgb_u8.shape[:2])
+    frame = PreparedFrame(rgb=rgb_u8, depth=d, K=prepare_K(K))
+    if not frame.has_depth:
+        warnings.warn("depth has no valid pixel (all zero or missing): no object can be posed in this frame",
+                      InputWarning, stacklevel=3)
+    return frame

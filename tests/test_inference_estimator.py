@@ -1,0 +1,127 @@
+"""The Estimator: same results as MPF6D.detect, batches, threads, bad input, foreign checkpoints."""
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from inference_data import calibrated_model, frame_with_depth, model_config_dict, one_torch_thread, tiny_model_config  # noqa: F401
+from mpf6d.checkpoint import ObjectInfo, save_checkpoint
+from mpf6d.errors import ConfigError, Mpf6dError
+from mpf6d.inference import Estimator, InputWarning
+
+OBJ_IDS = [5, 6, 7]
+
+
+def _estimator(arch: str = "mpf6d") -> tuple[Estimator, torch.nn.Module]:
+    model = calibrated_model(tiny_model_config(arch), len(OBJ_IDS))
+    return Estimator.from_model(model, OBJ_IDS, device="cpu"), model
+
+
+@pytest.mark.parametrize("arch", ["mpf6d", "densefusion"])
+def test_predict_equals_the_networks_detect(arch):
+    est, model = _estimator(arch)
+    rgb, depth, K = frame_with_depth()
+    poses = est.predict(rgb, depth, K)
+    x = torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 255
+    dets = model.detect(x, torch.from_numpy(depth)[None], torch.from_numpy(K).float()[None])[0]
+    assert len(poses) == len(dets) > 0
+    by_class = {d.obj_class: d for d in dets}
+    for p in poses:
+        d = by_class[OBJ_IDS.index(p.obj_id) + 1]
+        assert np.array_equal(p.R, d.R.double().numpy()) and np.array_equal(p.t, d.t.double().numpy())
+        assert p.confidence == pytest.approx(d.confidence, abs=0)
+        assert np.array_equal(p.mask, d.mask.numpy())
+        assert p.pose.shape == (4, 4) and np.array_equal(p.pose[:3, 3], p.t)
+        assert abs(np.linalg.det(p.R) - 1) < 1e-5
+    assert [p.confidence for p in poses] == sorted((p.confidence for p in poses), reverse=True)
+    # numpy vs torch input, uint16 mm depth with its scale: the same poses
+    again = est.predict(torch.from_numpy(rgb), torch.from_numpy(depth), torch.from_numpy(K))
+    assert all(np.array_equal(a.R, b.R) for a, b in zip(poses, again))
+    mm = np.round(depth * 1000).astype(np.uint16)
+    scaled = est.predict(rgb, mm, K, depth_scale=0.001)
+    assert [p.obj_id for p in scaled] == [p.obj_id for p in poses]
+
+
+def test_batch_threads_and_stream():
+    est, _ = _estimator()
+    frames = [frame_with_depth(seed=s) for s in range(3)]
+    single = [est.predict(*f) for f in frames]
+    batch = est.predict_batch(frames)
+    assert [[p.obj_id for p in r] for r in batch] == [[p.obj_id for p in r] for r in single]
+    # the same frame alone in a batch is exactly predict's
+    assert all(np.array_equal(a.t, b.t) for a, b in zip(est.predict_batch(frames[:1])[0], single[0]))
+
+    results: dict[int, list] = {}
+
+    def work(k: int) -> None:
+        results[k] = est.predict(*frames[k % 3])
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for k, r in results.items():
+        assert all(np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t) for a, b in zip(r, single[k % 3]))
+
+    rgb, depth, K = frames[0]
+    seen = [(f.rgb.shape, len(p)) for f, p in est.stream(((rgb, depth) for _ in range(2)), K=K)]
+    assert seen == [((96, 128, 3), len(single[0]))] * 2
+    overlay = est.draw(next(est.stream([(rgb, depth, K)]))[0], single[0])
+    assert overlay.shape == rgb.shape
+
+
+def test_bad_inputs_are_clear_errors():
+    est, _ = _estimator()
+    rgb, depth, K = frame_with_depth()
+    with pytest.raises(Mpf6dError, match="depth is 64x96 but rgb is 128x96"):
+        est.predict(rgb, depth[:, :64], K)
+    with pytest.raises(Mpf6dError, match="non-finite"):
+        est.predict(rgb, depth, np.full((3, 3), np.inf))
+    with pytest.warns(InputWarning, match="no valid pixel"):
+        assert est.predict(rgb, np.zeros_like(depth), K) == []
+    with pytest.warns(InputWarning, match="grayscale"):
+        est.predict(rgb[..., 0], depth, K)
+    rgba = np.concatenate([rgb, np.zeros_like(rgb[..., :1])], axis=-1)
+    assert [p.obj_id for p in est.predict(rgba, depth, K)] == [p.obj_id for p in est.predict(rgb, depth, K)]
+    with pytest.raises(Mpf6dError, match="depth_scale"):
+        est.predict(rgb, (depth * 1000).astype(np.uint16), K)
+
+
+def test_foreign_checkpoints_name_what_differs(tmp_path):
+    cfg = tiny_model_config()
+    model = calibrated_model(cfg, 2)
+    pts = np.random.default_rng(0).normal(size=(50, 3)) * 0.02
+    objects = [ObjectInfo(o, f"o{o}", 0.1, False, pts.astype(np.float32)) for o in (3, 4)]
+    config = {"name": "tiny", "objects": [3, 4], "model": model_config_dict(cfg), "train": {}}
+
+    def save(name: str, **kw) -> str:
+        args = dict(model_state=model.state_dict(), config=config, obj_ids=[3, 4], objects=objects, epoch=1, step=5)
+        args.update(kw)
+        return str(save_checkpoint(tmp_path / name, **args))
+
+    est = Estimator.from_checkpoint(save("ok.pt"), device="cpu")
+    assert est.obj_ids == [3, 4] and est.objects[3].name == "o3" and est.refine_iters == cfg.refine_iters_eval
+    assert Estimator.from_checkpoint(save("ok.pt"), device="cpu", refine_iters=0).refine_iters == 0
+
+    newer = {**config, "model": {**config["model"], "pyramid_levels_v2": 3}}
+    with pytest.raises(ConfigError, match="pyramid_levels_v2"):
+        Estimator.from_checkpoint(save("newer.pt", config=newer), device="cpu")
+    wider = {**config, "model": {**config["model"], "rgb_width": 16}}
+    with pytest.raises(ConfigError, match=r"config 'tiny'.*tensors of another shape.*rgb_extractor"):
+        Estimator.from_checkpoint(save("wider.pt", config=wider), device="cpu")
+    state = dict(model.state_dict())
+    state.pop(next(k for k in state if k.startswith("refiner.")))
+    with pytest.raises(ConfigError, match=r"1 missing, e\.g\. refiner\."):
+        Estimator.from_checkpoint(save("partial.pt", model_state=state), device="cpu")
+    with pytest.raises(ConfigError, match=r"model\.crop_size: 32 -> 64"):
+        Estimator.from_checkpoint(save("ok.pt"), device="cpu",
+                                  expect_config={**config, "model": {**config["model"], "crop_size": 64}})
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(Mpf6dError, match="not a readable mpf6d checkpoint"):
+        Estimator.from_checkpoint(tmp_path / "junk.pt")
+    with pytest.raises(Mpf6dError, match="unknown backend 'tensorrt'"):
+        Estimator.from_checkpoint(save("ok.pt"), backend="tensorrt")

@@ -1,0 +1,126 @@
+"""Input checking, frame sources and overlays of the inference path (no network needed)."""
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from mpf6d.errors import Mpf6dError
+from mpf6d.inference.frames import as_input_frame, find_pairs, frames_from_folder, parse_K, read_camera
+from mpf6d.inference.inputs import InputWarning, prepare_depth, prepare_frame, prepare_K, prepare_rgb
+from mpf6d.inference.visualize import BOX_EDGES, GREEN, box_corners, draw_poses
+
+K = np.array([[500.0, 0, 32], [0, 500.0, 24], [0, 0, 1]])
+
+
+def test_rgb_layouts():
+    rgb = np.random.default_rng(0).integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    assert np.array_equal(prepare_rgb(rgb), rgb)
+    assert np.array_equal(prepare_rgb(torch.from_numpy(rgb).permute(2, 0, 1)), rgb)  # torch CHW
+    assert np.array_equal(prepare_rgb(rgb.astype(np.float32) / 255.0), rgb)  # float [0, 1]
+    rgba = np.concatenate([rgb, np.full((48, 64, 1), 7, np.uint8)], axis=-1)
+    assert np.array_equal(prepare_rgb(rgba), rgb)  # alpha dropped
+    with pytest.warns(InputWarning, match="grayscale"):
+        g = prepare_rgb(rgb[..., 0])
+    assert g.shape == (48, 64, 3) and np.array_equal(g[..., 2], rgb[..., 0])
+    with pytest.raises(Mpf6dError, match=r"float rgb must be in \[0, 1\]"):
+        prepare_rgb(rgb.astype(np.float32))
+    with pytest.raises(Mpf6dError, match="shape"):
+        prepare_rgb(np.zeros((48, 64, 2), np.uint8))
+
+
+def test_depth_units_and_errors():
+    mm = np.full((48, 64), 800, np.uint16)
+    mm[0, 0] = 0
+    d = prepare_depth(mm, 0.001, (48, 64))
+    assert d.dtype == np.float32 and d[1, 1] == pytest.approx(0.8) and d[0, 0] == 0
+    with pytest.raises(Mpf6dError, match="depth_scale"):
+        prepare_depth(mm, None, (48, 64))
+    with pytest.raises(Mpf6dError, match="looks like millimetres"):
+        prepare_depth(mm.astype(np.float32), None, (48, 64))
+    with pytest.raises(Mpf6dError, match="depth is 32x48 but rgb is 64x48"):
+        prepare_depth(np.ones((48, 32), np.float32), None, (48, 64))
+    f = np.ones((48, 64), np.float32)
+    f[0, :3] = [np.nan, np.inf, -1.0]
+    assert np.all(prepare_depth(f, None, (48, 64))[0, :3] == 0)  # invalid → missing
+
+
+def test_K_checks_and_all_zero_depth_warns():
+    assert np.allclose(prepare_K([500, 500, 32, 24]), K)
+    bad = K.copy()
+    bad[0, 2] = np.nan
+    with pytest.raises(Mpf6dError, match="non-finite"):
+        prepare_K(bad)
+    with pytest.raises(Mpf6dError, match="positive focal"):
+        prepare_K([0, 500, 32, 24])
+    with pytest.warns(InputWarning, match="no valid pixel"):
+        f = prepare_frame(np.zeros((48, 64, 3), np.uint8), np.zeros((48, 64), np.float32), K)
+    assert not f.has_depth
+
+
+def test_camera_json_and_K_string(tmp_path):
+    (tmp_path / "camera.json").write_text(json.dumps({"fx": 572.4, "fy": 573.6, "cx": 325.3, "cy": 242.0,
+                                                      "depth_scale": 0.1, "width": 640, "height": 480}))
+    cam = read_camera(tmp_path / "camera.json")
+    assert cam.K[0, 0] == 572.4 and cam.K[1, 2] == 242.0
+    assert cam.depth_scale == pytest.approx(1e-4)  # BOP: 0.1 mm per unit = 1e-4 m per unit
+    assert np.allclose(parse_K("500,500,32,24"), K)
+    with pytest.raises(Mpf6dError, match="fx,fy,cx,cy"):
+        parse_K("500,500")
+    (tmp_path / "bad.json").write_text('{"fx": 1}')
+    with pytest.raises(Mpf6dError, match="missing key"):
+        read_camera(tmp_path / "bad.json")
+
+
+def test_frame_folders(tmp_path):
+    rgb = np.zeros((48, 64, 3), np.uint8)
+    rgb[..., 0] = 200  # red in RGB
+    depth = np.full((48, 64), 750, np.uint16)
+    for layout in ("sub", "flat"):
+        d = tmp_path / layout
+        if layout == "sub":
+            (d / "rgb").mkdir(parents=True)
+            (d / "depth").mkdir()
+            cv2.imwrite(str(d / "rgb" / "000001.png"), rgb[..., ::-1])
+            cv2.imwrite(str(d / "depth" / "000001.png"), depth)
+        else:
+            d.mkdir()
+            cv2.imwrite(str(d / "a-color.png"), rgb[..., ::-1])
+            cv2.imwrite(str(d / "a-depth.png"), depth)
+        (frame,) = list(frames_from_folder(d))
+        assert frame.rgb[0, 0, 0] == 200 and frame.rgb.dtype == np.uint8  # read back as RGB
+        assert frame.depth.dtype == np.uint16 and frame.depth[0, 0] == 750
+    (tmp_path / "lonely").mkdir()
+    cv2.imwrite(str(tmp_path / "lonely" / "x-color.png"), rgb)
+    with pytest.raises(Mpf6dError, match="no depth image for colour image 'x'"):
+        find_pairs(tmp_path / "lonely")
+    assert as_input_frame((rgb, depth, K), 3).name == "frame_000003"
+    with pytest.raises(Mpf6dError, match="expected"):
+        as_input_frame(42)
+
+
+class _Pose:
+    def __init__(self, R, t):
+        self.obj_id, self.name, self.R, self.t, self.confidence, self.mask = 1, "cube", R, t, 0.9, None
+
+
+class _Model:
+    points = np.array([[x, y, z] for x in (-0.02, 0.02) for y in (-0.02, 0.02) for z in (-0.02, 0.02)] + [[0.0, 0.0, 0.0]])
+    diameter = 0.069
+
+
+def test_overlay_marks_projected_points():
+    K640 = np.array([[572.4, 0, 320.0], [0, 573.6, 240.0], [0, 0, 1]])
+    img = np.full((480, 640, 3), 40, np.uint8)
+    R, t = np.eye(3), np.array([0.01, -0.02, 0.5])
+    out = draw_poses(img, [_Pose(R, t)], K640, {1: _Model()}, show_box=False, show_axes=False, show_label=False)
+    uvw = (_Model.points @ R.T + t) @ K640.T
+    uv = np.round(uvw[:, :2] / uvw[:, 2:]).astype(int)
+    assert all(tuple(out[v, u]) == GREEN for u, v in uv)
+    assert np.array_equal(img, np.full((480, 640, 3), 40, np.uint8))  # input untouched
+    full = draw_poses(img, [_Pose(R, t)], K640, {1: _Model()})
+    assert (full != 40).any(axis=-1).sum() > (out != 40).any(axis=-1).sum()  # box, axes, label added
+    assert len(BOX_EDGES) == 12 and box_corners(_Model.points).shape == (8, 3)
