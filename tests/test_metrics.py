@@ -1,6 +1,8 @@
 """Pose error metrics and scores on hand-computed answers."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -211,3 +213,27 @@ def test_linemod_accuracy_is_strict_at_a_tenth_of_the_diameter():
     assert M.linemod_accuracy([np.nextafter(0.1 * d, 0)], d) == 1.0
     assert M.linemod_accuracy([0.01, 0.03, np.inf, 0.02], d) == 0.5
     assert M.under_2cm([0.02, 0.0199, np.inf, 0.5]) == 0.25
+
+
+# ---- real LineMOD meshes (skipped when ../shared/data/linemod_models is absent) ----------------------
+
+LINEMOD_MODELS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "linemod_models"
+
+
+@pytest.mark.skipif(not (LINEMOD_MODELS / "obj_000010.ply").is_file(), reason="LineMOD models not available")
+def test_eggbox_turned_by_its_symmetry():
+    """The eggbox's 180° z turn maps the mesh onto itself to a mean nearest-vertex distance of ~1.8 mm
+    (the models' README): ADD-S sees that, ADD sees a huge error, MSSD with the symmetry is ~0."""
+    from mpf6d.data.ply import read_ply_vertices
+
+    pts = read_ply_vertices(LINEMOD_MODELS / "obj_000010.ply").points / 1000.0
+    R_gt, t = np.eye(3), np.array([0.0, 0.0, 0.8])
+    R_est = _rot_z(np.pi)
+    adds = M.adds_batch(R_est[None], t[None], R_gt[None], t[None], pts)[0]
+    assert 0.0012 < adds < 0.0025
+    assert adds == pytest.approx(M.adds(R_est, t, R_gt, t, pts), abs=1e-12)
+    assert M.add(R_est, t, R_gt, t, pts) > 0.05
+    flip = np.eye(4)
+    flip[:3, :3] = _rot_z(np.pi)
+    assert M.mssd_batch(R_est[None], t[None], R_gt[None], t[None], pts, M.symmetry_transformations(flip[None]))[0] < 1e-9
+    assert M.linemod_accuracy([adds], 0.1646275878389147) == 1.0
