@@ -203,7 +203,7 @@ def load_model(path: str | Path, device: str | torch.device = "cpu") -> tuple[to
     Returns ``(model, checkpoint)``; ``checkpoint.obj_ids[k]`` is the obj_id of class k+1.
     """
     from mpf6d.configtools import from_dict  # the models package is only needed here
-    from mpf6d.models import MPF6D
+    from mpf6d.models import build_model
     from mpf6d.models.config import ModelConfig
 
     ckpt = load_checkpoint(path)
@@ -211,7 +211,7 @@ def load_model(path: str | Path, device: str | torch.device = "cpu") -> tuple[to
         mcfg = from_dict(ModelConfig, dict(ckpt.config.get("model", {})), "model")
     except ConfigError as e:
         raise ConfigError(f"{e} (model config stored in the checkpoint)", ckpt.path) from None
-    model = MPF6D(mcfg, num_classes=ckpt.num_classes)
+    model = build_model(mcfg, num_classes=ckpt.num_classes)
     missing, unexpected = model.load_state_dict(ckpt.model_state, strict=False)
     if missing or unexpected:
         raise ConfigError(f"weights do not fit the network of its config ({len(missing)} missing, e.g. "

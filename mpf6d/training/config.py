@@ -27,6 +27,10 @@ class TrainConfig:
     """Stop after this many optimiser steps in total (None: run all epochs); a `last` checkpoint is written."""
     batch_size: int = 8
     """Frames per optimiser step per process (under DDP the global batch is batch_size × world size)."""
+    grad_accumulation: int = 1
+    """Cut each batch into this many chunks of frames, run one after another, gradients accumulated: the
+    same step as the whole batch with less memory. K DDP processes × batch B take exactly the step of one
+    process with batch K·B and grad_accumulation=K (same chunks, same random draws)."""
     optimizer: str = "adam"
     """'adam' (the paper's) or 'sgd' (plain, no momentum; handy for exact-equivalence checks)."""
     lr: float = 1e-4
@@ -53,6 +57,8 @@ class TrainConfig:
     the object's discrete symmetry transforms; 'auto' discrete when the object has discrete and no
     continuous symmetries, else nn."""
     seg_loss_weight: float = 1.0
+    seg_loss_full_resolution: bool = True
+    """Cross-entropy on logits upsampled to the frame (DeepLab); False: on the logits' grid (labels resized)."""
     pose_loss_weight: float = 1.0
     refine_loss_weight: float = 1.0
     nn_chunk_elements: int = 1 << 24

@@ -226,10 +226,15 @@ def refiner_loss(refined: list[tuple[Tensor, Tensor]], valid: Tensor, R: Tensor,
     return total, distance
 
 
-def segmentation_loss(seg_logits: Tensor, label: Tensor) -> Tensor:
-    """Pixel-wise cross-entropy; logits ``(B, C+1, h, w)`` are bilinearly resized to the labels
-    ``(B, H, W)`` (int64, 0 = background) when their size differs."""
-    return F.cross_entropy(upsample_logits(seg_logits, label.shape[-2:]), label)
+def segmentation_loss(seg_logits: Tensor, label: Tensor, full_resolution: bool = True) -> Tensor:
+    """Pixel-wise cross-entropy of logits ``(B, C+1, h, w)`` against labels ``(B, H, W)`` (int64, 0 =
+    background). When the sizes differ: ``full_resolution`` resizes the logits bilinearly to the labels
+    (DeepLab's training), else the labels are resized (nearest, cell centres) to the logits' grid."""
+    if full_resolution:
+        return F.cross_entropy(upsample_logits(seg_logits, label.shape[-2:]), label)
+    from mpf6d.models.segmentation import resize_labels
+
+    return F.cross_entropy(seg_logits, resize_labels(label, tuple(seg_logits.shape[-2:])))
 
 
 def upsample_logits(seg_logits: Tensor, size: tuple[int, int] | torch.Size) -> Tensor:

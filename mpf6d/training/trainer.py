@@ -8,7 +8,8 @@ object, segmentation mIoU and loss), which drives the warm-up and DenseFusion's 
 :class:`~mpf6d.training.config.TrainConfig`), and with the `last` (and possibly `best`) checkpoint.
 
 Reproducibility: the batch order is a function of (seed, epoch) (:mod:`.sampler`), all sampling of a
-step (cloud points, model points, translation noise) uses a generator seeded from (seed, step, rank),
+step (cloud points, model points, translation noise) uses a generator seeded from (seed, step, chunk)
+where chunk = rank × grad_accumulation + c,
 the dataset's augmentation is told the epoch, and the global RNG states are saved in `last`; so a
 resumed run continues with the same losses as an uninterrupted one.
 
@@ -16,7 +17,7 @@ Entry points: :func:`plan_run` (every check, before any work), :func:`train` (pl
 """
 from __future__ import annotations
 
-import inspect
+import contextlib
 import math
 import random
 import time
@@ -30,6 +31,7 @@ from torch.utils.data import DataLoader
 
 from mpf6d.checkpoint import Checkpoint, ObjectInfo, config_mismatch, load_checkpoint, save_checkpoint
 from mpf6d.config import ExperimentConfig, config_from_dict, config_to_dict, save_config
+from mpf6d.data.batch import FrameBatch
 from mpf6d.errors import ConfigError, DataError, Mpf6dError
 from mpf6d.training.distributed import (
     DistContext,
@@ -194,8 +196,29 @@ def plan_run(config: ExperimentConfig, data: str | Path, out: str | Path, *, spl
 
 
 # ------------------------------------------------------------------------------------------------ helpers
-def _step_seed(seed: int, step: int, rank: int) -> int:
-    return (int(seed) * 2_654_435_761 + int(step) * 40_503 + int(rank) * 9_973 + 1) % (2**63 - 1)
+def _step_seed(seed: int, step: int, stream: int) -> int:
+    return (int(seed) * 2_654_435_761 + int(step) * 40_503 + int(stream) * 9_973 + 1) % (2**63 - 1)
+
+
+def split_frames(batch: FrameBatch, chunks: int) -> list[FrameBatch]:
+    """``batch`` cut into ``chunks`` contiguous groups of frames (sizes differ by at most one), each with
+    its own instances (``inst_frame`` renumbered)."""
+    if chunks <= 1:
+        return [batch]
+    B = batch.batch_size
+    bounds = np.linspace(0, B, chunks + 1).round().astype(int)
+    out = []
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        if b <= a:
+            continue
+        sel = (batch.inst_frame >= a) & (batch.inst_frame < b)
+        out.append(FrameBatch(
+            rgb=batch.rgb[a:b], depth=batch.depth[a:b], K=batch.K[a:b], label=batch.label[a:b],
+            inst_frame=batch.inst_frame[sel] - int(a), inst_class=batch.inst_class[sel],
+            inst_obj_id=batch.inst_obj_id[sel], inst_mask=batch.inst_mask[sel], inst_R=batch.inst_R[sel],
+            inst_t=batch.inst_t[sel], scene_id=batch.scene_id[a:b], im_id=batch.im_id[a:b],
+            index=batch.index[a:b]))
+    return out
 
 
 def _rng_state() -> dict:
@@ -225,6 +248,13 @@ def _freeze_batchnorm(model: nn.Module) -> None:
             m.eval()
 
 
+def _worker_init(worker_id: int) -> None:
+    # the workers are the parallelism: one thread each (OpenCV / torch would start one per core)
+    import cv2
+
+    cv2.setNumThreads(1)  # (torch already runs one thread per DataLoader worker)
+
+
 def _tag(name: str) -> str:
     return "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
 
@@ -236,7 +266,7 @@ class Trainer:
     def __init__(self, plan: RunPlan, ctx: DistContext) -> None:
         from mpf6d.data.batch import collate_frames
         from mpf6d.data.training_dataset import TrainingDataset
-        from mpf6d.models import MPF6D
+        from mpf6d.models import build_model
 
         self.plan, self.ctx = plan, ctx
         self.cfg = plan.config
@@ -247,8 +277,9 @@ class Trainer:
         self.obj_ids = list(self.cfg.objects)
         self.device = ctx.device
         self.collate = collate_frames
-        self.train_set = TrainingDataset(plan.train_ds, self.obj_ids, augment=t.augment, seed=t.seed)
-        self.val_set = TrainingDataset(plan.val_ds, self.obj_ids, augment=False, seed=t.seed)
+        # (plan_run has checked the objects of every frame used)
+        self.train_set = TrainingDataset(plan.train_ds, self.obj_ids, augment=t.augment, seed=t.seed, validate=False)
+        self.val_set = TrainingDataset(plan.val_ds, self.obj_ids, augment=False, seed=t.seed, validate=False)
         models = plan.train_ds.models
         self.table = ObjectTable.from_models(models, self.obj_ids, pool_size=max(2000, t.num_model_points),
                                              symmetric_loss=t.symmetric_loss, seed=t.seed).to(self.device)
@@ -256,10 +287,9 @@ class Trainer:
         self.class_names = [f"{o:02d}_{_tag(models[o].name)}" for o in self.obj_ids]
 
         torch.manual_seed(t.seed)  # same initial weights on every rank (DDP also broadcasts them)
-        self.module: nn.Module = MPF6D(self.cfg.model, num_classes=len(self.obj_ids)).to(self.device)
+        self.module: nn.Module = build_model(self.cfg.model, num_classes=len(self.obj_ids)).to(self.device)
         if t.sync_batchnorm and ctx.distributed and self.device.type == "cuda":
             self.module = nn.SyncBatchNorm.convert_sync_batchnorm(self.module)
-        self._forward_params = set(inspect.signature(self.module.forward).parameters)
         self.optimizer = self._make_optimizer()
         self.warmup = MaskWarmup.from_config(t)
         # schedule state
@@ -273,7 +303,8 @@ class Trainer:
         self.metrics: dict[str, float] = {}
         self.best_path: Path | None = None
         self.last_path: Path | None = None
-        torch.manual_seed(_step_seed(t.seed, 0, ctx.rank))  # per-rank stream for anything stochastic
+        self._saved_step: int | None = None
+        torch.manual_seed(_step_seed(t.seed, 0, 10_000 + ctx.rank))  # per-rank global stream for anything stochastic
         if plan.resume is not None:
             self._restore(plan.resume)
         self.model = self._wrap()
@@ -310,13 +341,14 @@ class Trainer:
         self.epoch, self.batch_in_epoch, self.step = int(s["epoch"]), int(s["batch_in_epoch"]), int(s["step"])
         self.best_distance, self.best_any = float(s["best_distance"]), float(s["best_any"])
         self.history = list(s.get("history", []))
+        self._saved_step = self.step
         self.metrics = dict(ckpt.metrics)
         if (self.plan.run_dir / BEST).is_file():
             self.best_path = self.plan.run_dir / BEST
         if self.ctx.is_main and int(s.get("world_size", 1)) == self.ctx.world_size:
             _set_rng_state(s["rng"])
         else:  # another rank (or another world size): a fresh deterministic stream for this step
-            torch.manual_seed(_step_seed(self.tcfg.seed, self.step, self.ctx.rank))
+            torch.manual_seed(_step_seed(self.tcfg.seed, self.step, 10_000 + self.ctx.rank))
 
     def _set_lr(self, lr: float) -> None:
         self.lr = lr
@@ -365,7 +397,7 @@ class Trainer:
         kwargs = {"inst_mask": batch.inst_mask if self.warmup.use_gt_masks else None,
                   "refine_iters": self.cfg.model.refine_iters_train if self.refining else 0, "generator": gen}
         if noise is not None:
-            kwargs["cloud_offset"] = noise
+            kwargs["cloud_shift"] = noise
         amp = self.tcfg.amp and self.device.type == "cuda"
         with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=amp):
             return model(batch.rgb, batch.depth, batch.K, batch.inst_frame, batch.inst_class, **kwargs)
@@ -376,19 +408,20 @@ class Trainer:
         target_t = batch.inst_t if noise is None else batch.inst_t + noise
         x = self.table.sample_points(cls, t.num_model_points, gen if t.resample_model_points else None)
         mode, syms = self.table.mode[cls], self.table.symmetries[cls]
-        seg = segmentation_loss(out.seg_logits.float(), batch.label)
+        seg = segmentation_loss(out.seg_logits.float(), batch.label, t.seg_loss_full_resolution)
         pl = pose_loss(out.quat.float(), out.trans.float(), out.conf.float(), out.valid, batch.inst_R, target_t, x,
                        mode, syms, self.w, t.nn_chunk_elements)
         total = t.seg_loss_weight * seg + t.pose_loss_weight * pl.loss
+        # the same keys on every rank and step (they are all-reduced); distances over found instances
+        found = bool(out.valid.any())
         res = {"seg_loss": seg.detach(), "pose_loss": pl.loss.detach(),
-               "distance": torch.nanmean(pl.distance) if bool(out.valid.any()) else seg.new_zeros(())}
+               "distance": torch.nanmean(pl.distance) if found else seg.new_zeros(())}
         if self.refining:
             refined = [(R.float(), tt.float()) for R, tt in out.refined]
             rl, rd = refiner_loss(refined, out.valid, batch.inst_R, target_t, x, mode, syms, t.nn_chunk_elements)
             total = total + t.refine_loss_weight * rl
             res["refine_loss"] = rl.detach()
-            if bool(out.valid.any()):
-                res["refine_distance"] = torch.nanmean(rd)
+            res["refine_distance"] = torch.nanmean(rd) if found else seg.new_zeros(())
         res["loss"] = total
         return res
 
@@ -396,13 +429,10 @@ class Trainer:
         a = self.tcfg.translation_noise
         if a <= 0 or n == 0:
             return None
-        if "cloud_offset" not in self._forward_params:
-            raise ConfigError("train.translation_noise > 0 needs a network whose forward takes cloud_offset; "
-                              "set train.translation_noise=0")
         return (torch.rand(n, 3, generator=gen, device=self.device) * 2 - 1) * a
 
-    def _generator(self, step: int) -> torch.Generator:
-        return torch.Generator(device=self.device).manual_seed(_step_seed(self.tcfg.seed, step, self.ctx.rank))
+    def _generator(self, step: int, stream: int) -> torch.Generator:
+        return torch.Generator(device=self.device).manual_seed(_step_seed(self.tcfg.seed, step, stream))
 
     # -- loaders
     def _loader(self, dataset, batch_sampler, epoch: int) -> DataLoader:
@@ -410,6 +440,7 @@ class Trainer:
             dataset.set_epoch(epoch)
         w = self.tcfg.workers
         return DataLoader(dataset, batch_sampler=batch_sampler, collate_fn=self.collate, num_workers=w,
+                          worker_init_fn=_worker_init if w > 0 else None,
                           pin_memory=self.device.type == "cuda",
                           prefetch_factor=self.tcfg.prefetch_factor if w > 0 else None,
                           generator=torch.Generator().manual_seed(epoch_seed(self.tcfg.seed, epoch)))
@@ -439,7 +470,8 @@ class Trainer:
                 batch = batch.to(self.device)
                 out = self._forward(model, batch, gen, None)
                 B = batch.rgb.shape[0]
-                seg[0] += float(segmentation_loss(out.seg_logits.float(), batch.label)) * B
+                seg[0] += float(segmentation_loss(out.seg_logits.float(), batch.label,
+                                                  t.seg_loss_full_resolution)) * B
                 seg[1] += B
                 confusion += segmentation_confusion(out.seg_logits.float(), batch.label)
                 cls = batch.inst_class
@@ -488,6 +520,8 @@ class Trainer:
                 "history": self.history, "rng": _rng_state(), "world_size": self.ctx.world_size}
 
     def _save(self, name: str, with_state: bool) -> Path | None:
+        if name == LAST:
+            self._saved_step = self.step
         if not self.ctx.is_main:
             return None
         epochs_done = self.epoch
@@ -499,8 +533,8 @@ class Trainer:
     def _diverged(self, losses: dict[str, torch.Tensor], grad_norm: float) -> TrainingDivergedError:
         parts = ", ".join(f"{k} {float(v):.4g}" for k, v in losses.items())
         last = self.plan.run_dir / LAST
-        where = (f"the last good checkpoint {last} (step {load_checkpoint(last).step}) is intact"
-                 if last.is_file() else "no checkpoint had been written yet")
+        where = (f"the last good checkpoint {last} (step {self._saved_step}) is intact"
+                 if self._saved_step is not None else "no checkpoint had been written yet")
         return TrainingDivergedError(
             f"training diverged at step {self.step + 1} (epoch {self.epoch + 1}): non-finite loss or gradient "
             f"({parts}, grad norm {grad_norm:.4g}); {where}; lower train.lr or set train.grad_clip_norm")
@@ -633,22 +667,31 @@ class Trainer:
 
     def _train_step(self, batch) -> dict[str, torch.Tensor]:
         t = self.tcfg
-        gen = self._generator(self.step)
-        noise = self._noise(int(batch.inst_class.shape[0]), gen)
-        out = self._forward(self.model, batch, gen, noise)
-        losses = self._losses(out, batch, gen, noise)
+        k = max(1, min(t.grad_accumulation, batch.batch_size))
+        chunks = split_frames(batch, k)
         self.optimizer.zero_grad(set_to_none=True)
-        losses["loss"].backward()
+        total: dict[str, torch.Tensor] = {}
+        for c, chunk in enumerate(chunks):
+            # chunk c of rank r is global chunk r·k + c: K ranks × k chunks sample exactly like 1 rank × K·k
+            gen = self._generator(self.step, self.ctx.rank * k + c)
+            noise = self._noise(chunk.num_instances, gen)
+            sync = c == len(chunks) - 1 or not self.ctx.distributed
+            with contextlib.nullcontext() if sync else self.model.no_sync():
+                out = self._forward(self.model, chunk, gen, noise)
+                losses = self._losses(out, chunk, gen, noise)
+                (losses["loss"] / len(chunks)).backward()
+            for name, v in losses.items():
+                total[name] = total.get(name, 0.0) + v.detach() / len(chunks)
         params = [p for p in self.module.parameters() if p.grad is not None]
         max_norm = t.grad_clip_norm if t.grad_clip_norm is not None else math.inf
         grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm)) if params else 0.0
-        finite = math.isfinite(float(losses["loss"])) and math.isfinite(grad_norm)
+        finite = math.isfinite(float(total["loss"])) and math.isfinite(grad_norm)
         if not all_true(finite, self.ctx):
             self.logger.close()
-            raise self._diverged(losses, grad_norm)
+            raise self._diverged(total, grad_norm)
         self.optimizer.step()
-        losses["grad_norm"] = torch.tensor(grad_norm)
-        return losses
+        total["grad_norm"] = torch.tensor(grad_norm)
+        return total
 
     def _log_train(self, acc: dict[str, float], n: int, window: dict) -> None:
         keys = sorted(acc)

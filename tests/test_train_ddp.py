@@ -1,0 +1,87 @@
+"""DDP on CPU (gloo, two processes) takes exactly the step of one process with the doubled batch.
+
+Why the comparison can be exact: (1) the sampler gives rank r the r-th block of each global batch, and
+one process with batch 2B and ``grad_accumulation=2`` runs the same two blocks as its two chunks;
+(2) every random draw of a step (cloud points, model points, translation noise) comes from a generator
+seeded by (seed, step, global chunk index), and augmentation by (seed, epoch, frame), so both set-ups
+draw the same numbers; (3) BatchNorm normalises each forward's frames: per rank under DDP, per chunk in
+the single process, i.e. the same frames; (4) DDP averages the ranks' gradients, accumulation averages
+the chunks'. Only dropout uses the global RNG (a per-rank stream), so it is off here, and BN running
+statistics (buffers, broadcast from rank 0 by DDP) are not compared — parameters are.
+"""
+from __future__ import annotations
+
+import os
+import socket
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+
+from mpf6d.config import load_config
+from mpf6d.models import build_model
+from mpf6d.training.distributed import setup_distributed, teardown_distributed
+from mpf6d.training.trainer import Trainer, plan_run
+from train_data import write_bop
+from train_fast import FAST
+
+STEPS = 3
+OVER = FAST + ["model.norm=batch", "model.seg_dropout=0.0", "train.epochs=20", "train.val_every=20",
+               f"train.max_steps={STEPS}", "train.augment=true", "train.translation_noise=0.03"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _run(data, out, overrides, result_path) -> None:
+    ctx = setup_distributed("cpu")
+    try:
+        cfg = load_config("small", OVER + overrides)
+        plan = plan_run(cfg, data, out, split="train_synth")
+        trainer = Trainer(plan, ctx)
+        trainer.run()
+        torch.save({n: p.detach().clone() for n, p in trainer.module.named_parameters()}, result_path)
+    finally:
+        teardown_distributed(ctx)
+
+
+def _rank(rank: int, world: int, port: int, data, out, result_dir) -> None:
+    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    _run(data, out, ["train.batch_size=2"], os.path.join(result_dir, f"rank{rank}.pt"))
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return write_bop(tmp_path_factory.mktemp("ddp") / "ds", num_frames=8, split="train_synth")
+
+
+def test_two_gloo_ranks_match_one_process_with_the_doubled_batch(data, tmp_path):
+    cfg = load_config("small", OVER)
+    torch.manual_seed(cfg.train.seed)  # the trainer's initialisation
+    init = {n: p.detach().clone() for n, p in build_model(cfg.model, 1).named_parameters()}
+    mp.spawn(_rank, args=(2, _free_port(), str(data), str(tmp_path / "ddp"), str(tmp_path)), nprocs=2, join=True)
+    r0, r1 = torch.load(tmp_path / "rank0.pt"), torch.load(tmp_path / "rank1.pt")
+    for n in r0:
+        assert torch.equal(r0[n], r1[n]), f"ranks disagree on {n}"
+    _run(data, tmp_path / "one", ["train.batch_size=4", "train.grad_accumulation=2"], tmp_path / "one.pt")
+    one = torch.load(tmp_path / "one.pt")
+    _run(data, tmp_path / "half", ["train.batch_size=2"], tmp_path / "half.pt")  # a different batch: control
+    half = torch.load(tmp_path / "half.pt")
+
+    def rel_diff(a: dict, b: dict) -> float:
+        num = sum(((a[n] - init[n]) - (b[n] - init[n])).norm() ** 2 for n in a) ** 0.5
+        den = sum((b[n] - init[n]).norm() ** 2 for n in b) ** 0.5
+        return float(num / den)
+
+    moved = sum((one[n] - init[n]).abs().max() > 0 for n in one)
+    assert moved > 0.9 * len(one)  # nearly every parameter was updated
+    same = rel_diff(r0, one)
+    other = rel_diff(half, one)
+    print(f"relative update difference: DDP vs doubled batch {same:.2e}, other batch {other:.2e}")
+    assert same < 1e-3, f"DDP update differs from the doubled batch by {same:.2e} (relative)"
+    assert other > 100 * same  # the check can tell batches apart

@@ -1,0 +1,57 @@
+"""`mpf6d train` refuses bad input with one clear line before any work starts."""
+from __future__ import annotations
+
+import pytest
+
+from mpf6d.cli.main import main
+from mpf6d.config import load_config
+from mpf6d.errors import ConfigError, DataError
+from mpf6d.training.trainer import plan_run
+from train_data import write_bop
+from train_fast import FAST
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return write_bop(tmp_path_factory.mktemp("bad") / "ds", num_frames=2, obj_id=3)
+
+
+def test_unknown_config_key_is_refused_by_the_cli(data, tmp_path, capsys):
+    rc = main(["train", "--config", "small", "--data", str(data), "--out", str(tmp_path / "run"),
+               "--set", "train.learning_rate=0.1"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "unknown config key 'config.train.learning_rate'" in err
+    assert not (tmp_path / "run").exists()  # nothing was written
+
+
+def test_dataset_object_unknown_to_the_config(data, tmp_path, capsys):
+    cfg = load_config("small", ["objects=[1, 2]"])
+    with pytest.raises(DataError, match=r"lists objects \[1, 2\] that have no model"):
+        plan_run(cfg, data, tmp_path / "run")
+    # a dataset whose model exists but whose frames hold an object the config does not list
+    two = write_bop(tmp_path / "two", num_frames=1, obj_id=3)
+    write_bop(tmp_path / "two", num_frames=1, obj_id=4, split="test")
+    with pytest.raises(DataError, match=r"object\(s\) 4 \(obj_000004\) that config 'small' does not know"):
+        plan_run(load_config("small", ["objects=[3]"]), two, tmp_path / "run2", val_split="test")
+    rc = main(["train", "--config", "small", "--data", str(two), "--out", str(tmp_path / "run3"),
+               "--set", "objects=[3]"])
+    assert rc == 2 and "does not know" in capsys.readouterr().err
+    assert not (tmp_path / "run3").exists()
+
+
+def test_resume_with_another_config_and_overwrite(data, tmp_path, capsys):
+    run = tmp_path / "run"
+    args = ["train", "--config", "small", "--data", str(data), "--out", str(run), "--set", *FAST,
+            "train.max_steps=1"]
+    assert main(args) == 0
+    assert (run / "last.pt").is_file() and (run / "config.yaml").is_file()
+    capsys.readouterr()
+    rc = main(args[:-1] + ["train.lr=0.5", "--resume"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--resume with a different config" in err and "train.lr" in err
+    rc = main(args)  # same command without --resume would overwrite the run
+    assert rc == 2 and "already holds a run" in capsys.readouterr().err
+    with pytest.raises(ConfigError, match="no last.pt"):
+        plan_run(load_config("small"), data, tmp_path / "empty", resume=True)
+    # the run's own config and a longer budget are fine
+    assert main(["train", "--data", str(data), "--out", str(run), "--resume", "--set", "train.max_steps=2"]) == 0
