@@ -15,6 +15,7 @@ targets (≤ ~0.3 s).
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import time
@@ -48,28 +49,40 @@ def object_boxes(n: int, H: int, W: int) -> list[tuple[int, int, int, int]]:
     return [(x, y, x + OBJECT_PX, y + OBJECT_PX) for x in xs]
 
 
-def fake_segmentation(model: torch.nn.Module, n: int, H: int, W: int) -> torch.utils.hooks.RemovableHandle:
-    """Replace the segmentation's logits (after computing them) by n objects of classes 1..n."""
-    d = model.cfg.seg_input_downsample
+class FakeSegmentation:
+    """Within the block, the segmentation's logits (computed as usual, then replaced) show n objects of
+    classes 1..n."""
 
-    def hook(module, args, logits):
-        fake = torch.zeros_like(logits)
-        fake[:, 0] = 1.0
-        for c, (x0, y0, x1, y1) in enumerate(object_boxes(n, H, W), start=1):
-            fake[:, c, y0 // d : y1 // d, x0 // d : x1 // d] = 2.0
-        return fake
+    def __init__(self, model: torch.nn.Module, n: int, H: int, W: int) -> None:
+        self.seg, self.n, self.H, self.W = model.segmentation, n, H, W
+        self.d = model.cfg.seg_input_downsample
 
-    return model.segmentation.register_forward_hook(hook)
+    def __enter__(self) -> None:
+        real = self.seg.logits
+
+        def logits(x: torch.Tensor) -> torch.Tensor:
+            fake = torch.zeros_like(real(x))
+            fake[:, 0] = 1.0
+            for c, (x0, y0, x1, y1) in enumerate(object_boxes(self.n, self.H, self.W), start=1):
+                fake[:, c, y0 // self.d : y1 // self.d, x0 // self.d : x1 // self.d] = 2.0
+            return fake
+
+        self.seg.logits = logits  # instance attribute shadows the method
+
+    def __exit__(self, *exc: object) -> None:
+        del self.seg.logits
 
 
-def timed(fn, repeats: int) -> float:
-    fn()  # warm-up (oneDNN primitive creation)
+def timed(fn, repeats: int) -> tuple[float, object]:
+    """Median wall time of ``repeats`` calls after a warm-up call (oneDNN primitive creation), and the
+    warm-up's result."""
+    result = fn()
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return statistics.median(times), result
 
 
 def macs(fn) -> float:
@@ -80,6 +93,8 @@ def macs(fn) -> float:
 
 def bench_config(name: str, repeats: int, train_repeats: int) -> dict:
     cfg = load_config(name).model
+    if name not in CPU_SIZED:
+        repeats = min(repeats, 1)  # seconds per frame on 2 cores: one timed run after the warm-up
     H, W = cfg.image_size
     torch.manual_seed(0)
     model = build_model(cfg, NUM_CLASSES).eval()
@@ -89,18 +104,16 @@ def bench_config(name: str, repeats: int, train_repeats: int) -> dict:
                  "p_pose": count_parameters(model.pose_net), "p_ref": count_parameters(model.refiner)}
     rgb, depth, K = frame(H, W)
     with torch.inference_mode():
-        row["mac_seg"] = macs(lambda: model.segmentation(model.normalize(rgb)))
+        row["mac_seg"] = macs(lambda: model.segment(rgb))
         crop = (torch.rand(1, 3, S, S), torch.ones(1, 1, S, S), torch.rand(1, N, 3), torch.randint(0, S * S, (1, N)),
                 torch.tensor([1]))
         row["mac_pose"] = macs(lambda: model.pose_net(*crop))
         row["mac_ref"] = macs(lambda: model.refiner(crop[2], torch.rand(1, model.pose_net.emb_dim, N), crop[4]))
-        row["t_seg"] = timed(lambda: model.segmentation(model.normalize(rgb)), repeats)
+        row["t_seg"], _ = timed(lambda: model.segment(rgb), repeats)
     for n in (1, 3):
-        handle = fake_segmentation(model, n, H, W)
-        dets = model.detect(rgb, depth, K)
+        with FakeSegmentation(model, n, H, W):
+            row[f"t_det{n}"], dets = timed(lambda: model.detect(rgb, depth, K), repeats)
         assert len(dets[0]) == n, f"{name}: expected {n} detections, got {len(dets[0])}"
-        row[f"t_det{n}"] = timed(lambda: model.detect(rgb, depth, K), repeats)
-        handle.remove()
     if name in CPU_SIZED:
         B = 4
         rgb4, depth4, K4 = (x.expand(B, *x.shape[1:]).contiguous() for x in (rgb, depth, K))
@@ -120,7 +133,7 @@ def bench_config(name: str, repeats: int, train_repeats: int) -> dict:
             model.zero_grad(set_to_none=True)
             loss.backward()
 
-        row["t_train"] = timed(step, train_repeats)
+        row["t_train"], _ = timed(step, train_repeats)
     return row
 
 
@@ -133,8 +146,10 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {args.threads} threads, {platform.processor() or platform.machine()}, "
-          f"median of {args.repeats}; detect = seg + post-processing + crops + pose + refiner (eval iterations)")
+          f"median of {args.repeats} (1 for the full-scale configs); detect = seg + post-processing + crops + "
+          f"pose + refiner (eval iterations); load average before: {os.getloadavg()[0]:.1f}")
     rows = [bench_config(n, args.repeats, args.train_repeats) for n in args.configs]
+    print(f"load average after: {os.getloadavg()[0]:.1f} (other processes on the same cores inflate wall times)")
     print("\n| config | arch | S | N | params (seg / pose / refiner) | GMAC seg / pose per obj / refiner iter "
           "| seg s | detect 1 obj s | detect 3 obj s | frames/s (1 obj) | train step s (4×2) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")

@@ -27,7 +27,7 @@ from mpf6d.models.pointnet import PointNet
 from mpf6d.models.pyramid_fusion import ConcatFusion, PyramidFusion, gather_cells
 from mpf6d.models.pyramid_resnet import PyramidResNet34
 from mpf6d.models.refiner import PoseRefiner
-from mpf6d.models.segmentation import SemanticSegmentation
+from mpf6d.models.segmentation import SemanticSegmentation, downsample_frame
 
 
 @dataclass
@@ -168,6 +168,15 @@ class MPF6D(nn.Module):
         """RGB in [0, 1] ``(…, 3, H, W)`` → normalised with the config's mean / std."""
         return (rgb - self.rgb_mean) / self.rgb_std
 
+    def segment(self, rgb: Tensor) -> Tensor:
+        """Segmentation logits ``(B, C + 1, h, w)`` of RGB ``(B, 3, H, W)`` in [0, 1].
+
+        Same as ``self.segmentation(self.normalize(rgb))``; pooling first (pooling and the per-channel
+        normalisation commute) saves normalising the full frame.
+        """
+        x = downsample_frame(rgb, self.cfg.seg_input_downsample)
+        return self.segmentation.logits(self.normalize(x))
+
     # ------------------------------------------------------------------ training / evaluation entry point
     def forward(self, rgb: Tensor, depth: Tensor, K: Tensor, inst_frame: Tensor, inst_class: Tensor,
                 inst_mask: Tensor | None = None, refine_iters: int = 0, generator: torch.Generator | None = None,
@@ -186,7 +195,7 @@ class MPF6D(nn.Module):
                 noise; add the same shift to the target translation).
         """
         self._check_inputs(rgb, depth, K)
-        seg_logits = self.segmentation(self.normalize(rgb))
+        seg_logits = self.segment(rgb)
         if inst_mask is not None:
             if inst_mask.shape != (inst_frame.shape[0],) + tuple(rgb.shape[-2:]):
                 raise ValueError(f"inst_mask must be (I, H, W) = ({inst_frame.shape[0]}, {rgb.shape[-2]}, "
@@ -274,7 +283,7 @@ class MPF6D(nn.Module):
                 generator: torch.Generator) -> list[list[Detection]]:
         B, _, H, W = rgb.shape
         C, s = self.num_classes, self.cfg.seg_input_downsample
-        seg_logits = self.segmentation(self.normalize(rgb))
+        seg_logits = self.segment(rgb)
         label = segmentation_labels(seg_logits)
         counts = torch.zeros(B, C + 1, device=rgb.device).scatter_add_(
             1, label.view(B, -1), torch.ones(1, device=rgb.device).expand(B, label[0].numel()))

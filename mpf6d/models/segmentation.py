@@ -82,7 +82,10 @@ class SemanticSegmentation(nn.Module):
         init_weights(self.head)
 
     def forward(self, rgb: Tensor) -> Tensor:
-        x = downsample_frame(rgb, self.input_downsample)
+        return self.logits(downsample_frame(rgb, self.input_downsample))
+
+    def logits(self, x: Tensor) -> Tensor:
+        """Logits of an already downsampled normalised frame ``(B, 3, h, w)`` → ``(B, num_classes, h, w)``."""
         logits = self.head(self.backbone(x))
         return F.interpolate(logits, size=x.shape[-2:], mode="bilinear", align_corners=False)
 
