@@ -206,6 +206,16 @@ def test_refiner_composes_residual_poses() -> None:
     torch.testing.assert_close(seen["points"], model_points, atol=1e-6, rtol=1e-5)
 
 
+def test_group_norm_trains_one_instance() -> None:
+    """``norm: group`` for batches of one crop (BatchNorm's statistics of one sample are poor)."""
+    torch.manual_seed(0)
+    model = build_model(tiny(norm="group", rgb_width=12), C).train()  # 12 channels: gcd(8, 12) = 4 groups
+    rgb, depth, K = frames(1)
+    out = model(rgb, depth, K, torch.tensor([0]), torch.tensor([1]), boxes_mask([(10, 10, 60, 50)]), refine_iters=1)
+    (out.trans.mean() + out.seg_logits.mean() + out.refined[0][1].sum()).backward()
+    assert out.valid.tolist() == [True]
+
+
 def test_config_validation() -> None:
     with pytest.raises(ConfigError, match="fusion"):
         ModelConfig(fusion="sum")

@@ -63,7 +63,8 @@ def test_points_are_their_pixels_and_choose_addresses_their_cell(side: int, S: i
         torch.testing.assert_close(cell, rgb[0][:, v, u])
     if side == 2 * S:  # 2×2 pixels per cell: the crop holds their mean (hole and RGB ∧ mask aside)
         full = mask[0].float()
-        blocks = (rgb[0] * full).unfold(1, 2, 2).unfold(2, 2, 2)[:, y0 // 2 : (y0 + side) // 2, x0 // 2 : (x0 + side) // 2]
+        blocks = (rgb[0] * full).unfold(1, 2, 2).unfold(2, 2, 2)
+        blocks = blocks[:, y0 // 2 : (y0 + side) // 2, x0 // 2 : (x0 + side) // 2]
         mean = blocks.mean(dim=(-1, -2)).reshape(3, -1)
         keep = (row * S + col) != (2 // 2) * S + 3 // 2  # the cell with the hole is averaged with a 0
         cell = crops.rgb[0].reshape(3, -1)[:, crops.choose[0]]

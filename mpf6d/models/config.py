@@ -31,7 +31,7 @@ class ModelConfig:
         image_size: nominal input (H, W) used by benchmarks and export; the network accepts any size.
         norm: normalisation of the conv nets, "batch" (as the paper / DenseFusion) or "group"
             (GroupNorm with ``norm_groups`` groups, for tiny batches).
-        norm_groups: groups of GroupNorm when ``norm="group"``.
+        norm_groups: groups of GroupNorm when ``norm="group"`` (gcd with each layer's channels).
         rgb_mean, rgb_std: per-channel normalisation of RGB in [0, 1] (ImageNet, as DenseFusion).
 
         seg_input_downsample: the segmentation runs on the frame average-pooled by this integer factor
@@ -170,7 +170,8 @@ class ModelConfig:
             raise bad("fusion_channels", f"needs at least fusion_levels={self.fusion_levels} entries")
         if self.crop_size < 8 or self.crop_size % 4:
             raise bad("crop_size", "must be a multiple of 4, at least 8")
-        f2_stride = self.resnet_output_stride * (self.resnet2_stride if self.pyramid_resnet and self.architecture == "mpf6d" else 1)
+        pyramid = self.pyramid_resnet and self.architecture == "mpf6d"
+        f2_stride = self.resnet_output_stride * (self.resnet2_stride if pyramid else 1)
         if self.crop_size % f2_stride:
             raise bad("crop_size", f"must be a multiple of the coarsest feature stride {f2_stride}")
         if self.num_points < 1:
@@ -184,7 +185,3 @@ class ModelConfig:
             raise ConfigError("model.refine_iters_*: must be ≥ 0")
         if self.crop_margin < 0:
             raise bad("crop_margin", "must be ≥ 0")
-        if self.norm == "group":
-            widths = [self.seg_width, self.rgb_width, self.mask_width]
-            if any(w % self.norm_groups for w in widths):
-                raise bad("norm_groups", "must divide seg_width, rgb_width and mask_width")

@@ -115,7 +115,8 @@ def _axis_slots(start: Tensor, length: Tensor, S: int, jitter: Tensor) -> tuple[
     # window ≤ S px: slot c is pixel c, in cell ⌊(c + ½)·S/L⌋
     small = L <= S
     cell_small = torch.floor((c + 0.5) / step)
-    # window > S px: slot c is a pixel whose centre lies in cell c: offsets [⌈c·step − ½⌉, ⌈(c+1)·step − ½⌉)
+    # window > S px: slot c is a pixel whose centre lies in cell c,
+    # offsets [⌈c·step − ½⌉, ⌈(c+1)·step − ½⌉)
     lo = torch.ceil(c * step - 0.5)
     hi = torch.ceil((c + 1) * step - 0.5)
     off_large = lo + torch.floor(jitter * (hi - lo)).clamp_max(hi - lo - 1)
@@ -145,9 +146,12 @@ def crop_objects(rgb: Tensor, depth: Tensor, K: Tensor, masks: Tensor, mask_stri
     dev = rgb.device
     if I == 0:
         z = rgb.new_zeros
-        zl = torch.zeros(0, N, dtype=torch.long, device=dev)
-        return ObjectCrops(z(0, 3, S, S), z(0, 1, S, S), z(0, 1, S, S), z(0, 4), z(0, N, 3), zl,
-                           torch.zeros(0, N, 2, dtype=torch.long, device=dev), torch.zeros(0, dtype=torch.long, device=dev))
+
+        def zl(*shape: int) -> Tensor:
+            return torch.zeros(*shape, dtype=torch.long, device=dev)
+
+        return ObjectCrops(z(0, 3, S, S), z(0, 1, S, S), z(0, 1, S, S), z(0, 4), z(0, N, 3), zl(0, N), zl(0, N, 2),
+                           zl(0))
     rois = torch.cat([inst_frame.to(rgb.dtype)[:, None], windows.to(rgb.dtype)], dim=1)
     rgb_crop = roi_align(rgb, rois, S, 1.0, -1, True)
     depth_crop = roi_align(depth[:, None], rois, S, 1.0, -1, True)

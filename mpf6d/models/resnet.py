@@ -8,17 +8,18 @@ weights random (nothing is ever downloaded).
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 from torch import Tensor, nn
 
 
 def make_norm(kind: str, channels: int, groups: int = 8) -> nn.Module:
-    """BatchNorm2d (``kind="batch"``) or GroupNorm with ``groups`` groups (``"group"``)."""
+    """BatchNorm2d (``kind="batch"``) or GroupNorm (``"group"``) with gcd(groups, channels) groups."""
     if kind == "batch":
         return nn.BatchNorm2d(channels)
     if kind == "group":
-        return nn.GroupNorm(min(groups, channels), channels)
+        return nn.GroupNorm(math.gcd(groups, channels), channels)
     raise ValueError(f"unknown norm {kind!r}")
 
 
