@@ -88,6 +88,8 @@ def test_bop_split_choice_and_object_filter(tmp_path):
     assert ds.splits() == ["test", "train_pbr"] and ds.is_synthetic(0)
     assert [i.obj_id for i in ds.annotations(0).instances] == [2] and list(ds.models) == [2]
     assert not open_dataset(tmp_path, split="test").is_synthetic(0)
+    (tmp_path / "mpf6d_synth.json").write_text("{}")  # mpf6d synth output: every split is rendered
+    assert open_dataset(tmp_path, split="test").is_synthetic(0)
 
 
 def test_annotations_never_decode_images(tmp_path):

@@ -60,13 +60,17 @@ def test_background_pasting_changes_only_empty_background(bop):
 def test_occluder_pasting_updates_masks_labels_and_depth(bop):
     ds, _ = bop
     plain = TrainingDataset(ds, [1, 2])[2]
-    aug = TrainingDataset(ds, [1, 2], augment=True, synthetic=True, jitter=None, occluder_prob=1.0, seed=3)[2]
-    before, after = plain["inst_mask"].numpy(), aug["inst_mask"].numpy()
-    assert (after <= before).all() and after.sum() < before.sum()
-    covered = before & ~after
-    np.testing.assert_array_equal(aug["label"].numpy() > 0, after.any(0))
-    d0, d1 = plain["depth"].numpy(), aug["depth"].numpy()
-    assert (d1[covered.any(0)] < d0[covered.any(0)]).all()  # the occluder is in front
+    before, d0 = plain["inst_mask"].numpy(), plain["depth"].numpy()
+    shrunk = 0
+    for seed in range(4):
+        aug = TrainingDataset(ds, [1, 2], augment=True, synthetic=True, jitter=None, occluder_prob=1.0, seed=seed)[2]
+        after, d1 = aug["inst_mask"].numpy(), aug["depth"].numpy()
+        assert (after <= before).all()
+        shrunk += int(after.sum() < before.sum())
+        covered = (before & ~after).any(0)
+        np.testing.assert_array_equal(aug["label"].numpy() > 0, after.any(0))
+        assert (d1[covered] < d0[covered]).all()  # the occluder is in front
+    assert shrunk >= 3
 
 
 def test_augmentation_is_reproducible_per_seed(bop):

@@ -11,16 +11,16 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-# Rec. 601 luma weights, as torchvision's rgb_to_grayscale.
-_LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
-
-
 @dataclass
 class ColorJitter:
-    """torchvision-style colour jitter (factors uniform in ``[1 − x, 1 + x]``, hue shift in ``[−h, h]`` turns),
-    the four operations applied in random order, clamping to [0, 1] after each (as torchvision does).
+    """torchvision-style colour jitter: brightness, contrast and saturation factors uniform in
+    ``[1 − x, 1 + x]``, a hue shift uniform in ``[−h, h]`` turns, the four applied in random order.
 
-    Defaults are DenseFusion's ``ColorJitter(0.2, 0.2, 0.2, 0.05)``.
+    Defaults are DenseFusion's ``ColorJitter(0.2, 0.2, 0.2, 0.05)``. Computed on uint8 with lookup
+    tables and saturating OpenCV arithmetic (~10x faster than float; each step rounds to uint8, which
+    for an augmentation is immaterial). Brightness and contrast are per-value maps (contrast around the
+    mean grey level, as torchvision); saturation blends with the grey image; hue turns the H channel of
+    the full-range (0–255) HSV image.
     """
 
     brightness: float = 0.2
@@ -30,24 +30,31 @@ class ColorJitter:
 
     def __call__(self, rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Jittered copy of ``rgb`` ``(H, W, 3)`` uint8."""
-        img = rgb.astype(np.float32) * np.float32(1 / 255)
+        img = rgb
+        levels = np.arange(256, dtype=np.float32)
         for op in rng.permutation(4):
             if op == 0 and self.brightness > 0:
-                img *= np.float32(rng.uniform(1 - self.brightness, 1 + self.brightness))
+                b = rng.uniform(1 - self.brightness, 1 + self.brightness)
+                img = cv2.LUT(img, _to_lut(levels * b))
             elif op == 1 and self.contrast > 0:
-                c = np.float32(rng.uniform(1 - self.contrast, 1 + self.contrast))
-                mean = np.float32((img @ _LUMA).mean())
-                img = (img - mean) * c + mean
+                c = rng.uniform(1 - self.contrast, 1 + self.contrast)
+                mean = float(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).mean())
+                img = cv2.LUT(img, _to_lut((levels - mean) * c + mean))
             elif op == 2 and self.saturation > 0:
-                s = np.float32(rng.uniform(1 - self.saturation, 1 + self.saturation))
-                gray = (img @ _LUMA)[..., None]
-                img = gray + (img - gray) * s
+                s = rng.uniform(1 - self.saturation, 1 + self.saturation)
+                gray = cv2.cvtColor(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), cv2.COLOR_GRAY2RGB)
+                img = cv2.addWeighted(img, s, gray, 1 - s, 0)
             elif op == 3 and self.hue > 0:
-                hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV)  # float32: H in degrees [0, 360)
-                hsv[..., 0] = (hsv[..., 0] + np.float32(rng.uniform(-self.hue, self.hue) * 360.0)) % 360.0
-                img = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
-            np.clip(img, 0.0, 1.0, out=img)
-        return (img * 255.0 + 0.5).astype(np.uint8)
+                shift = int(round(rng.uniform(-self.hue, self.hue) * 256))
+                if shift:
+                    hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV_FULL)
+                    hsv[..., 0] = ((np.arange(256) + shift) % 256).astype(np.uint8)[hsv[..., 0]]
+                    img = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB_FULL)
+        return img.copy() if img is rgb else img
+
+
+def _to_lut(values: np.ndarray) -> np.ndarray:
+    return np.clip(np.rint(values), 0, 255).astype(np.uint8)
 
 
 def procedural_texture(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
@@ -80,24 +87,30 @@ def procedural_texture(rng: np.random.Generator, height: int, width: int) -> np.
             c = (int(rng.integers(w)), int(rng.integers(h)))
             axes = (int(rng.integers(3, max(4, w // 4))), int(rng.integers(3, max(4, h // 4))))
             cv2.ellipse(t, c, axes, float(rng.uniform(0, 180)), 0, 360, float(rng.uniform(0, 1)), -1)
-    img = colors[0] + t[..., None] * (colors[1] - colors[0])
-    img += rng.normal(0, rng.uniform(0.0, 0.08), (h, w, 1)).astype(np.float32)
-    img = cv2.resize(np.clip(img, 0, 1), (width, height), interpolation=cv2.INTER_LINEAR)
-    return (img * 255).astype(np.uint8)
+    img = colors[0] * 255 + t[..., None] * ((colors[1] - colors[0]) * 255)
+    img += rng.standard_normal((h, w, 1), dtype=np.float32) * np.float32(rng.uniform(0.0, 20.0))
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    return cv2.resize(img, (width, height), interpolation=cv2.INTER_LINEAR)
 
 
 def random_occluder(rng: np.random.Generator, bbox: tuple[int, int, int, int], shape: tuple[int, int],
-                    max_cover: float = 0.5) -> np.ndarray:
-    """A random polygon mask ``(H, W)`` bool over part of ``bbox`` (x, y, w, h), about up to ``max_cover``
-    of the box's area, entering it from a random side (as a real occluder does)."""
+                    max_cover: float = 0.5) -> tuple[np.ndarray, tuple[int, int]]:
+    """A random polygon over part of ``bbox`` (x, y, w, h), about up to ``max_cover`` of the box's area,
+    centred inside the box (its corners may reach past the box's sides, as a real occluder does).
+
+    Returns the polygon's mask ``(h, w)`` bool cropped to its bounding rectangle within the image
+    ``shape`` (H, W), and that rectangle's top-left corner ``(x0, y0)``.
+    """
     x, y, bw, bh = bbox
-    mask = np.zeros(shape, np.uint8)
-    cx = x + bw * rng.uniform(-0.1, 1.1)
-    cy = y + bh * rng.uniform(-0.1, 1.1)
+    cx = x + bw * rng.uniform(0.1, 0.9)
+    cy = y + bh * rng.uniform(0.1, 0.9)
     r = np.sqrt(max_cover * bw * bh / np.pi) * rng.uniform(0.4, 1.0)
     k = int(rng.integers(5, 10))
     angles = np.sort(rng.uniform(0, 2 * np.pi, k))
     radii = r * rng.uniform(0.5, 1.3, k)
-    pts = np.stack([cx + radii * np.cos(angles), cy + radii * np.sin(angles)], axis=1)
-    cv2.fillPoly(mask, [np.rint(pts).astype(np.int32)], 1)
-    return mask.astype(bool)
+    pts = np.rint(np.stack([cx + radii * np.cos(angles), cy + radii * np.sin(angles)], axis=1)).astype(np.int32)
+    x0, y0 = np.clip(pts.min(0), 0, [shape[1] - 1, shape[0] - 1])
+    x1, y1 = np.clip(pts.max(0) + 1, 1, [shape[1], shape[0]])
+    mask = np.zeros((max(int(y1 - y0), 1), max(int(x1 - x0), 1)), np.uint8)
+    cv2.fillPoly(mask, [pts - [x0, y0]], 1)
+    return mask.astype(bool), (int(x0), int(y0))

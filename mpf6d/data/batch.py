@@ -5,6 +5,7 @@ from dataclasses import dataclass, fields
 
 import torch
 from torch import Tensor
+from torch.utils.data import default_collate
 
 from mpf6d.errors import DataError
 
@@ -83,7 +84,8 @@ def collate_frames(samples: list[dict]) -> FrameBatch:
                 f"frames of one batch must have the same size: frame (scene {int(s['scene_id'])}, image "
                 f"{int(s['im_id'])}) is {s['depth'].shape[1]}x{s['depth'].shape[0]}, the first is {size[1]}x{size[0]}"
             )
-    out = {k: torch.stack([s[k] for s in samples]) for k in FRAME_KEYS}
+    # default_collate stacks straight into shared memory inside a DataLoader worker (one copy less).
+    out = {k: default_collate([s[k] for s in samples]) for k in FRAME_KEYS}
     for k in INSTANCE_KEYS:
         out[k] = torch.cat([s[k] for s in samples])
     out["inst_frame"] = torch.cat(

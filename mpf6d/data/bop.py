@@ -30,8 +30,10 @@ from mpf6d.errors import DataError
 MM = 1e-3  # metres per millimetre
 # Model folders in order of preference (T-LESS has no plain models/; BOP ships models_eval for scoring).
 MODEL_DIRS = ("models", "models_cad", "models_eval", "models_reconst", "models_fine")
-# Split-name fragments of rendered data (BOP's train_pbr / train_synt, mpf6d synth output).
-SYNTHETIC_SPLIT_MARKERS = ("pbr", "synt", "synth")
+# Rendered data: split names containing these (BOP's train_pbr / train_synt) ...
+SYNTHETIC_SPLIT_MARKERS = ("pbr", "synt")
+# ... or every split of a dataset root holding one of these files (mpf6d.render.synth.MANIFEST).
+SYNTHETIC_MARKER_FILES = ("mpf6d_synth.json",)
 _IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif")
 
 
@@ -105,6 +107,9 @@ class BopDataset(PoseDataset):
             self._cameras[scene_id] = cams
             self._frames.extend((scene_id, im_id) for im_id in sorted(cams))
         self._image_ext: dict[tuple[int, str], str] = {}
+        self._synthetic = any(m in split.lower() for m in SYNTHETIC_SPLIT_MARKERS) or any(
+            (root / f).is_file() for f in SYNTHETIC_MARKER_FILES
+        )
         self._gt_cache: dict[int, _SceneGT] = {}
         self._diameters: dict[int, float] = {}  # only for models without a models_info diameter
 
@@ -114,7 +119,7 @@ class BopDataset(PoseDataset):
         return find_splits(Path(path))
 
     def is_synthetic(self, index: int) -> bool:
-        return any(m in self.split.lower() for m in SYNTHETIC_SPLIT_MARKERS)
+        return self._synthetic
 
     def scene_dir(self, scene_id: int) -> Path:
         return self.split_dir / f"{scene_id:06d}"

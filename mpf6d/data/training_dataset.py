@@ -174,7 +174,7 @@ class TrainingDataset(Dataset):
             empty &= ~inst.mask
         if empty.any():
             rgb = frame.rgb.copy()
-            rgb[empty] = self._texture(rng, *empty.shape)[empty]
+            np.copyto(rgb, self._texture(rng, *empty.shape), where=empty[..., None])
             frame.rgb = rgb
 
     def _paste_occluder(self, frame: Frame, rng: np.random.Generator) -> None:
@@ -182,15 +182,17 @@ class TrainingDataset(Dataset):
         if not visible:
             return
         target = visible[int(rng.integers(len(visible)))]
-        region = random_occluder(rng, mask_bbox(target.mask), target.mask.shape)
+        region, (x0, y0) = random_occluder(rng, mask_bbox(target.mask), target.mask.shape)
+        if not region.any():
+            return
+        h, w = region.shape
         z = float(target.t[2]) - rng.uniform(*OCCLUDER_DEPTH_OFFSET_M)
-        rgb = frame.rgb.copy()
-        rgb[region] = self._texture(rng, *region.shape)[region]
-        depth = frame.depth.copy()
-        depth[region] = max(z, 0.0)  # an occluder at or behind the camera: missing depth
+        rgb, depth = frame.rgb.copy(), frame.depth.copy()
+        np.copyto(rgb[y0 : y0 + h, x0 : x0 + w], self._texture(rng, h, w), where=region[..., None])
+        depth[y0 : y0 + h, x0 : x0 + w][region] = max(z, 0.0)  # at or behind the camera: missing depth
         frame.rgb, frame.depth = rgb, depth
         for inst in frame.instances:
-            inst.mask = inst.mask & ~region
+            inst.mask[y0 : y0 + h, x0 : x0 + w] &= ~region
 
     # -- tensors --------------------------------------------------------------------------------------
     def _to_tensors(self, frame: Frame, index: int) -> dict:
