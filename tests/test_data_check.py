@@ -29,6 +29,15 @@ def test_consistent_bop_passes(tmp_path, capfd):
     assert r["models"]["2"]["symmetric"] and not r["models"]["1"]["symmetric"]
 
 
+def test_occluded_objects_pass_with_visible_masks(tmp_path, capfd):
+    write_bop(tmp_path, occluded=True)
+    rc, r, _ = check_json(tmp_path, capfd)
+    hit2 = r["per_object"]["2"]["mask_hit_fraction"]
+    assert rc == 0 and r["problems"] == []
+    assert 0.7 <= hit2 < 0.9 and r["per_object"]["1"]["mask_hit_fraction"] >= 0.9  # 2 is partly hidden by 1
+    assert r["median_depth_residual_m"] < 0.01
+
+
 def test_depth_scaled_by_1000_is_flagged(tmp_path, capfd):
     write_bop(tmp_path, depth_scale_written=100.0)  # PNGs are in 0.1 mm, the file claims 100 mm
     rc, r, _ = check_json(tmp_path, capfd)

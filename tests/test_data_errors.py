@@ -104,6 +104,15 @@ def test_unknown_obj_id_bop(bop, capfd):
     assert "scene_gt.json: image 1 names obj_id 7, which has no model" in line
 
 
+def test_malformed_gt_entry(bop, capfd):
+    p = bop / SCENE / "scene_gt.json"
+    gt = json.loads(p.read_text())
+    gt["1"][1]["cam_R_m2c"] = gt["1"][1]["cam_R_m2c"][:8]
+    p.write_text(json.dumps(gt))
+    line = run_check_fails(bop, capfd)
+    assert "scene_gt.json: malformed instance 1 of image 1 (needs obj_id, cam_R_m2c[9], cam_t_m2c[3])" in line
+
+
 def test_unknown_obj_id_ycbv(tmp_path, capfd):
     write_ycbv(tmp_path)
     meta = tmp_path / "data" / "0001" / "000001-meta.mat"
@@ -126,11 +135,11 @@ def test_mm_m_mix_ycbv_points_in_mm(tmp_path, capfd):
     assert "meta.mat: obj_id 2 is" in line and "mm and m are mixed" in line
 
 
-def test_mm_m_mix_mesh_in_metres_info_in_mm(tmp_path):
+def test_mm_m_mix_mesh_in_metres_info_in_mm(tmp_path, capfd):
     root = tmp_path / "Linemod_preprocessed"
     write_linemod(root, mm_models=False)
-    with pytest.raises(DataError, match=r"obj_01.ply: model size .* mm and m are mixed"):
-        open_dataset(root, split="test").models
+    line = run_check_fails(root, capfd, "--split", "test")
+    assert "obj_01.ply: model size" in line and "disagrees with models_info.yml" in line and "mixed" in line
 
 
 def test_python_api_raises_data_error_one_line(tmp_path):

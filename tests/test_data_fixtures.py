@@ -121,22 +121,25 @@ HALVES = {1: np.array([0.05, 0.03, 0.02]), 2: np.array([0.04, 0.025, 0.03])}
 SMALL_K = np.array([[200.0, 0, 80.0], [0, 200.0, 60.0], [0, 0, 1]])
 
 
-def bop_scene_boxes(im_id: int) -> list[Box]:
-    """Deterministic, well separated poses of objects 1 and 2 for image ``im_id``."""
+def bop_scene_boxes(im_id: int, occluded: bool = False) -> list[Box]:
+    """Deterministic poses of objects 1 and 2 for image ``im_id``: well separated, or (``occluded``)
+    with object 1 in front of part of object 2."""
+    x1, x2, z2 = (-0.02, 0.05, 0.75) if occluded else (-0.08, 0.08, 0.6)
     return [
-        Box(1, HALVES[1], rotation([1, 2, 0.5], 50 + 17 * im_id), np.array([-0.08, 0.01 * im_id, 0.55])),
-        Box(2, HALVES[2], rotation([0.3, -1, 1], 70 + 23 * im_id), np.array([0.08, -0.02, 0.6 + 0.01 * im_id])),
+        Box(1, HALVES[1], rotation([1, 2, 0.5], 50 + 17 * im_id), np.array([x1, 0.01 * im_id, 0.55])),
+        Box(2, HALVES[2], rotation([0.3, -1, 1], 70 + 23 * im_id), np.array([x2, -0.02, z2 + 0.01 * im_id])),
     ]
 
 
 def write_bop(root: Path, n_images: int = 3, split: str = "test", depth_scale: float = 0.1,
               transpose_R: bool = False, depth_scale_written: float | None = None, t_unit_mm: bool = True,
-              binary_ply: bool = False) -> dict:
+              binary_ply: bool = False, occluded: bool = False) -> dict:
     """A BOP dataset at ``root`` with one scene of ``n_images`` 160x120 frames of objects 1 and 2.
 
     Returns ``{im_id: [Box, ...]}`` (the true poses). ``transpose_R`` writes R column-major;
     ``depth_scale_written`` writes a different depth_scale than the one used to encode the PNGs;
-    ``t_unit_mm=False`` writes translations in metres (a mm/m mix).
+    ``t_unit_mm=False`` writes translations in metres (a mm/m mix); ``occluded`` puts object 1 in front
+    of part of object 2.
     """
     models = root / "models"
     models.mkdir(parents=True, exist_ok=True)
@@ -156,7 +159,7 @@ def write_bop(root: Path, n_images: int = 3, split: str = "test", depth_scale: f
     scene = root / split / "000001"
     cams, gts, infos, truth = {}, {}, {}, {}
     for im_id in range(n_images):
-        boxes = bop_scene_boxes(im_id)
+        boxes = bop_scene_boxes(im_id, occluded)
         truth[im_id] = boxes
         depth, index, full = render(boxes, SMALL_K, 160, 120)
         stem = f"{im_id:06d}"

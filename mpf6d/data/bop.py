@@ -24,7 +24,7 @@ from mpf6d.data.dataset import PoseDataset, choose_split, mask_bbox
 from mpf6d.data.io import read_depth, read_json, read_mask, read_rgb, require_dir
 from mpf6d.data.ply import read_ply_vertices
 from mpf6d.data.types import Frame, Instance, ObjectModel
-from mpf6d.data.units import check_extent_units, check_translation_units, model_diameter
+from mpf6d.data.units import check_extent_units, check_translations_units, model_diameter
 from mpf6d.errors import DataError
 
 MM = 1e-3  # metres per millimetre
@@ -185,32 +185,32 @@ class BopDataset(PoseDataset):
         info = read_json(info_path) if info_path.is_file() else {}
         if not isinstance(gt, dict) or not isinstance(info, dict):
             raise DataError("expected a mapping from im_id to a list of instances", gt_path)
+        # All instances of the scene at once: one numpy conversion instead of one per instance.
+        flat = [(key, gt_idx, e) for key, entries in gt.items() for gt_idx, e in enumerate(entries)]
+        try:
+            obj_ids = np.array([int(e["obj_id"]) for _, _, e in flat], dtype=np.int64)
+            R = np.array([e["cam_R_m2c"] for _, _, e in flat], dtype=np.float64).reshape(len(flat), 3, 3)
+            t = np.array([e["cam_t_m2c"] for _, _, e in flat], dtype=np.float64).reshape(len(flat), 3) * MM
+        except (KeyError, TypeError, ValueError):
+            raise DataError(f"malformed instance {_first_malformed(flat)} "
+                            "(needs obj_id, cam_R_m2c[9], cam_t_m2c[3])", gt_path) from None
         known = set(self._model_files) | set(self._model_info)
-        out: dict[int, list[Instance]] = {}
-        for key, entries in gt.items():
-            infos = info.get(key, [])
-            insts = []
-            for gt_idx, e in enumerate(entries):
-                try:
-                    obj_id = int(e["obj_id"])
-                    R = np.asarray(e["cam_R_m2c"], dtype=np.float64).reshape(3, 3)
-                    t = np.asarray(e["cam_t_m2c"], dtype=np.float64).reshape(3) * MM
-                except (KeyError, TypeError, ValueError):
-                    raise DataError(f"malformed instance {gt_idx} of image {key} "
-                                    "(needs obj_id, cam_R_m2c[9], cam_t_m2c[3])", gt_path) from None
-                if obj_id not in known:
-                    raise DataError(f"image {key} names obj_id {obj_id}, which has no model in "
-                                    f"{self.models_dir}", gt_path)
-                check_translation_units(t, self._diameter(obj_id), obj_id, gt_path, "mm", "mm")
-                bbox, visib = None, None
-                if gt_idx < len(infos):
-                    rec = infos[gt_idx]
-                    if "bbox_visib" in rec:
-                        bbox = tuple(int(v) for v in rec["bbox_visib"])
-                    if "visib_fract" in rec:
-                        visib = float(rec["visib_fract"])
-                insts.append(Instance(obj_id, R, t, None, bbox, visib, gt_idx))
-            out[int(key)] = insts
+        for obj_id in set(obj_ids.tolist()) - known:
+            key = next(k for k, _, e in flat if int(e["obj_id"]) == obj_id)
+            raise DataError(f"image {key} names obj_id {obj_id}, which has no model in {self.models_dir}", gt_path)
+        diameters = {o: self._diameter(o) for o in set(obj_ids.tolist())}
+        check_translations_units(t, np.array([diameters[o] for o in obj_ids.tolist()]), obj_ids, gt_path, "mm", "mm")
+        out: dict[int, list[Instance]] = {int(key): [] for key in gt}
+        for k, (key, gt_idx, _) in enumerate(flat):
+            bbox, visib = None, None
+            infos = info.get(key, ())
+            if gt_idx < len(infos):
+                rec = infos[gt_idx]
+                if "bbox_visib" in rec:
+                    bbox = tuple(int(v) for v in rec["bbox_visib"])
+                if "visib_fract" in rec:
+                    visib = float(rec["visib_fract"])
+            out[int(key)].append(Instance(int(obj_ids[k]), R[k], t[k], None, bbox, visib, gt_idx))
         return _SceneGT(out)
 
     def _diameter(self, obj_id: int) -> float:
@@ -302,3 +302,15 @@ class BopDataset(PoseDataset):
             mesh_path=str(ply),
             colors=verts.colors,
         )
+
+
+def _first_malformed(flat: list[tuple[str, int, dict]]) -> str:
+    """'G of image K' for the first ground-truth entry that is not well formed."""
+    for key, gt_idx, e in flat:
+        try:
+            int(e["obj_id"])
+            if np.asarray(e["cam_R_m2c"], dtype=np.float64).size != 9 or np.asarray(e["cam_t_m2c"]).size != 3:
+                raise ValueError
+        except (KeyError, TypeError, ValueError):
+            return f"{gt_idx} of image {key}"
+    return "?"

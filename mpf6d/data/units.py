@@ -75,3 +75,16 @@ def check_translation_units(
             f"{t_unit} and models in {model_unit})",
             where,
         )
+
+
+def check_translations_units(
+    t_m: np.ndarray, diameters_m: np.ndarray, obj_ids: np.ndarray, where: Path, t_unit: str, model_unit: str
+) -> None:
+    """:func:`check_translation_units` on many poses at once: ``t_m`` ``(N, 3)``, ``diameters_m`` ``(N,)``."""
+    if len(t_m) == 0:
+        return
+    ratio = np.linalg.norm(t_m, axis=1) / np.where(diameters_m > 0, diameters_m, np.inf)
+    bad = (diameters_m > 0) & ((ratio < MIN_DISTANCE_PER_DIAMETER) | (ratio > MAX_DISTANCE_PER_DIAMETER))
+    if bad.any():
+        k = int(np.argmax(bad))
+        check_translation_units(t_m[k], float(diameters_m[k]), int(obj_ids[k]), where, t_unit, model_unit)
