@@ -89,13 +89,13 @@ class OnnxBackend:
         self.inputs = {k: [i.name for i in s.get_inputs()] for k, s in self.sessions.items()}
         self.device = torch.device("cpu")
 
-    def _run(self, stage: str, named: dict[str, Tensor]) -> list[Tensor]:
+    def _run(self, stage: str, named: dict[str, Tensor], outputs: list[str] | None = None) -> list[Tensor]:
         # Feed by name: an exporter may drop an input the graph does not use (DenseFusion's mask crop).
         feeds = {name: np.ascontiguousarray(named[name].detach().cpu().numpy()) for name in self.inputs[stage]}
-        return [torch.from_numpy(o) for o in self.sessions[stage].run(None, feeds)]
+        return [torch.from_numpy(o) for o in self.sessions[stage].run(outputs, feeds)]
 
     def segment(self, rgb: Tensor) -> Tensor:
-        return self._run("segmentation", {"rgb": rgb})[0]
+        return self._run("segmentation", {"rgb": rgb}, ["label"])[0]  # the logits are for the export check
 
     def features(self, rgb: Tensor, mask: Tensor, points: Tensor, choose: Tensor) -> tuple[Tensor, ...]:
         return tuple(self._run("features", {"rgb": rgb, "mask": mask, "points": points, "choose": choose}))

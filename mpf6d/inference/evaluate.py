@@ -71,7 +71,7 @@ def evaluate(est: Any, dataset: Any, protocol: str, out: str | Path, *, max_fram
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(indices), unit="frame", desc="eval", dynamic_ncols=True)
+        bar = tqdm(total=len(indices), unit="frame", desc="eval", dynamic_ncols=True, disable=None)  # off when not a TTY
     estimates: list[PoseEstimate] = []
     times: list[float] = []
     written: list[Path] = []
@@ -124,6 +124,6 @@ def evaluate(est: Any, dataset: Any, protocol: str, out: str | Path, *, max_fram
     if written:
         extra.append(("Overlays", "\n\n".join(f"![{p.stem}](overlays/{p.name})" for p in written)
                       + "\n\nGreen dots: model points under the estimated pose; box and axes of the estimate."))
-    title = f"MPF6D evaluation on {dataset.format} split {dataset.split}"
+    title = f"MPF6D evaluation on {Path(dataset.path).name} ({dataset.format}), split {dataset.split}"
     files = write_report(metrics, out, result.errors, title=title, extra_sections=extra)
     return EvalRun(metrics, csv_path, files, written, len(indices), total)

@@ -166,7 +166,7 @@ def predict_to_folder(
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=total, unit="frame", desc="predict", dynamic_ncols=True)
+        bar = tqdm(total=total, unit="frame", desc="predict", dynamic_ncols=True, disable=None)  # off when not a TTY
     estimates: list[PoseEstimate] = []
     n_frames = n_dets = 0
     spent = 0.0

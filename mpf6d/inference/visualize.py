@@ -1,8 +1,8 @@
 """Overlays of estimated poses on the colour image (OpenCV drawing, RGB order in and out).
 
 For each pose: the object's model points projected with the estimated pose as **green dots** (as in the
-paper's qualitative figure), its 3D model box in the object's colour, its axes (x red, y green, z blue,
-half the object's diameter long) and a label ``name 0.93`` (confidence).
+paper's qualitative figure; drawn last, on top), its 3D model box in the object's colour, its axes (x red,
+y green, z blue, half the object's diameter long) and a label ``name 0.93`` (confidence).
 """
 from __future__ import annotations
 
@@ -95,14 +95,6 @@ def draw_poses(
         anchor = None
         if model is not None:
             pts = np.asarray(model.points, dtype=np.float64)
-            uv, front = _project(subsample_points(pts, max_points), p.R, p.t, K)
-            ui = np.round(uv[front]).astype(np.int64)
-            inside = (ui[:, 0] >= 0) & (ui[:, 0] < W) & (ui[:, 1] >= 0) & (ui[:, 1] < H)
-            ui = ui[inside]
-            img[ui[:, 1], ui[:, 0]] = GREEN
-            for du, dv in ((1, 0), (0, 1), (1, 1)):  # 2x2 dots: visible on a 640x480 image
-                uu, vv = np.clip(ui[:, 0] + du, 0, W - 1), np.clip(ui[:, 1] + dv, 0, H - 1)
-                img[vv, uu] = GREEN
             corners_uv, corners_front = _project(box_corners(pts), p.R, p.t, K)
             if show_box and corners_front.all():
                 c = np.round(corners_uv).astype(np.int64)
@@ -129,6 +121,16 @@ def draw_poses(
             y = int(np.clip(anchor[1] - 4, th + 2, H - 2))
             cv2.rectangle(img, (x, y - th - 2), (x + tw + 2, y + base - 1), (0, 0, 0), -1)
             cv2.putText(img, label, (x + 1, y - 1), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
+    # The model points last, on top of boxes, axes and labels: they are what shows the pose's quality.
+    for p in poses:
+        model = models.get(int(p.obj_id))
+        if model is None:
+            continue
+        uv, front = _project(subsample_points(np.asarray(model.points, dtype=np.float64), max_points), p.R, p.t, K)
+        ui = np.round(uv[front]).astype(np.int64)
+        ui = ui[(ui[:, 0] >= 0) & (ui[:, 0] < W) & (ui[:, 1] >= 0) & (ui[:, 1] < H)]
+        for du, dv in ((1, 0), (0, 1), (1, 1), (0, 0)):  # 2×2 dots, visible at 640×480
+            img[np.clip(ui[:, 1] + dv, 0, H - 1), np.clip(ui[:, 0] + du, 0, W - 1)] = GREEN
     return img
 
 

@@ -1,0 +1,56 @@
+"""`mpf6d eval`: estimator over a split → BOP CSV with times → the evaluation library's metrics and report."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from inference_data import one_torch_thread, synth_dataset, trained_checkpoint  # noqa: F401
+from mpf6d.cli.main import main
+from mpf6d.evaluation.bop_csv import read_bop_results
+
+
+def test_eval_writes_csv_metrics_report_curves_and_overlays(tmp_path, capsys):
+    data, ckpt = synth_dataset(), trained_checkpoint()
+    out = tmp_path / "eval"
+    assert main(["eval", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--protocol", "linemod",
+                 "--out", str(out), "--overlays", "1"]) == 0
+    printed = capsys.readouterr().out
+    assert "protocol: linemod" in printed and "2 frames" in printed
+    csv = out / "mpf6d_synth-test.csv"
+    rows = read_bop_results(csv)
+    assert rows and all(r.time > 0 for r in rows)
+    assert len({(r.scene_id, r.im_id, r.time) for r in rows}) == len({(r.scene_id, r.im_id) for r in rows})
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["protocol"] == "linemod" and metrics["dataset"]["frames"] == 2
+    assert metrics["timing"]["frames_per_s"] > 0 and metrics["estimator"]["backend"] == "torch"
+    for name in ("report.md", "curve_adds.png", "curve_add_s.png", "overlays/000000_000000.png"):
+        assert (out / name).is_file(), name
+    report = (out / "report.md").read_text()
+    assert "ADD(-S) < 0.1d (%)" in report and "overlays/000000_000000.png" in report and "## Timing" in report
+
+    # the same numbers as scoring the CSV with `mpf6d score`
+    assert main(["score", "--data", str(data), "--split", "test", "--results", str(csv), "--protocol", "linemod",
+                 "--json"]) == 0
+    scored = json.loads(capsys.readouterr().out)
+    assert scored["objects"].keys() == metrics["objects"].keys()
+    for obj, d in scored["objects"].items():
+        for key, value in d.items():
+            if isinstance(value, float):
+                assert metrics["objects"][obj][key] == pytest.approx(value, rel=1e-9), (obj, key)
+
+
+def test_eval_ycbv_protocol_on_a_subset_and_bad_input(tmp_path, capsys):
+    data, ckpt = synth_dataset(), trained_checkpoint()
+    out = tmp_path / "ycbv"
+    assert main(["eval", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--protocol", "ycbv",
+                 "--out", str(out), "--max-frames", "1", "--overlays", "0", "--json"]) == 0
+    metrics = json.loads(capsys.readouterr().out)
+    assert metrics["dataset"]["frames"] == 1 and "auc_adds" in metrics["all"]
+    assert not (out / "overlays").exists()
+    assert main(["eval", "--checkpoint", str(ckpt), "--data", str(data), "--split", "nosuch", "--protocol", "ycbv",
+                 "--out", str(out)]) == 2
+    assert "no split 'nosuch'" in capsys.readouterr().err
+    assert main(["eval", "--checkpoint", str(tmp_path / "missing.pt"), "--data", str(data), "--split", "test",
+                 "--protocol", "linemod", "--out", str(out)]) == 2
+    assert "checkpoint not found" in capsys.readouterr().err

@@ -1,0 +1,85 @@
+"""`mpf6d export` (ONNX graphs of the network stages) and the onnxruntime backend of the Estimator."""
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+from inference_data import calibrated_model, model_config_dict, one_torch_thread, synth_dataset, tiny_model_config  # noqa: F401
+from inference_data import trained_checkpoint
+from mpf6d.cli.main import main
+from mpf6d.data import open_dataset
+from mpf6d.errors import Mpf6dError
+from mpf6d.inference import Estimator
+from mpf6d.inference.export import export_onnx, read_manifest
+from mpf6d.inference.predict import read_poses_json
+
+
+def test_export_matches_pytorch_and_onnxruntime_predicts_the_same_poses(tmp_path, capsys):
+    ckpt = trained_checkpoint()
+    out = tmp_path / "model.onnx"
+    assert main(["export", "--checkpoint", str(ckpt), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    diffs = {m[0]: float(m[1]) for m in re.findall(r"^(\w+)\s+\S+\s+max abs diff vs PyTorch (\S+)", printed, re.M)}
+    assert set(diffs) == {"segmentation", "features", "fusion_heads", "refinement"}
+    assert max(diffs.values()) < 1e-4, printed
+    manifest = read_manifest(tmp_path / "model.json")
+    assert all(p.is_file() for p in manifest["files"].values())
+    assert manifest["max_abs_diff"] == pytest.approx(diffs, rel=1e-2, abs=1e-9)
+
+    ds = open_dataset(synth_dataset(), "test")
+    torch_est = Estimator.from_checkpoint(ckpt, device="cpu")
+    ort_est = Estimator.from_checkpoint(ckpt, backend="onnxruntime", onnx=tmp_path / "model.json", threads=1)
+    assert ort_est.backend == "onnxruntime" and ort_est.objects.keys() == torch_est.objects.keys()
+    n = 0
+    for i in range(len(ds)):
+        f = ds[i]
+        a, b = torch_est.predict(f.rgb, f.depth, f.K), ort_est.predict(f.rgb, f.depth, f.K)
+        assert [p.obj_id for p in a] == [p.obj_id for p in b]
+        for p, q in zip(a, b):
+            assert np.abs(p.R - q.R).max() < 1e-4 and np.abs(p.t - q.t).max() < 1e-4
+            assert abs(p.confidence - q.confidence) < 1e-4 and np.array_equal(p.mask, q.mask)
+            n += 1
+    assert n > 0
+
+    # the CLI on the onnxruntime backend
+    pred = tmp_path / "pred"
+    assert main(["predict", "--checkpoint", str(ckpt), "--backend", "onnxruntime", "--onnx", str(tmp_path / "model.json"),
+                 "--data", str(synth_dataset()), "--split", "test", "--out", str(pred), "--no-overlay"]) == 0
+    poses = read_poses_json(pred / "000000_000000" / "poses.json")
+    f = ds[0]
+    ref = torch_est.predict(f.rgb, f.depth, f.K)
+    assert [p["obj_id"] for p in poses] == [p.obj_id for p in ref]
+
+    # a bundle from another checkpoint is refused
+    doc = json.loads((tmp_path / "model.json").read_text())
+    doc["obj_ids"] = doc["obj_ids"][::-1]
+    (tmp_path / "other.json").write_text(json.dumps(doc))
+    for s, name in doc["stages"].items():
+        (tmp_path / f"other.{s}.onnx").write_bytes((tmp_path / name).read_bytes())
+    doc["stages"] = {s: f"other.{s}.onnx" for s in doc["stages"]}
+    (tmp_path / "other.json").write_text(json.dumps(doc))
+    with pytest.raises(Mpf6dError, match="was not exported from this checkpoint"):
+        Estimator.from_checkpoint(ckpt, backend="onnxruntime", onnx=tmp_path / "other.json")
+    with pytest.raises(Mpf6dError, match="ONNX manifest not found"):
+        Estimator.from_onnx(tmp_path / "missing.json")
+
+
+@pytest.mark.slow
+def test_densefusion_export_falls_back_to_the_dynamo_exporter(tmp_path):
+    cfg = tiny_model_config("densefusion")
+    model = calibrated_model(cfg, 2)
+    res = export_onnx(model, tmp_path / "df.onnx", config={"name": "tiny", "model": model_config_dict(cfg)},
+                      obj_ids=[1, 2], objects=[])
+    assert res.worst_relative < 1e-4, (res.max_abs_diff, res.output_scale)
+    est = Estimator.from_onnx(res.manifest)
+    ref = Estimator.from_model(model, [1, 2], device="cpu")
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (96, 128, 3), dtype=np.uint8)
+    depth = np.full((96, 128), 0.5, np.float32)
+    K = np.array([[100.0, 0, 64], [0, 100.0, 48], [0, 0, 1]])
+    a, b = ref.predict(rgb, depth, K), est.predict(rgb, depth, K)
+    assert [p.obj_id for p in a] == [p.obj_id for p in b]
+    assert all(np.abs(p.t - q.t).max() < 1e-4 for p, q in zip(a, b))

@@ -1,0 +1,44 @@
+"""`mpf6d bench`: per-stage latency JSON with K objects' work for random weights."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from inference_data import one_torch_thread  # noqa: F401
+from mpf6d.cli.main import main
+from mpf6d.inference.bench import OBJECT_PX, object_label_map
+from train_fast import FAST
+
+TINY = [o for o in FAST if o.startswith("model.")] + ["model.mask_min_pixels=20"]
+KEYS = {"config", "device", "threads", "backend", "stages_ms", "total_ms_median", "total_ms_p90", "fps",
+        "peak_memory_mb"}
+
+
+def test_label_map_has_k_objects_of_a_linemod_box_each():
+    label = object_label_map(3, 13, (480, 640), stride=4)
+    assert label.shape == (1, 120, 160)
+    for c in (1, 2, 3):
+        assert int((label == c).sum()) == (OBJECT_PX // 4) ** 2
+    with pytest.raises(Exception, match="exceeds the network's 2 classes"):
+        object_label_map(3, 2, (480, 640), stride=1)
+
+
+@pytest.mark.parametrize("backend", ["torch", pytest.param("onnxruntime", marks=pytest.mark.slow)])
+def test_bench_json(backend, capsys):
+    argv = ["bench", "--config", "small", "--set", *TINY, "--image-size", "96x128", "--frames", "2",
+            "--warmup", "1", "--objects", "2", "--backend", backend, "--threads", "1", "--json"]
+    assert main(argv) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert KEYS <= set(res)
+    assert res["config"] == "small" and res["backend"] == backend and res["threads"] == 1
+    assert set(res["stages_ms"]) == {"segmentation", "mask_crop", "features", "fusion_heads", "refinement"}
+    assert all(v >= 0 for v in res["stages_ms"].values())
+    assert res["total_ms_median"] >= 0.9 * sum(res["stages_ms"].values()) - 1.0
+    assert res["total_ms_p90"] >= res["total_ms_median"] and res["fps"] == pytest.approx(1000 / res["total_ms_median"])
+    assert res["posed_objects"] == 2 and res["peak_memory_mb"] > 0
+    assert res["refine_iters"] == 4  # small's refine_iters_eval
+    assert main(["bench", "--config", "small", "--set", *TINY, "--image-size", "96x128", "--frames", "0"]) == 2
+    assert "need frames ≥ 1" in capsys.readouterr().err
+    assert main(["bench", "--config", "nosuch"]) == 2
+    assert "config 'nosuch' not found" in capsys.readouterr().err

@@ -1,0 +1,106 @@
+"""`mpf6d predict` end to end: a rendered dataset, a checkpoint trained in the test, every input kind."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from inference_data import one_torch_thread, synth_dataset, trained_checkpoint  # noqa: F401
+from mpf6d.cli.main import main
+from mpf6d.evaluation.bop_csv import read_bop_results
+from mpf6d.inference.predict import read_poses_json
+from mpf6d.inference.visualize import GREEN
+
+
+def test_predict_on_a_bop_split_writes_poses_csv_and_overlays(tmp_path, capsys):
+    data, ckpt = synth_dataset(), trained_checkpoint()
+    out = tmp_path / "pred"
+    assert main(["predict", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--out", str(out)]) == 0
+    assert "2 frames" in capsys.readouterr().out
+    frames = sorted(p for p in out.iterdir() if p.is_dir())
+    assert [f.name for f in frames] == ["000000_000000", "000000_000001"]
+    csv_rows = read_bop_results(out / "mpf6d_synth-test.csv")
+    from_json = []
+    for f in frames:
+        doc = json.loads((f / "poses.json").read_text())
+        assert doc["format"] == "mpf6d-poses" and doc["image_size"] == [160, 120] and doc["time_s"] > 0
+        poses = read_poses_json(f / "poses.json")
+        from_json += [(doc["scene_id"], doc["im_id"], p) for p in poses]
+        for p in poses:
+            assert np.allclose(p["pose"][:3, :3], p["R"]) and np.allclose(p["pose"][:3, 3], p["t"])
+            assert abs(np.linalg.det(p["R"]) - 1) < 1e-5
+    assert len(from_json) == len(csv_rows) > 0
+    # JSON (metres, exact reprs) and CSV (millimetres) hold the same poses
+    for (scene, im, p), row in zip(from_json, csv_rows):
+        assert (row.scene_id, row.im_id, row.obj_id) == (scene, im, p["obj_id"])
+        assert np.allclose(row.R, p["R"], atol=1e-12) and np.allclose(row.t, p["t"], atol=1e-12)
+        assert row.score == pytest.approx(p["confidence"]) and row.time > 0
+
+    # the overlay marks the object: green dots where the checkpoint's model points project under the pose
+    from mpf6d.checkpoint import load_checkpoint
+
+    objects = load_checkpoint(ckpt).objects
+    f = frames[0]
+    doc = json.loads((f / "poses.json").read_text())
+    K = np.asarray(doc["K"])
+    overlay = cv2.imread(str(f / "overlay.png"))[..., ::-1]
+    rgb = cv2.imread(str(data / "test" / "000000" / "rgb" / "000000.png"))[..., ::-1]
+    assert overlay.shape == rgb.shape == (120, 160, 3)
+    checked = 0
+    for p in read_poses_json(f / "poses.json"):
+        cam = objects[p["obj_id"]].points.astype(np.float64) @ p["R"].T + p["t"]
+        uv = np.round(cam[:, :2] / cam[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]).astype(int)
+        inside = (cam[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < 160) & (uv[:, 1] >= 0) & (uv[:, 1] < 120)
+        if inside.sum() < 20:
+            continue
+        hits = (overlay[uv[inside, 1], uv[inside, 0]] == GREEN).all(axis=1)
+        assert hits.all()  # the dots are drawn last, on top of boxes, axes and labels
+        checked += 1
+    assert checked >= 1
+    assert (overlay != rgb).any(axis=-1).sum() > 50
+
+
+def test_predict_on_image_files_and_folders(tmp_path, capsys):
+    data, ckpt = synth_dataset(), trained_checkpoint()
+    scene = data / "test" / "000000"
+    rgb, depth = scene / "rgb" / "000000.png", scene / "depth" / "000000.png"
+    out1 = tmp_path / "one"
+    assert main(["predict", "--checkpoint", str(ckpt), "--rgb", str(rgb), "--depth", str(depth),
+                 "--camera", str(data / "camera.json"), "--out", str(out1)]) == 0
+    single = read_poses_json(out1 / "000000" / "poses.json")
+    assert (out1 / "000000" / "overlay.png").is_file() and not list(out1.glob("*.csv"))
+    folder = tmp_path / "frames"
+    (folder / "rgb").mkdir(parents=True)
+    (folder / "depth").mkdir()
+    for name in ("a", "b"):
+        shutil.copy(rgb, folder / "rgb" / f"{name}.png")
+        shutil.copy(depth, folder / "depth" / f"{name}.png")
+    cam = json.loads((data / "camera.json").read_text())
+    K = f"{cam['fx']},{cam['fy']},{cam['cx']},{cam['cy']}"
+    out2 = tmp_path / "many"
+    scale = str(cam["depth_scale"] * 1e-3)  # BOP mm per unit → metres per unit
+    assert main(["predict", "--checkpoint", str(ckpt), "--frames", str(folder), "--K", K, "--depth-scale", scale,
+                 "--out", str(out2), "--no-overlay"]) == 0
+    for name in ("a", "b"):
+        poses = read_poses_json(out2 / name / "poses.json")
+        assert [p["obj_id"] for p in poses] == [p["obj_id"] for p in single]
+        assert all(np.allclose(p["t"], q["t"], atol=1e-6) for p, q in zip(poses, single))
+        assert not (out2 / name / "overlay.png").exists()
+    capsys.readouterr()
+
+    # bad input: one line on stderr, exit status 2, no traceback
+    small = tmp_path / "small_depth.png"
+    cv2.imwrite(str(small), np.zeros((60, 80), np.uint16))
+    for argv, message in [
+        (["--rgb", str(rgb), "--depth", str(small), "--camera", str(data / "camera.json")], "depth is 80x60 but rgb is 160x120"),
+        (["--rgb", str(rgb), "--depth", str(depth), "--K", "1,2,3"], "fx,fy,cx,cy"),
+        (["--rgb", str(rgb), "--depth", str(depth), "--K", "nan,200,80,60", "--depth-scale", "1e-4"], "non-finite"),
+        (["--rgb", str(rgb), "--depth", str(depth)], "needs the intrinsics"),
+        (["--frames", str(folder), "--K", K], "depth_scale"),
+    ]:
+        assert main(["predict", "--checkpoint", str(ckpt), *argv, "--out", str(tmp_path / "bad")]) == 2
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
