@@ -164,6 +164,10 @@ class SynthConfig:
             raise ConfigError(f"--layout {self.layout!r}: expected table or float")
         if self.layout == "table" and lo < 1:
             raise ConfigError(f"--elevation {lo}-{hi}: the table layout needs the camera above the table (min >= 1)")
+        if not 0.0 <= self.occluder_prob <= 1.0:
+            raise ConfigError(f"--occluders {self.occluder_prob}: a probability in [0, 1]")
+        if self.rgb_noise < 0:
+            raise ConfigError(f"rgb_noise {self.rgb_noise}: must be >= 0")
         if self.depth_scale <= 0:
             raise ConfigError(f"--depth-scale {self.depth_scale}: must be > 0")
         if self.frames_per_scene < 1:
