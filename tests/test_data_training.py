@@ -80,6 +80,12 @@ def test_augmentation_is_reproducible_per_seed(bop):
     c = TrainingDataset(ds, [1, 2], augment=True, synthetic=True, seed=8)[0]["rgb"]
     torch.testing.assert_close(a, b)
     assert not torch.equal(a, c)
+    tds = TrainingDataset(ds, [1, 2], augment=True, synthetic=True, seed=7)
+    tds.set_epoch(1)
+    e1 = tds[0]["rgb"]
+    assert not torch.equal(e1, a)
+    tds.set_epoch(1)
+    torch.testing.assert_close(tds[0]["rgb"], e1)  # an epoch's stream restarts identically (resume)
 
 
 def test_color_jitter():

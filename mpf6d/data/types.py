@@ -45,15 +45,15 @@ class Frame:
     """One RGB-D frame with its camera and ground truth.
 
     Attributes:
-        rgb: ``(H, W, 3)`` uint8, RGB order.
-        depth: ``(H, W)`` float32 depth (z) in **metres**; 0 where missing.
+        rgb: ``(H, W, 3)`` uint8, RGB order; ``None`` in ``PoseDataset.annotations(i)`` (no image decoded).
+        depth: ``(H, W)`` float32 depth (z) in **metres**; 0 where missing; ``None`` in annotations.
         K: ``(3, 3)`` float64 intrinsics in pixels.
         instances: annotated instances (may be empty).
         scene_id, im_id: identifiers as in the BOP results CSV.
     """
 
-    rgb: np.ndarray
-    depth: np.ndarray
+    rgb: np.ndarray | None
+    depth: np.ndarray | None
     K: np.ndarray
     instances: list[Instance] = field(default_factory=list)
     scene_id: int = 0
