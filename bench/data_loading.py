@@ -72,17 +72,23 @@ def write_dataset(root: Path, frames: int, seed: int = 0) -> None:
 
 
 def time_stages(tds: TrainingDataset, n: int) -> dict[str, float]:
-    """Milliseconds per frame of reading, augmenting + tensor conversion, and collating, in-process."""
+    """CPU milliseconds per frame (this process, one thread: what a worker spends) of reading,
+    reading + augmenting + tensor conversion, and collating into batches of 8."""
+    threads = torch.get_num_threads(), cv2.getNumThreads()
+    torch.set_num_threads(1)  # as in a DataLoader worker (restored below)
+    cv2.setNumThreads(1)
     ds = tds.dataset
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for i in range(n):
         ds[i % len(ds)]
-    t1 = time.perf_counter()
+    t1 = time.process_time()
     samples = [tds[i % len(tds)] for i in range(n)]
-    t2 = time.perf_counter()
+    t2 = time.process_time()
     for b in range(0, n, 8):
         collate_frames(samples[b : b + 8])
-    t3 = time.perf_counter()
+    t3 = time.process_time()
+    torch.set_num_threads(threads[0])
+    cv2.setNumThreads(threads[1])
     return {"read": (t1 - t0) / n * 1e3, "read+augment+tensors": (t2 - t1) / n * 1e3, "collate": (t3 - t2) / n * 1e3}
 
 
@@ -125,7 +131,8 @@ def main() -> None:
         tds = TrainingDataset(ds, obj_ids, augment=not args.no_augment, synthetic=True if not args.dataset else None)
         print(f"dataset: {ds!r}, {len(obj_ids)} objects, augment={not args.no_augment}, torch {torch.__version__}")
         stages = time_stages(tds, min(32, len(ds)))
-        print("in-process ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items()))
+        print("CPU ms/frame, one thread: " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items())
+              + f" -> {1000 / (stages['read+augment+tensors'] + stages['collate']):.1f} samples/s per free core")
         print("| workers | batch | start-up (s) | samples/s |\n|---|---|---|---|")
         for w in (int(x) for x in args.workers.split(",")):
             startup, rate = time_loader(tds, w, args.batch_size, args.epochs)
