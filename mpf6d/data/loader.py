@@ -77,7 +77,9 @@ def make_loader(
         workers: DataLoader worker processes (0 = load in the calling process).
         seed: seeds the shuffling and, through the loader's generator, every worker's augmentation stream.
         rank, world_size: this process's shard (DDP); each rank reads a disjoint share of the frames.
-        drop_last: drop the last incomplete batch (and, across ranks, the uneven tail instead of padding).
+        drop_last: drop the last incomplete batch and, across ranks, the uneven tail of the frames;
+            without it the shards are padded by repeating a few frames so every rank has the same count
+            (for an exact evaluation over several ranks, score the union of unique ``batch.index``).
         pin_memory: page-locked batches for fast host→GPU copies (default: when CUDA is available).
         prefetch_factor: batches each worker prepares ahead.
         persistent_workers: keep the workers alive between epochs (no re-fork cost per epoch).
