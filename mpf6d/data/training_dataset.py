@@ -16,8 +16,8 @@ Augmentation (``augment=True``):
 
 The random stream of each DataLoader worker is seeded from the worker's torch seed (itself derived from
 the loader's generator, see :func:`mpf6d.data.make_loader`), so a run is reproducible for a given seed
-and number of workers, and workers never share a stream. Loading in the main process, the stream is
-seeded from ``(seed, epoch)`` (:meth:`TrainingDataset.set_epoch`).
+and number of workers, and workers never share a stream. After :meth:`TrainingDataset.set_epoch`, frame
+``index`` is augmented from ``(seed, epoch, index)`` alone, whatever the worker layout (exact resumes).
 """
 from __future__ import annotations
 
@@ -94,7 +94,6 @@ class TrainingDataset(Dataset):
             self._validate()
         self._rng: np.random.Generator | None = None
         self._rng_pid = -1
-        self._epoch = 0
         self.epoch: int | None = None
 
     @property
@@ -116,18 +115,12 @@ class TrainingDataset(Dataset):
     def __len__(self) -> int:
         return len(self.dataset)
 
-    def set_epoch(self, epoch: int) -> None:
-        """Restart the in-process augmentation stream at ``(seed, epoch)`` (reproducible resumes with
-        ``workers=0``; workers take their seeds from the loader, which differ every epoch)."""
-        self._epoch = int(epoch)
-        self._rng = None
-
     def _generator(self) -> np.random.Generator:
         # A generator created before the DataLoader forked would be shared by every worker: re-seed
         # once per process.
         if self._rng is None or self._rng_pid != os.getpid():
             info = get_worker_info()
-            seed = info.seed if info is not None else np.random.SeedSequence([self.seed, self._epoch])
+            seed = info.seed if info is not None else self.seed
             self._rng = np.random.default_rng(seed)
             self._rng_pid = os.getpid()
         return self._rng
