@@ -125,3 +125,36 @@ def test_foreign_checkpoints_name_what_differs(tmp_path):
         Estimator.from_checkpoint(tmp_path / "junk.pt")
     with pytest.raises(Mpf6dError, match="unknown backend 'tensorrt'"):
         Estimator.from_checkpoint(save("ok.pt"), backend="tensorrt")
+
+
+def test_windowed_mask_postprocessing_is_exact():
+    from mpf6d.inference.stages import postprocess_in_windows
+    from mpf6d.models.mask_postprocess import MaskPostprocess
+
+    g = torch.Generator().manual_seed(0)
+    post = MaskPostprocess(3, 5, 50)
+    used_windows = 0
+    for trial in range(30):
+        h, w = 120, 160
+        M = int(torch.randint(1, 4, (1,), generator=g))
+        m = torch.zeros(M, h, w, dtype=torch.bool)
+        for i in range(M):  # a few ragged blobs, some on the image border, with holes
+            for _ in range(1 if trial % 2 else int(torch.randint(2, 4, (1,), generator=g))):
+                cy, cx = int(torch.randint(0, h, (1,), generator=g)), int(torch.randint(0, w, (1,), generator=g))
+                ry, rx = int(torch.randint(2, 15, (1,), generator=g)), int(torch.randint(2, 15, (1,), generator=g))
+                m[i, max(0, cy - ry):cy + ry, max(0, cx - rx):cx + rx] = True
+            m[i] &= torch.rand(h, w, generator=g) > 0.15
+        for stride in (1, 4):
+            a, b = post(m, stride), postprocess_in_windows(post, m, stride)
+            assert torch.equal(a.masks, b.masks) and torch.equal(a.boxes, b.boxes)
+            assert torch.equal(a.pixels, b.pixels) and torch.equal(a.found, b.found)
+        used_windows += int(_windowed(m))
+    assert used_windows >= 10  # the window path ran (not only the whole-grid fallback)
+
+
+def _windowed(m: torch.Tensor) -> bool:
+    from mpf6d.models.mask_postprocess import mask_boxes
+
+    boxes, _ = mask_boxes(m)
+    side = lambda k: int((boxes[:, k + 2] - boxes[:, k]).max()) + 2 * 4  # noqa: E731 - margin 1 + 2 + 1
+    return min(m.shape[1], side(1)) * min(m.shape[2], side(0)) * 2 <= m.shape[1] * m.shape[2]

@@ -8,8 +8,9 @@ stages with the (weight-free) glue between them in Python, so that each stage ca
 stage              what
 =================  ===========================================================================
 segmentation       :class:`SegmentationStage`: normalise, DeepLabV3, argmax → label map (network)
-mask_crop          :func:`propose_and_crop`: classes present, median + dilation + largest component,
-                   boxes, crop windows, S × S crops, N points (glue, torch, no weights)
+mask_crop          :meth:`Glue.propose_and_crop`: classes present, median + dilation + largest
+                   component (in a window around each mask, :func:`postprocess_in_windows`), boxes,
+                   crop windows, S × S crops, N points (glue, torch, no weights)
 features           :class:`FeatureStage`: Pyramid ResNet34 (RGB, mask) + PointNet, or DenseFusion's
                    PSPNet embedding (network)
 fusion_heads       :class:`HeadsStage`: Pyramid Fusion / dense fusion, heads, most confident point →
@@ -31,7 +32,7 @@ from torch import Tensor, nn
 from mpf6d.geometry import quaternion_to_matrix
 from mpf6d.models.config import ModelConfig
 from mpf6d.models.crop import crop_objects, densefusion_boxes, square_boxes
-from mpf6d.models.mask_postprocess import MaskPostprocess
+from mpf6d.models.mask_postprocess import MaskPostprocess, ProcessedMasks, mask_boxes
 
 STAGES = ("segmentation", "mask_crop", "features", "fusion_heads", "refinement")
 NETWORK_STAGES = ("segmentation", "features", "fusion_heads", "refinement")
@@ -124,6 +125,41 @@ class Proposals:
                          self.valid[keep])
 
 
+def postprocess_in_windows(post: MaskPostprocess, masks: Tensor, stride: int) -> ProcessedMasks:
+    """Exactly ``post(masks, stride)``, computed on a window around each mask's pixels.
+
+    Median filter, dilation and connected components are local: a window that holds the mask's box plus
+    a margin of (median radius + dilation radius + 1) cells gives the same result as the whole grid (the
+    median cannot grow a mask beyond its box, the dilation grows it by its radius, and the window's
+    replicated border is either the image's own border or empty cells; component labels keep their
+    row-major order, so ties between equal components break the same way). All windows have the size of
+    the largest one, so the masks stay one batch. On a 640×480 grid with a LineMOD-size object this is
+    ~20× less work than the full grid.
+    """
+    M, h, w = masks.shape
+    if M == 0:
+        return post(masks, stride)
+    r = post.median_kernel // 2 + post.dilate_kernel // 2 + 1
+    boxes, _ = mask_boxes(masks)
+    x0, y0, x1, y1 = boxes.long().unbind(1)
+    hh = min(h, int((y1 - y0).max()) + 2 * r)
+    ww = min(w, int((x1 - x0).max()) + 2 * r)
+    if hh * ww * 2 > h * w:  # large objects: the whole grid is as cheap
+        return post(masks, stride)
+    sy = (y0 - r).clamp(min=0).minimum(torch.full_like(y0, h - hh))
+    sx = (x0 - r).clamp(min=0).minimum(torch.full_like(x0, w - ww))
+    ar = torch.arange(M, device=masks.device)[:, None, None]
+    rows = (sy[:, None] + torch.arange(hh, device=masks.device))[:, :, None]
+    cols = (sx[:, None] + torch.arange(ww, device=masks.device))[:, None, :]
+    p = post(masks[ar, rows, cols], stride)
+    full = torch.zeros_like(masks)
+    full[ar, rows, cols] = p.masks
+    offset = torch.stack([sx, sy, sx, sy], dim=1).to(p.boxes.dtype) * stride
+    found_any = p.masks.flatten(1).any(dim=1)
+    out_boxes = torch.where(found_any[:, None], p.boxes + offset, p.boxes)
+    return ProcessedMasks(full, out_boxes, p.pixels, p.found, stride)
+
+
 class Glue:
     """The weight-free steps between the network stages, from a :class:`ModelConfig` alone."""
 
@@ -152,7 +188,7 @@ class Glue:
             1, label.reshape(B, -1), torch.ones(1, device=dev).expand(B, label[0].numel()))
         frame_class = torch.nonzero(counts[:, 1:] * (s * s) >= cfg.mask_min_pixels)
         inst_frame, inst_class = frame_class[:, 0], frame_class[:, 1] + 1
-        processed = self.postprocess(label[inst_frame] == inst_class[:, None, None], s)
+        processed = postprocess_in_windows(self.postprocess, label[inst_frame] == inst_class[:, None, None], s)
         keep = processed.found
         inst_frame, inst_class = inst_frame[keep], inst_class[keep]
         masks, boxes = processed.masks[keep], processed.boxes[keep]
