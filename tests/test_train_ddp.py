@@ -23,7 +23,9 @@ from mpf6d.models import build_model
 from mpf6d.training.distributed import setup_distributed, teardown_distributed
 from mpf6d.training.trainer import Trainer, plan_run
 from train_data import write_bop
-from train_fast import FAST
+from train_fast import FAST, one_thread  # noqa: F401 (fixture)
+
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 STEPS = 3
 OVER = FAST + ["model.norm=batch", "model.seg_dropout=0.0", "train.epochs=20", "train.val_every=20",

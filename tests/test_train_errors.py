@@ -8,7 +8,9 @@ from mpf6d.config import load_config
 from mpf6d.errors import ConfigError, DataError
 from mpf6d.training.trainer import plan_run
 from train_data import write_bop
-from train_fast import FAST
+from train_fast import FAST, one_thread  # noqa: F401 (fixture)
+
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,9 @@ from mpf6d.training import trainer as trainer_mod
 from mpf6d.training.run_log import read_metrics
 from mpf6d.training.trainer import TrainingDivergedError, train
 from train_data import write_bop
-from train_fast import FAST
+from train_fast import FAST, one_thread  # noqa: F401 (fixture)
+
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
@@ -24,9 +26,10 @@ def _losses(run_dir) -> dict[int, float]:
 
 
 def test_interrupted_and_resumed_run_gives_the_same_losses(data, tmp_path):
-    # augmentation, translation noise and dropout all on: their random streams are part of the state
+    # augmentation, translation noise and dropout all on: their random streams are part of the state;
+    # the refiner starts with the second epoch, so its loss and state are covered too
     over = FAST + ["train.epochs=50", "train.val_every=50", "model.seg_dropout=0.5", "train.augment=true",
-                   "train.translation_noise=0.03"]
+                   "train.translation_noise=0.03", "train.refine_start_epoch=1"]
     full = train(load_config("small", over + ["train.max_steps=5"]), data, tmp_path / "full", split="train_synth")
     assert full.step == 5
     part = train(load_config("small", over + ["train.max_steps=3"]), data, tmp_path / "part", split="train_synth")
@@ -41,6 +44,8 @@ def test_interrupted_and_resumed_run_gives_the_same_losses(data, tmp_path):
     for s in (4, 5):
         assert b[s] == pytest.approx(a[s], rel=1e-6, abs=1e-9), f"step {s}: {b[s]} vs {a[s]}"
     assert a[4] != a[5]
+    refine = {r["step"]: r["value"] for r in read_metrics(tmp_path / "part") if r["name"] == "train/refine_loss"}
+    assert sorted(refine) == [3, 4, 5] and all(v > 0 for v in refine.values())
     # the final weights agree too, and the checkpoint serves inference without the training code
     m1, _ = load_model(tmp_path / "full" / "last.pt")
     m2, ck2 = load_model(tmp_path / "part" / "last.pt")

@@ -1,6 +1,6 @@
 """A tiny BOP dataset for the training tests, written directly (no renderer needed).
 
-One asymmetric object (an "L" of two boxes, a distinct colour per face) rendered by splatting dense
+One asymmetric object (three boxes, a distinct colour per face) rendered by splatting dense
 surface samples into a z-buffer: exact GT, depth, visible masks. Small frames (``H × W`` ~ 96 × 128)
 keep the network fast on 2 cores.
 """
@@ -31,12 +31,15 @@ def _box_surface(size, centre, n, rng, colour_offset):
     return u + centre, normals, colours
 
 
-def l_object(n: int = 60000, seed: int = 0):
-    """Points (m), normals and colours of the L-shaped object, centred at its bounding-box centre."""
+def asym_object(n: int = 60000, seed: int = 0):
+    """Points (m), normals and colours of the test object, centred at its bounding-box centre: three
+    arms of different lengths along x, y and z (10, 5 and 3.5 cm) from two different ends, so that no
+    rotation maps it close to itself (a near-symmetric shape would make ADD ambiguous)."""
     rng = np.random.default_rng(seed)
-    a = _box_surface((0.08, 0.03, 0.03), (0.0, 0.0, 0.0), n // 2, rng, 0)
-    b = _box_surface((0.03, 0.06, 0.03), (0.025, 0.045, 0.0), n // 2, rng, 3)
-    pts, nrm, col = (np.concatenate([x, y]) for x, y in zip(a, b))
+    parts = [_box_surface((0.10, 0.025, 0.025), (0.0, 0.0, 0.0), n // 2, rng, 0),
+             _box_surface((0.025, 0.05, 0.025), (-0.0375, 0.0375, 0.0), n // 4, rng, 2),
+             _box_surface((0.025, 0.025, 0.035), (0.0375, 0.0, 0.03), n - n // 2 - n // 4, rng, 4)]
+    pts, nrm, col = (np.concatenate(x) for x in zip(*parts))
     pts -= (pts.max(0) + pts.min(0)) / 2
     return pts, nrm, col
 
@@ -99,7 +102,7 @@ def write_bop(root: str | Path, num_frames: int = 4, split: str = "train", hw=(9
               obj_id: int = 1, distance: float = 0.35, extra_split: str | None = None) -> Path:
     """Write a BOP dataset at ``root`` (models/, SPLIT/000000/) with ``num_frames`` frames of one object."""
     root = Path(root)
-    pts, nrm, col = l_object()
+    pts, nrm, col = asym_object()
     models = root / "models"
     models.mkdir(parents=True, exist_ok=True)
     model_pts = pts[np.random.default_rng(1).choice(len(pts), 3000, replace=False)]

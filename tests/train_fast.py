@@ -1,5 +1,10 @@
-"""Overrides that make the shipped configs fast enough for unit tests on 2 CPU cores (a tiny network
-on ~96 × 128 frames); the architecture's structure (pyramid ResNets, pyramid fusion, refiner) is kept."""
+"""Helpers of the training tests.
+
+FAST: overrides that make the shipped configs fast enough for unit tests on 2 CPU cores (a tiny network
+on ~96 × 128 frames); the architecture's structure (pyramid ResNets, pyramid fusion, refiner) is kept.
+"""
+import pytest
+import torch
 
 FAST = [
     "model.norm=group", "model.norm_groups=4", "model.seg_input_downsample=2", "model.seg_width=16",
@@ -11,3 +16,14 @@ FAST = [
     "model.refiner_global_dims=[64,128]", "model.refiner_head_dims=[64,32]",
     "train.batch_size=2", "train.workers=0", "train.log_every=1", "train.progress=false",
 ]
+
+
+
+@pytest.fixture
+def one_thread():
+    """One torch thread for the test: the 2 cores are shared with other jobs, and OpenMP's parallel
+    regions slow down many-fold when their threads have to wait for a busy core."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -3,3 +3,6 @@ name: ablation3_no_pyramid_fusion
 base: small
 model:
   fusion: concat
+# The paper trains each ablation for a fixed 50 epochs; compare with `small` at --set train.epochs=50.
+train:
+  epochs: 50

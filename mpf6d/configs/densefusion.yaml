@@ -15,3 +15,7 @@ model:
   pointnet_dims: [32, 64]
   global_dims: [128, 256]
   head_dims: [64, 32]
+# Trained like `small` (jointly, same schedule) so that comparisons differ only in the pose branch.
+# DenseFusion's own script trains only the refiner once it starts: --set train.freeze_estimator_when_refining=true
+train:
+  freeze_estimator_when_refining: false

@@ -19,3 +19,7 @@ model:
   global_dims: [512, 1024]
   head_dims: [640, 256, 128]
   refiner_extra_layers: false
+# Trained like `paper` (jointly, same schedule); DenseFusion's own script trains only the refiner once it
+# starts: --set train.freeze_estimator_when_refining=true
+train:
+  freeze_estimator_when_refining: false

@@ -47,3 +47,19 @@ model:
   refiner_extra_layers: true
   refine_iters_train: 2
   refine_iters_eval: 4
+# Training (TrainConfig, docs/training.md): DenseFusion's schedule as the paper's starting point — Adam
+# lr 1e-4; best val ADD(-S) < 16 mm → lr and w × 0.3; < 13 mm → refiner starts; w = 0.015; M = 500
+# model points; ±3 cm translation noise; 50 epochs (the paper's ablation budget). GT-mask warm-up until
+# the val seg loss changes < 5 % for 2 epochs. Batch 8 per process (DenseFusion's batch size).
+train:
+  epochs: 50
+  batch_size: 8
+  lr: 1.0e-4
+  w: 0.015
+  num_model_points: 500
+  decay_margin: 0.016
+  refine_margin: 0.013
+  translation_noise: 0.03
+  warmup_rel_tol: 0.05
+  warmup_patience: 2
+  workers: 6

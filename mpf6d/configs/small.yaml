@@ -41,3 +41,19 @@ model:
   refiner_extra_layers: true
   refine_iters_train: 2
   refine_iters_eval: 4
+# Training (every knob: mpf6d/training/config.py, TrainConfig; docs/training.md). DenseFusion's schedule
+# (margins 16 mm → lr, w × 0.3; 13 mm → refiner; ±3 cm translation noise) with a higher learning rate
+# and smaller batches for CPU-scale runs (not tuned on real data; the paper's values are in `paper`).
+train:
+  epochs: 30
+  batch_size: 4
+  lr: 3.0e-4
+  w: 0.015
+  num_model_points: 500
+  decay_margin: 0.016
+  refine_margin: 0.013
+  translation_noise: 0.03
+  warmup_rel_tol: 0.05
+  warmup_patience: 2
+  val_max_frames: 100
+  workers: 1

@@ -58,6 +58,7 @@ from mpf6d.training.warmup import MaskWarmup
 RESUME_MUTABLE = ("train.epochs", "train.max_steps", "train.workers", "train.prefetch_factor", "train.log_every",
                   "train.ckpt_every", "train.progress", "train.val_every", "train.device")
 LAST, BEST = "last.pt", "best.pt"
+PERF_WARMUP_STEPS = 2  # steps of a run left out of its throughput figures (allocator and worker start-up)
 
 
 class TrainingDivergedError(Mpf6dError):
@@ -311,6 +312,7 @@ class Trainer:
         self.logger = RunLogger(plan.run_dir if ctx.is_main else None,
                                 resume_step=self.step if plan.resume is not None else None)
         self._perf = {"steps": 0, "time": 0.0, "wait": 0.0, "samples": 0}
+        self._perf_start = self.step
 
     # -- set-up
     def _make_optimizer(self) -> torch.optim.Optimizer:
@@ -379,6 +381,10 @@ class Trainer:
 
     def _epoch_events(self) -> None:
         t = self.tcfg
+        line = self.warmup.fixed_switch(self.epoch) if t.warmup else None
+        if line:
+            self.logger.info(line)
+            self.best_distance = math.inf
         if not self.decayed and t.decay_epoch is not None and self.epoch >= t.decay_epoch:
             self._decay(f"epoch {self.epoch} reached decay_epoch={t.decay_epoch}")
         if t.refine and not self.refining and t.refine_start_epoch is not None and self.epoch >= t.refine_start_epoch:
@@ -639,7 +645,7 @@ class Trainer:
                 window["time"] += dt
                 window["wait"] += t_data
                 window["samples"] += B
-                if self.step > 3:  # the first steps include start-up costs
+                if self.step > self._perf_start + PERF_WARMUP_STEPS:  # the first steps include start-up costs
                     self._perf["steps"] += 1
                     self._perf["time"] += dt
                     self._perf["wait"] += t_data

@@ -74,6 +74,16 @@ class MaskWarmup:
             return f"{head} -> switching to predicted masks ({why})"
         return f"{head} -> keep GT masks"
 
+    def fixed_switch(self, epochs_done: int) -> str | None:
+        """Apply the fixed budget (``fixed_epochs``) at an epoch boundary, validation or not; returns the
+        log line when it switches."""
+        if self.use_gt_masks and self.fixed_epochs is not None and epochs_done >= self.fixed_epochs:
+            self.use_gt_masks = False
+            self.switched_at_epoch = epochs_done
+            return f"warm-up: switching to predicted masks after epoch {epochs_done} (fixed budget of " \
+                   f"{self.fixed_epochs} epochs)"
+        return None
+
     def state_dict(self) -> dict:
         return asdict(self)
 
