@@ -73,16 +73,27 @@ class FakeSegmentation:
         del self.seg.logits
 
 
-def timed(fn, repeats: int) -> tuple[float, object]:
-    """Median wall time of ``repeats`` calls after a warm-up call (oneDNN primitive creation), and the
-    warm-up's result."""
+class Timing:
+    """Median wall and CPU (process, all threads) seconds of repeated calls."""
+
+    def __init__(self, wall: list[float], cpu: list[float]) -> None:
+        self.wall, self.cpu = statistics.median(wall), statistics.median(cpu)
+
+    def __str__(self) -> str:
+        return f"{self.wall:.3f} ({self.cpu:.3f})"
+
+
+def timed(fn, repeats: int) -> tuple[Timing, object]:
+    """Timing of ``repeats`` calls after a warm-up call (oneDNN primitive creation), and the warm-up's
+    result."""
     result = fn()
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), result
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return Timing(wall, cpu), result
 
 
 def macs(fn) -> float:
@@ -150,21 +161,23 @@ def main() -> None:
           f"pose + refiner (eval iterations); load average before: {os.getloadavg()[0]:.1f}")
     rows = [bench_config(n, args.repeats, args.train_repeats) for n in args.configs]
     print(f"load average after: {os.getloadavg()[0]:.1f} (other processes on the same cores inflate wall times)")
-    print("\n| config | arch | S | N | params (seg / pose / refiner) | GMAC seg / pose per obj / refiner iter "
-          "| seg s | detect 1 obj s | detect 3 obj s | frames/s (1 obj) | train step s (4×2) |")
+    print("\nwall seconds (CPU seconds of all threads)")
+    print("| config | arch | S | N | params (seg / pose / refiner) | GMAC seg / pose per obj / refiner iter "
+          "| seg | detect 1 obj | detect 3 obj | frames/s (1 obj) | train step (4×2) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        train = f"{r['t_train']:.3f}" if "t_train" in r else "–"
+        train = str(r["t_train"]) if "t_train" in r else "–"
         print(f"| {r['name']} | {r['arch']} | {r['S']} | {r['N']} | {r['params'] / 1e6:.2f} M "
               f"({r['p_seg'] / 1e6:.2f} / {r['p_pose'] / 1e6:.2f} / {r['p_ref'] / 1e6:.2f}) "
               f"| {r['mac_seg'] / 1e9:.2f} / {r['mac_pose'] / 1e9:.3f} / {r['mac_ref'] / 1e9:.4f} "
-              f"| {r['t_seg']:.3f} | {r['t_det1']:.3f} | {r['t_det3']:.3f} | {1 / r['t_det1']:.1f} | {train} |")
+              f"| {r['t_seg']} | {r['t_det1']} | {r['t_det3']} | {1 / r['t_det1'].wall:.1f} | {train} |")
     by = {r["name"]: r for r in rows}
     for a, b in (("paper", "densefusion_full"), ("small", "densefusion")):
         if a in by and b in by:
-            print(f"{a} / {b} detect time: 1 obj ×{by[a]['t_det1'] / by[b]['t_det1']:.2f}, "
-                  f"3 obj ×{by[a]['t_det3'] / by[b]['t_det3']:.2f} (paper: MPF6D 0.12 s / DenseFusion 0.06 s = ×2.0, "
-                  "GTX 1080 Ti)")
+            print(f"{a} / {b} detect time (wall): 1 obj ×{by[a]['t_det1'].wall / by[b]['t_det1'].wall:.2f}, "
+                  f"3 obj ×{by[a]['t_det3'].wall / by[b]['t_det3'].wall:.2f}; MACs 1 obj "
+                  f"×{(by[a]['mac_seg'] + by[a]['mac_pose']) / (by[b]['mac_seg'] + by[b]['mac_pose']):.2f} "
+                  "(paper: MPF6D 0.12 s / DenseFusion 0.06 s = ×2.0, GTX 1080 Ti)")
 
 
 if __name__ == "__main__":
