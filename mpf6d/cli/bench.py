@@ -51,10 +51,8 @@ def run(args: argparse.Namespace) -> int:
     if args.config:
         est, name = random_weight_estimator(args.config, args.set, backend=args.backend, device=args.device,
                                             refine_iters=args.refine_iters, objects=args.objects,
-                                            threads=args.threads)
+                                            threads=args.threads, channels_last=args.channels_last)
         weights = "random weights"
-        if args.channels_last and args.backend == "torch":
-            est._backend.__init__(est._backend.model, channels_last=True)
     else:
         if args.set:
             raise Mpf6dError("--set applies to --config only")

@@ -9,12 +9,16 @@ shows K objects (120×120 px squares, a typical LineMOD box at 640×480, classes
 branch always does K objects' work — random weights cannot segment, and a trained network finds nothing
 in random colours. Medians and 90th percentiles are over N frames after W warm-up frames.
 
+``cpu_ms_median`` is the process's CPU time per frame (all threads): on a shared machine it is the
+more stable figure (wall time stretches with the load average, which is recorded too).
+
 Peak memory is the process's peak resident set (``getrusage``; it includes loading the model and any
 earlier work of the process — run one configuration per process to compare them) or, on a GPU, PyTorch's
 peak allocated CUDA memory during the timed frames.
 """
 from __future__ import annotations
 
+import os
 import platform
 import resource
 import statistics
@@ -57,6 +61,8 @@ class BenchResult:
     peak_memory_mb: float
     peak_memory_kind: str
     posed_objects: int
+    cpu_ms_median: float = 0.0
+    load_average: tuple[float, float, float] = (0.0, 0.0, 0.0)
     machine: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -75,7 +81,12 @@ class BenchResult:
         for s in STAGES:
             lines.append(f"{names[s]:<28}{self.stages_ms[s]:>10.1f}{self.stages_ms_p90[s]:>10.1f}")
         lines.append(f"{'total (predict call)':<28}{self.total_ms_median:>10.1f}{self.total_ms_p90:>10.1f}")
-        lines.append(f"{self.fps:.2f} frames/s; peak memory {self.peak_memory_mb:.0f} MB ({self.peak_memory_kind})")
+        lines.append(f"{self.fps:.2f} frames/s; peak memory {self.peak_memory_mb:.0f} MB ({self.peak_memory_kind}); "
+                     f"CPU time {self.cpu_ms_median:.1f} ms per frame (all threads); load average "
+                     f"{self.load_average[0]:.2f} (> {self.threads}: the machine is shared, wall times are noisy)"
+                     if self.load_average[0] > self.threads else
+                     f"{self.fps:.2f} frames/s; peak memory {self.peak_memory_mb:.0f} MB ({self.peak_memory_kind}); "
+                     f"CPU time {self.cpu_ms_median:.1f} ms per frame (all threads)")
         if self.posed_objects != self.objects:
             lines.append(f"note: {self.posed_objects} of {self.objects} objects were posed per frame")
         return "\n".join(lines)
@@ -124,20 +135,23 @@ def run_benchmark(est: Estimator, *, config: str, weights: str, frames: int = 20
     cuda = est.device.type == "cuda"
     per_stage: dict[str, list[float]] = {s: [] for s in STAGES}
     totals: list[float] = []
+    cpu: list[float] = []
     posed = 0
+    load_before = os.getloadavg()
     for i in range(warmup + frames):
         if i == warmup and cuda:
             torch.cuda.reset_peak_memory_stats(est.device)
         timer = StageTimer(est.device)
         if cuda:
             torch.cuda.synchronize()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         poses = est._run([prepare_frame(rgb, depth, K)], timer=timer, label_override=label)[0]
         if cuda:
             torch.cuda.synchronize()
         total = 1000.0 * (time.perf_counter() - t0)
         if i >= warmup:
             totals.append(total)
+            cpu.append(1000.0 * (time.process_time() - c0))
             for s in STAGES:
                 per_stage[s].append(timer.ms[s])
             posed = len(poses)
@@ -156,6 +170,8 @@ def run_benchmark(est: Estimator, *, config: str, weights: str, frames: int = 20
         weights=weights, stages_ms={s: statistics.median(v) for s, v in per_stage.items()},
         stages_ms_p90={s: p90(v) for s, v in per_stage.items()}, total_ms_median=med, total_ms_p90=p90(totals),
         fps=1000.0 / med if med > 0 else 0.0, peak_memory_mb=peak, peak_memory_kind=kind, posed_objects=posed,
+        cpu_ms_median=statistics.median(cpu),
+        load_average=tuple(round(max(a, b), 2) for a, b in zip(load_before, os.getloadavg())),
         machine={"cpu": platform.processor() or platform.machine(), "python": platform.python_version(),
                  "torch": torch.__version__, "cuda": torch.cuda.get_device_name(est.device) if cuda else None},
     )
@@ -163,7 +179,8 @@ def run_benchmark(est: Estimator, *, config: str, weights: str, frames: int = 20
 
 def random_weight_estimator(config_name: str, overrides: list[str] | None = None, *, backend: str = "torch",
                             device: str | None = None, refine_iters: int | None = None, objects: int = 1,
-                            threads: int | None = None, seed: int = 0) -> tuple[Estimator, str]:
+                            threads: int | None = None, seed: int = 0, channels_last: bool = False
+                            ) -> tuple[Estimator, str]:
     """An estimator on a freshly initialised network of a shipped config (for latency only).
 
     The network knows ``len(config.objects)`` classes, or LineMOD's 13 (at least ``objects``) when the
@@ -179,7 +196,7 @@ def random_weight_estimator(config_name: str, overrides: list[str] | None = None
     obj_ids = list(cfg.objects) or list(range(1, C + 1))
     if backend == "torch":
         return Estimator.from_model(model, obj_ids, device=device, refine_iters=refine_iters,
-                                    config=config_to_dict(cfg)), cfg.name
+                                    config=config_to_dict(cfg), channels_last=channels_last), cfg.name
     import tempfile
 
     from mpf6d.inference.export import export_onnx
