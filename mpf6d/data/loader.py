@@ -44,6 +44,9 @@ def _context(name: str) -> multiprocessing.context.BaseContext:
     return ctx
 
 
+worker_context = _context  # public name: the trainer starts its own loaders' workers the same way
+
+
 def _worker_init(worker_id: int) -> None:
     # One thread per worker: the workers are the parallelism (OpenCV would start one thread per core
     # in each of them; safe here since the worker was not forked from a process with a running pool).

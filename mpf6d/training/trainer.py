@@ -31,6 +31,7 @@ from torch.utils.data import DataLoader
 
 from mpf6d.checkpoint import Checkpoint, ObjectInfo, config_mismatch, load_checkpoint, save_checkpoint
 from mpf6d.config import ExperimentConfig, config_from_dict, config_to_dict, save_config
+from mpf6d.data.loader import worker_context
 from mpf6d.data.batch import FrameBatch
 from mpf6d.errors import ConfigError, DataError, Mpf6dError
 from mpf6d.training.distributed import (
@@ -447,6 +448,9 @@ class Trainer:
         w = self.tcfg.workers
         return DataLoader(dataset, batch_sampler=batch_sampler, collate_fn=self.collate, num_workers=w,
                           worker_init_fn=_worker_init if w > 0 else None,
+                          # fork from a process whose OpenCV/OpenMP pools ran can deadlock a worker
+                          multiprocessing_context=worker_context("forkserver") if w > 0 else None,
+                          persistent_workers=False,
                           pin_memory=self.device.type == "cuda",
                           prefetch_factor=self.tcfg.prefetch_factor if w > 0 else None,
                           generator=torch.Generator().manual_seed(epoch_seed(self.tcfg.seed, epoch)))
