@@ -30,7 +30,7 @@ $(STAMP): pyproject.toml
 setup: system-deps $(STAMP)
 
 demo: setup
-	$(VENV)/bin/mpf6d demo --out runs/demo
+	$(VPY) -m mpf6d.demo --out runs/demo
 
 test: setup
 	$(VENV)/bin/python -m pytest -q

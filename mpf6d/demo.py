@@ -1,0 +1,146 @@
+"""The main job end to end on the embedded default objects (``make demo``).
+
+Synthetic data → train the ``small`` config → evaluate it on held-out test frames (LineMOD protocol) →
+report with tables, curves and overlays; then the shipped checkpoint on the same test frames. Every step
+is one of the ``mpf6d`` subcommands a user would run, with the same arguments (printed as it goes), so
+the demo is also a worked example: run ``python -m mpf6d.demo --help`` for its knobs.
+
+Held-out frames: the test split is rendered from the synth's test seed stream, which the train split
+never uses, and the shipped checkpoint was trained on data rendered with another master seed
+(``SHIPPED_TRAIN_SEED``), so none of the evaluated frames was seen in training.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+SHIPPED = REPO / "checkpoints" / "demo_small.pt"
+SHIPPED_TRAIN_SEED = 100  # master seed of the data the shipped checkpoint was trained on (docs/benchmarks.md)
+
+
+@dataclass
+class DemoSettings:
+    """The demo's budget: sized so that ``make demo`` fits 20 minutes on 2 CPU cores, setup included."""
+
+    out: Path
+    seed: int = 1
+    train_frames: int = 600
+    test_frames: int = 40
+    objects_per_frame: str = "2-4"
+    train_steps: int = 600
+    epochs: int = 4
+    lr: float = 1e-3
+    config: str = "small"
+
+
+def _mpf6d(*args: str) -> list[str]:
+    return [sys.executable, "-m", "mpf6d", *args]
+
+
+def _run(cmd: list[str], what: str, log: Path) -> float:
+    """Run one step, echoing the command; its output goes to the terminal and to ``log``."""
+    shown = " ".join(shlex.quote(c) for c in (["mpf6d"] + cmd[3:] if cmd[:3] == _mpf6d() else cmd))
+    print(f"\n== {what}\n$ {shown}", flush=True)
+    t0 = time.perf_counter()
+    with open(log, "a") as f:
+        f.write(f"$ {shown}\n")
+        f.flush()
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            sys.stdout.write(line)
+            f.write(line)
+        rc = proc.wait()
+    if rc != 0:
+        print(f"mpf6d demo: step '{what}' failed (exit {rc}); its output is in {log}", file=sys.stderr)
+        raise SystemExit(rc)
+    return time.perf_counter() - t0
+
+
+def _overall(metrics_path: Path) -> dict:
+    m = json.loads(metrics_path.read_text())
+    return m.get("all", {})
+
+
+def run_demo(s: DemoSettings) -> int:
+    out = s.out
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / "demo.log"
+    data, run_dir = out / "data", out / "train"
+    timings: dict[str, float] = {}
+    timings["synth"] = _run(
+        _mpf6d("synth", "--models", "default", "--out", str(data), "--train-frames", str(s.train_frames),
+               "--test-frames", str(s.test_frames), "--seed", str(s.seed), "--objects-per-frame", s.objects_per_frame),
+        "1/4 render synthetic RGB-D frames of the embedded default objects (BOP format)", log)
+    train_args = ["train", "--config", s.config, "--data", str(data), "--out", str(run_dir),
+                  # validate on frames held out of the train split: the test split stays unseen
+                  "--val-split", "heldout", "--seed", str(s.seed),
+                  "--set", f"train.max_steps={s.train_steps}", f"train.epochs={s.epochs}", f"train.lr={s.lr}"]
+    if (run_dir / "last.pt").is_file():
+        train_args.append("--resume")
+    timings["train"] = _run(_mpf6d(*train_args), f"2/4 train the '{s.config}' config jointly", log)
+    ckpt = run_dir / "best.pt" if (run_dir / "best.pt").is_file() else run_dir / "last.pt"
+    timings["eval"] = _run(
+        _mpf6d("eval", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--protocol", "linemod",
+               "--out", str(out)),
+        "3/4 evaluate the freshly trained model on the held-out test frames (LineMOD protocol)", log)
+    shipped_ok = SHIPPED.is_file()
+    if shipped_ok:
+        timings["eval_shipped"] = _run(
+            _mpf6d("eval", "--checkpoint", str(SHIPPED), "--data", str(data), "--split", "test", "--protocol",
+                   "linemod", "--out", str(out / "shipped")),
+            "4/4 evaluate the shipped checkpoint on the same test frames", log)
+    else:
+        print(f"\n== 4/4 skipped: no shipped checkpoint at {SHIPPED}")
+
+    report = out / "report.md"
+    with open(report, "a") as f:
+        f.write("\n## Demo timings (this machine)\n\n| step | seconds |\n|---|---|\n")
+        for k, v in timings.items():
+            f.write(f"| {k} | {v:.1f} |\n")
+        f.write(f"\nSettings: {s}\n")
+        if shipped_ok:
+            f.write("\nThe shipped checkpoint's report: [shipped/report.md](shipped/report.md)\n")
+
+    fresh = _overall(out / "metrics.json")
+    print(f"\nmpf6d demo: report in {report}")
+    print(f"  fresh '{s.config}' ({s.train_steps} steps, {timings['train'] / 60:.1f} min): "
+          f"ADD(-S) < 0.1d {fresh.get('accuracy_add_s_0.1d', 0) * 100:.1f}% "
+          f"(mean ADD(-S) {fresh.get('add_s', float('nan')) * 1000:.1f} mm) on {fresh.get('n', 0)} test instances")
+    if shipped_ok:
+        sh = _overall(out / "shipped" / "metrics.json")
+        print(f"  shipped {SHIPPED.name}: ADD(-S) < 0.1d {sh.get('accuracy_add_s_0.1d', 0) * 100:.1f}% "
+              f"(mean ADD(-S) {sh.get('add_s', float('nan')) * 1000:.1f} mm)")
+    else:
+        print("  shipped checkpoint: not present")
+    print(f"  total {sum(timings.values()) / 60:.1f} min (synth {timings['synth']:.0f} s, "
+          f"train {timings['train']:.0f} s, eval {timings['eval']:.0f} s)")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    d = DemoSettings(out=Path("runs/demo"))
+    p = argparse.ArgumentParser(prog="python -m mpf6d.demo", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=d.out, help="output folder (default runs/demo)")
+    p.add_argument("--seed", type=int, default=d.seed, help="master seed of the demo data and training")
+    p.add_argument("--train-frames", type=int, default=d.train_frames)
+    p.add_argument("--test-frames", type=int, default=d.test_frames)
+    p.add_argument("--train-steps", type=int, default=d.train_steps, help="training budget in optimiser steps")
+    p.add_argument("--epochs", type=int, default=d.epochs)
+    a = p.parse_args(argv)
+    if a.seed == SHIPPED_TRAIN_SEED:
+        p.error(f"seed {SHIPPED_TRAIN_SEED} rendered the shipped checkpoint's training data; choose another")
+    return run_demo(DemoSettings(out=a.out, seed=a.seed, train_frames=a.train_frames, test_frames=a.test_frames,
+                                 train_steps=a.train_steps, epochs=a.epochs))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
