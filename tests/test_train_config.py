@@ -117,12 +117,18 @@ def test_checkpoint_rejects_code_and_reports_config_differences(tmp_path):
 
 def test_sampler_shards_match_one_process_with_the_doubled_batch_and_resume():
     idx = list(range(10, 27))  # 17 frames
-    one = list(ShardedBatchSampler(idx, 4, 0, 1, seed=3, epoch=1))
-    r0 = list(ShardedBatchSampler(idx, 2, 0, 2, seed=3, epoch=1))
-    r1 = list(ShardedBatchSampler(idx, 2, 1, 2, seed=3, epoch=1))
+
+    def batches(*args, **kw):
+        out = list(ShardedBatchSampler(*args, **kw))
+        assert all(e == kw.get("epoch", 0) for b in out for e, _ in b)  # the epoch travels with each index
+        return [[i for _, i in b] for b in out]
+
+    one = batches(idx, 4, 0, 1, seed=3, epoch=1)
+    r0 = batches(idx, 2, 0, 2, seed=3, epoch=1)
+    r1 = batches(idx, 2, 1, 2, seed=3, epoch=1)
     assert len(one) == len(r0) == len(r1) == 5  # ceil(17 / 4), padded cyclically
     for b, a0, a1 in zip(one, r0, r1):
         assert b == a0 + a1
     assert sorted(set(sum(one, []))) == idx  # every frame seen
-    assert list(ShardedBatchSampler(idx, 4, seed=3, epoch=1, start_batch=2)) == one[2:]
-    assert list(ShardedBatchSampler(idx, 4, seed=3, epoch=2)) != one  # a new order each epoch
+    assert batches(idx, 4, seed=3, epoch=1, start_batch=2) == one[2:]
+    assert batches(idx, 4, seed=3, epoch=2) != one  # a new order each epoch

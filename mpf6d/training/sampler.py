@@ -12,7 +12,7 @@ import math
 from collections.abc import Iterator, Sequence
 
 import torch
-from torch.utils.data import Sampler
+from torch.utils.data import Dataset, Sampler
 
 
 def epoch_seed(seed: int, epoch: int) -> int:
@@ -20,7 +20,7 @@ def epoch_seed(seed: int, epoch: int) -> int:
     return (int(seed) * 1_000_003 + int(epoch) * 7_919 + 12_345) % (2**63 - 1)
 
 
-class ShardedBatchSampler(Sampler[list[int]]):
+class ShardedBatchSampler(Sampler[list[tuple[int, int]]]):
     """Batches of dataset indices for one rank and one epoch (see the module docstring).
 
     Args:
@@ -30,6 +30,10 @@ class ShardedBatchSampler(Sampler[list[int]]):
         seed, epoch: determine the permutation.
         shuffle: False keeps ``indices`` order (validation).
         start_batch: skip this many batches (resume mid-epoch).
+
+    ``epoch`` and ``start_batch`` may be changed between iterations (one sampler serves a persistent
+    DataLoader for the whole run). Batches are lists of ``(epoch, index)`` so that the epoch travels
+    to the worker with each index (:class:`EpochIndexed`).
     """
 
     def __init__(self, indices: Sequence[int], batch_size: int, rank: int = 0, world_size: int = 1, seed: int = 0,
@@ -49,7 +53,7 @@ class ShardedBatchSampler(Sampler[list[int]]):
     def __len__(self) -> int:
         return self.batches_per_epoch(len(self.indices), self.batch_size, self.world_size) - self.start_batch
 
-    def __iter__(self) -> Iterator[list[int]]:
+    def __iter__(self) -> Iterator[list[tuple[int, int]]]:
         n = len(self.indices)
         if self.shuffle:
             g = torch.Generator().manual_seed(epoch_seed(self.seed, self.epoch))
@@ -62,7 +66,25 @@ class ShardedBatchSampler(Sampler[list[int]]):
         order = [order[i % n] for i in range(total)]
         for s in range(self.start_batch, steps):
             lo = s * per_step + self.rank * self.batch_size
-            yield [self.indices[i] for i in order[lo: lo + self.batch_size]]
+            yield [(self.epoch, self.indices[i]) for i in order[lo: lo + self.batch_size]]
+
+
+class EpochIndexed(Dataset):
+    """A dataset addressed by ``(epoch, index)``: tells the wrapped dataset the epoch (``set_epoch``,
+    e.g. :meth:`mpf6d.data.TrainingDataset.set_epoch`) before loading ``index``, inside the worker. So
+    DataLoader workers can persist across epochs and still draw each epoch's augmentation."""
+
+    def __init__(self, dataset: Dataset) -> None:
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, key: tuple[int, int]):
+        epoch, index = key
+        if hasattr(self.dataset, "set_epoch"):
+            self.dataset.set_epoch(epoch)
+        return self.dataset[index]
 
 
 def shard_evenly(indices: Sequence[int], rank: int, world_size: int) -> list[int]:

@@ -31,8 +31,8 @@ from torch.utils.data import DataLoader
 
 from mpf6d.checkpoint import Checkpoint, ObjectInfo, config_mismatch, load_checkpoint, save_checkpoint
 from mpf6d.config import ExperimentConfig, config_from_dict, config_to_dict, save_config
-from mpf6d.data.loader import worker_context
 from mpf6d.data.batch import FrameBatch
+from mpf6d.data.loader import worker_context
 from mpf6d.errors import ConfigError, DataError, Mpf6dError
 from mpf6d.training.distributed import (
     DistContext,
@@ -52,7 +52,7 @@ from mpf6d.training.losses import (
     segmentation_loss,
 )
 from mpf6d.training.run_log import RunLogger
-from mpf6d.training.sampler import ShardedBatchSampler, epoch_seed, shard_evenly
+from mpf6d.training.sampler import EpochIndexed, ShardedBatchSampler, epoch_seed, shard_evenly
 from mpf6d.training.warmup import MaskWarmup
 
 #: config keys that may change when resuming (run length and logistics, not the experiment itself)
@@ -314,6 +314,9 @@ class Trainer:
                                 resume_step=self.step if plan.resume is not None else None)
         self._perf = {"steps": 0, "time": 0.0, "wait": 0.0, "samples": 0}
         self._perf_start = self.step
+        self._train_loader: DataLoader | None = None
+        self._train_sampler: ShardedBatchSampler | None = None
+        self._val_loader: DataLoader | None = None
 
     # -- set-up
     def _make_optimizer(self) -> torch.optim.Optimizer:
@@ -442,18 +445,17 @@ class Trainer:
         return torch.Generator(device=self.device).manual_seed(_step_seed(self.tcfg.seed, step, stream))
 
     # -- loaders
-    def _loader(self, dataset, batch_sampler, epoch: int) -> DataLoader:
-        if hasattr(dataset, "set_epoch"):
-            dataset.set_epoch(epoch)
+    def _loader(self, dataset, batch_sampler: ShardedBatchSampler) -> DataLoader:
+        """A DataLoader whose workers live for the whole run (the sampler's epoch / start batch are
+        updated in place between passes; the epoch reaches the workers with each index)."""
         w = self.tcfg.workers
-        return DataLoader(dataset, batch_sampler=batch_sampler, collate_fn=self.collate, num_workers=w,
-                          worker_init_fn=_worker_init if w > 0 else None,
+        return DataLoader(EpochIndexed(dataset), batch_sampler=batch_sampler, collate_fn=self.collate,
+                          num_workers=w, worker_init_fn=_worker_init if w > 0 else None,
                           # fork from a process whose OpenCV/OpenMP pools ran can deadlock a worker
                           multiprocessing_context=worker_context("forkserver") if w > 0 else None,
-                          persistent_workers=False,
-                          pin_memory=self.device.type == "cuda",
+                          persistent_workers=w > 0, pin_memory=self.device.type == "cuda",
                           prefetch_factor=self.tcfg.prefetch_factor if w > 0 else None,
-                          generator=torch.Generator().manual_seed(epoch_seed(self.tcfg.seed, epoch)))
+                          generator=torch.Generator().manual_seed(epoch_seed(self.tcfg.seed, 0)))
 
     def steps_per_epoch(self) -> int:
         return ShardedBatchSampler.batches_per_epoch(len(self.plan.train_indices), self.tcfg.batch_size,
@@ -474,9 +476,10 @@ class Trainer:
         seg = torch.zeros(2, dtype=torch.float64, device=self.device)  # loss sum over frames, frames
         idx = shard_evenly(self.plan.val_indices, self.ctx.rank, self.ctx.world_size)
         if idx:
-            sampler = ShardedBatchSampler(idx, t.batch_size, shuffle=False)
+            if self._val_loader is None:
+                self._val_loader = self._loader(self.val_set, ShardedBatchSampler(idx, t.batch_size, shuffle=False))
             gen = torch.Generator(device=self.device).manual_seed(_step_seed(t.seed, 0, 0) + 7)
-            for batch in self._loader(self.val_set, sampler, 0):
+            for batch in self._val_loader:
                 batch = batch.to(self.device)
                 out = self._forward(model, batch, gen, None)
                 B = batch.rgb.shape[0]
@@ -582,6 +585,7 @@ class Trainer:
                     break
         finally:
             self.logger.close()
+            self._train_loader = self._val_loader = None  # stops the persistent workers
         perf = self._perf_summary()
         return TrainResult(self.plan.run_dir, self.plan.run_dir / LAST, self.best_path, self.epoch, self.step,
                            dict(self.metrics), list(self.history), perf)
@@ -618,9 +622,12 @@ class Trainer:
 
         t, ctx = self.tcfg, self.ctx
         self._epoch_events()
-        sampler = ShardedBatchSampler(self.plan.train_indices, t.batch_size, ctx.rank, ctx.world_size, t.seed,
-                                      self.epoch, start_batch=self.batch_in_epoch)
-        loader = self._loader(self.train_set, sampler, self.epoch)
+        if self._train_loader is None:
+            self._train_sampler = ShardedBatchSampler(self.plan.train_indices, t.batch_size, ctx.rank,
+                                                      ctx.world_size, t.seed)
+            self._train_loader = self._loader(self.train_set, self._train_sampler)
+        self._train_sampler.epoch, self._train_sampler.start_batch = self.epoch, self.batch_in_epoch
+        loader = self._train_loader
         bar = tqdm(total=spe, initial=self.batch_in_epoch, desc=f"epoch {self.epoch + 1}/{t.epochs}",
                    disable=not (ctx.is_main and t.progress), dynamic_ncols=True, leave=False)
         acc: dict[str, float] = {}
