@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 from pathlib import Path
 
 from mpf6d.errors import ConfigError
@@ -48,6 +49,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_config(config, overrides)
     result = train(cfg, args.data, args.out, split=args.split, val_data=args.val_data, val_split=args.val_split,
                    resume=args.resume)
+    if int(os.environ.get("RANK", "0")) != 0:  # under torchrun, one summary
+        return 0
     m = result.metrics
     if m:
         d = m.get("val/add_mean", math.inf)
