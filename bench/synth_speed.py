@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import shutil
 import sys
 import tempfile
@@ -69,7 +70,10 @@ def main() -> int:
     out = tmp / "lm_synth" if not args.keep else tmp
     try:
         cfg = SynthConfig(train_frames=args.frames, test_frames=0, objects_per_frame=(3, 6), seed=0)
+        r0 = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
         s = synthesize(args.models, out, cfg, workers=args.workers, progress=False)
+        r1 = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+        cpu = [(b.ru_utime + b.ru_stime) - (a.ru_utime + a.ru_stime) for a, b in zip(r0, r1)]
         files = sum(1 for p in out.rglob("*") if p.is_file())
         size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file()) / 2 ** 20
         per = {k: s.stage_s.get(k, 0.0) / max(s.rendered, 1) * 1000 for k in STAGES}
@@ -78,7 +82,9 @@ def main() -> int:
         print(f"overall: {s.frames_per_s:.1f} frames/s ({s.wall_s:.1f} s including model loading and process start)")
         if s.steady_frames_per_s:
             print(f"steady:  {s.steady_frames_per_s:.1f} frames/s")
-        print(f"CPU-bound rate on {args.workers} idle cores: {args.workers * 1000 / total:.1f} frames/s")
+        print(f"CPU-bound rate on {args.workers} idle cores: {args.workers * 1000 / total:.1f} frames/s from the "
+              f"stages; all-inclusive (every CPU second of the run, start-up, main process and workers, "
+              f"{cpu[0]:.1f} + {cpu[1]:.1f} s): {args.workers * s.rendered / sum(cpu):.1f} frames/s")
         print("| stage | CPU ms per frame | share |")
         print("|---|---|---|")
         for k in STAGES:
