@@ -185,3 +185,26 @@ def test_default_objects(tmp_path):
     assert len(paths) == len(objs) and set(info) == {str(o.obj_id) for o in objs}
     assert "symmetries_continuous" in info[str(sym[0].obj_id)]
     assert all(60 < info[str(o.obj_id)]["diameter"] < 300 for o in objs)  # mm
+
+
+def test_fast_ply_reader_matches_trimesh(tmp_path):
+    import trimesh
+
+    from mpf6d.render.mesh import _read_ply_fast
+
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=40.0)
+    mesh.visual.vertex_colors = np.random.default_rng(0).integers(0, 255, (len(mesh.vertices), 4), dtype=np.uint8)
+    for enc in ("ascii", "binary"):
+        path = tmp_path / f"s_{enc}.ply"
+        path.write_bytes(trimesh.exchange.ply.export_ply(mesh, encoding=enc))
+        v, f, _, c = _read_ply_fast(path)
+        assert np.allclose(v, mesh.vertices, atol=1e-4) and (f == mesh.faces).all()
+        assert np.allclose(c * 255, mesh.visual.vertex_colors[:, :3])
+        m = load_mesh(path, units="mm")
+        assert m.closed and np.allclose(m.vertices * 1000, mesh.vertices, atol=1e-3)
+    quad = tmp_path / "quad.ply"  # a quad face: left to trimesh, which triangulates it
+    quad.write_text("ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
+                    "element face 1\nproperty list uchar int vertex_indices\nend_header\n"
+                    "0 0 0\n50 0 0\n50 50 0\n0 50 0\n4 0 1 2 3\n")
+    assert _read_ply_fast(quad) is None
+    assert len(load_mesh(quad, units="mm").faces) == 2

@@ -11,7 +11,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import ConvexHull, QhullError
 
 from mpf6d.errors import DataError
 from mpf6d.render import primitives
@@ -37,6 +36,8 @@ class RenderMesh:
         uv: ``(V, 2)`` float32 texture coordinates (OpenGL convention, v up) or ``None``.
         texture: ``(H, W, 3)`` uint8 RGB image (row 0 at the top) or ``None``.
         name: a label for messages.
+        closed: whether the faces form a closed, consistently wound surface (None: not yet known;
+            the renderer then checks).
     """
 
     vertices: np.ndarray
@@ -46,6 +47,7 @@ class RenderMesh:
     uv: np.ndarray | None = None
     texture: np.ndarray | None = None
     name: str = ""
+    closed: bool | None = None
 
     @property
     def diameter(self) -> float:
@@ -60,6 +62,8 @@ class RenderMesh:
 
 def mesh_diameter(vertices: np.ndarray) -> float:
     """Largest distance between two points ``(N, 3)`` (exact: pairs of convex-hull vertices)."""
+    from scipy.spatial import ConvexHull, QhullError  # imported here: render workers never need it
+
     pts = np.asarray(vertices, dtype=np.float64)
     try:
         pts = pts[ConvexHull(pts).vertices]
@@ -179,15 +183,120 @@ def _texture_image(visual) -> np.ndarray | None:
     return np.asarray(image.convert("RGB"), dtype=np.uint8)
 
 
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def _read_ply_fast(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None] | None:
+    """(vertices, faces, normals or None, colours 0–1 or None) of a plain triangle PLY (ASCII or binary
+    little-endian, one vertex and one face element, no texture), or None to let trimesh read it.
+
+    trimesh's ASCII PLY parser takes ~0.4 s for a LineMOD model; this takes a few milliseconds.
+    """
+    data = path.read_bytes()
+    end = data.find(b"end_header")
+    if not data.startswith(b"ply") or end < 0:
+        return None
+    body_start = data.index(b"\n", end) + 1
+    header = data[:end].decode("ascii", "replace").splitlines()
+    fmt, elements = None, []
+    for line in header:
+        tok = line.split()
+        if not tok:
+            continue
+        if tok[0] == "format":
+            fmt = tok[1]
+        elif tok[0] == "comment" and len(tok) > 1 and tok[1] == "TextureFile":
+            return None
+        elif tok[0] == "element":
+            elements.append((tok[1], int(tok[2]), []))
+        elif tok[0] == "property" and elements:
+            elements[-1][2].append(tok[1:])
+    if fmt not in ("ascii", "binary_little_endian") or [e[0] for e in elements] != ["vertex", "face"]:
+        return None
+    (_, nv, vprops), (_, nf, fprops) = elements
+    if any(p[0] == "list" for p in vprops) or len(fprops) != 1 or fprops[0][0] != "list":
+        return None
+    names = [p[1] for p in vprops]
+    if not {"x", "y", "z"} <= set(names) or any(p[0] not in _PLY_TYPES for p in vprops):
+        return None
+    count_t, index_t = _PLY_TYPES.get(fprops[0][1]), _PLY_TYPES.get(fprops[0][2])
+    if count_t is None or index_t is None:
+        return None
+    if fmt == "ascii":
+        try:
+            values = np.array(data[body_start:].split(), dtype=np.float64)
+        except ValueError:
+            return None
+        if len(values) != nv * len(names) + 4 * nf:
+            return None  # not all faces are triangles
+        vert = values[:nv * len(names)].reshape(nv, len(names))
+        face = values[nv * len(names):].reshape(nf, 4)
+        if nf and not (face[:, 0] == 3).all():
+            return None
+        col = {n: vert[:, k] for k, n in enumerate(names)}
+        faces = face[:, 1:].astype(np.int64)
+    else:
+        vdt = np.dtype([(p[1], "<" + _PLY_TYPES[p[0]]) for p in vprops])
+        fdt = np.dtype([("n", "<" + count_t), ("i", "<" + index_t, (3,))])
+        if len(data) - body_start < vdt.itemsize * nv + fdt.itemsize * nf:
+            return None
+        rec = np.frombuffer(data, vdt, nv, body_start)
+        frec = np.frombuffer(data, fdt, nf, body_start + vdt.itemsize * nv)
+        if nf and not (frec["n"] == 3).all():
+            return None
+        col = {n: rec[n].astype(np.float64) for n in names}
+        faces = frec["i"].astype(np.int64)
+    if nf == 0 or faces.min(initial=0) < 0 or faces.max(initial=0) >= nv:
+        return None
+    v = np.stack([col["x"], col["y"], col["z"]], 1)
+    normals = np.stack([col["nx"], col["ny"], col["nz"]], 1) if {"nx", "ny", "nz"} <= set(col) else None
+    colors = None
+    if {"red", "green", "blue"} <= set(col):
+        colors = np.stack([col["red"], col["green"], col["blue"]], 1) / 255.0
+    return v, faces, normals, colors
+
+
 def load_mesh(path: str | Path, units: str = "auto") -> RenderMesh:
     """Read a PLY or OBJ mesh (vertex colours, a texture, or a plain material colour) into metres.
 
     Vertex order and the model frame are kept as in the file: poses refer to that frame.
     Raises DataError when the file cannot be read, has no triangles, or its units are ambiguous.
     """
-    import trimesh  # heavy import; only the loader needs it
-
     path = Path(path)
+    fast = None
+    if path.suffix.lower() == ".ply":
+        try:
+            fast = _read_ply_fast(path)
+        except OSError as e:
+            raise DataError(f"cannot read mesh ({e.strerror or e})", path) from None
+        except (ValueError, IndexError):  # an unusual header: trimesh decides
+            fast = None
+    if fast is not None:
+        v, f, normals, colors = fast
+        if not np.isfinite(v).all():
+            raise DataError("mesh has non-finite vertex coordinates", path)
+        scale = detect_scale(mesh_diameter(v) if units == "auto" else 0.0, units, path)
+        colors = (np.full((len(v), 3), 0.7, np.float32) if colors is None else colors.astype(np.float32))
+        uv, texture = None, None
+    else:
+        v, f, normals, colors, uv, texture, scale = _load_with_trimesh(path, units)
+    closed = bool(closed_orientation(f, len(v)))
+    if not closed:  # consistent winding lets the renderer cull back faces
+        fixed = orient_closed_faces(v, f)
+        if fixed is not None:
+            f, closed = fixed, True
+    if normals is None or normals.shape != v.shape or not np.isfinite(normals).all():
+        normals = vertex_normals(v, f)
+    return RenderMesh((v * scale).astype(np.float32), f, normals.astype(np.float32), colors, uv, texture,
+                      name=path.stem, closed=closed)
+
+
+def _load_with_trimesh(path: Path, units: str):
+    """The general loader (OBJ, textured or unusual PLY): (v, f, normals | None, colours, uv, texture, scale)."""
+    import trimesh  # heavy import; only the general loader needs it
+
     try:
         mesh = trimesh.load(str(path), force="mesh", process=False)
     except Exception as e:  # trimesh raises many exception types on malformed files
@@ -227,16 +336,10 @@ def load_mesh(path: str | Path, units: str = "auto") -> RenderMesh:
     else:  # no colour information at all: a neutral grey
         colors[:] = 0.7
 
-    if not closed_orientation(f, len(v)):  # consistent winding lets the renderer cull back faces
-        fixed = orient_closed_faces(v, f)
-        if fixed is not None:
-            f = fixed
     normals = None
     if "vertex_normals" in mesh._cache.cache:  # normals stored in the file
         normals = np.asarray(mesh.vertex_normals, dtype=np.float32)
-    if normals is None or normals.shape != v.shape or not np.isfinite(normals).all():
-        normals = vertex_normals(v, f)
-    return RenderMesh((v * scale).astype(np.float32), f, normals, colors, uv, texture, name=path.stem)
+    return v, f, normals, colors, uv, texture, scale
 
 
 def obj_id_from_name(path: Path) -> int | None:

@@ -253,7 +253,7 @@ class Renderer:
                                         index_buffer=ibo, index_element_size=4)
         sil = self.ctx.vertex_array(self.sil_prog, [(vbo, "3f 32x", "in_pos")], index_buffer=ibo,
                                     index_element_size=4)
-        orient = closed_orientation(mesh.faces, n)
+        orient = int(mesh.closed) if mesh.closed is not None else closed_orientation(mesh.faces, n)
         if orient and signed_volume(mesh.vertices, mesh.faces) < 0:
             orient = -1
         tex = self.add_texture(mesh.texture) if textured and mesh.texture is not None else None
