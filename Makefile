@@ -4,9 +4,11 @@ PY ?= python3.11
 VENV := .venv
 VPY := $(VENV)/bin/python
 STAMP := $(VENV)/.mpf6d-installed
-# Debian packages of the headless renderer (moderngl on Mesa llvmpipe through EGL, see docs/rendering.md).
+# Debian packages of the headless renderer (moderngl on Mesa llvmpipe through EGL, see docs/synthetic_data.md).
 APT_PKGS := libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri
 export EGL_PLATFORM := surfaceless
+# OpenMP threads that spin while waiting slow everything down when data workers share the cores
+export OMP_WAIT_POLICY ?= PASSIVE
 
 .PHONY: setup system-deps demo test test-slow clean
 
