@@ -40,7 +40,7 @@ def measure(config: str, data: Path, steps: int, batch_size: int, workers: int, 
     shutil.rmtree(run)
     t0 = time.perf_counter()
     try:
-        res = train(cfg, data, run, split="train", val_split="test")
+        res = train(cfg, data, run, split="train")
     finally:
         shutil.rmtree(run, ignore_errors=True)
     return {"config": config, "batch": batch_size, "workers": workers, "steps": steps,

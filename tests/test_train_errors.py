@@ -57,3 +57,14 @@ def test_resume_with_another_config_and_overwrite(data, tmp_path, capsys):
         plan_run(load_config("small"), data, tmp_path / "empty", resume=True)
     # the run's own config and a longer budget are fine
     assert main(["train", "--data", str(data), "--out", str(run), "--resume", "--set", "train.max_steps=2"]) == 0
+
+
+def test_validation_frames_default_heldout_and_a_missing_split(data, tmp_path):
+    plan = plan_run(load_config("small"), data, tmp_path / "r")  # no test split: hold out (at least 1 frame)
+    assert "held out" in plan.val_source and plan.val_indices == [0] and plan.train_indices == [1]
+    assert plan.config.objects == [3]  # empty `objects`: the dataset's
+    with pytest.raises(DataError, match="tset"):
+        plan_run(load_config("small"), data, tmp_path / "r", val_split="tset")
+    both = write_bop(tmp_path / "both", num_frames=2, obj_id=3, extra_split="test")
+    assert "(split 'test')" in plan_run(load_config("small"), both, tmp_path / "r").val_source
+    assert "--val-split heldout" in plan_run(load_config("small"), both, tmp_path / "r", val_split="heldout").val_source

@@ -24,8 +24,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, help="training dataset (BOP, LineMOD or YCB-Video layout)")
     p.add_argument("--split", default="train", help="training split (default: train)")
     p.add_argument("--val-data", help="validation dataset (default: --data)")
-    p.add_argument("--val-split", default="test",
-                   help="validation split (default: test; when absent, frames are held out of the training split)")
+    p.add_argument("--val-split", help="validation split (default: 'test' when the dataset has one, else "
+                   "train.val_holdout of the training frames are held out; 'heldout' forces the hold-out)")
     p.add_argument("--out", required=True, help="run folder (config.yaml, last.pt, best.pt, metrics.csv, tb/)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
     p.add_argument("--seed", type=int, help="random seed (same as --set train.seed=S)")

@@ -59,6 +59,8 @@ from mpf6d.training.warmup import MaskWarmup
 RESUME_MUTABLE = ("train.epochs", "train.max_steps", "train.workers", "train.prefetch_factor", "train.log_every",
                   "train.ckpt_every", "train.progress", "train.val_every", "train.device")
 LAST, BEST = "last.pt", "best.pt"
+DEFAULT_VAL_SPLIT = "test"  # validation split when none is named (if the dataset has it)
+HELDOUT = "heldout"  # val_split value: hold out train.val_holdout of the training frames
 PERF_WARMUP_STEPS = 2  # steps of a run left out of its throughput figures (allocator and worker start-up)
 
 
@@ -122,8 +124,12 @@ def _describe(ds) -> str:
 
 
 def plan_run(config: ExperimentConfig, data: str | Path, out: str | Path, *, split: str | None = "train",
-             val_data: str | Path | None = None, val_split: str | None = "test", resume: bool = False) -> RunPlan:
+             val_data: str | Path | None = None, val_split: str | None = None, resume: bool = False) -> RunPlan:
     """Check everything a run needs before any work starts; raise a one-line error otherwise.
+
+    Validation frames: ``val_data``'s ``val_split``; without ``val_data``, ``data``'s ``val_split``; with
+    neither named, ``data``'s ``test`` split when it has one, else a hold-out of ``train.val_holdout`` of
+    the training frames (also forced by ``val_split="heldout"``).
 
     Checks: the run folder (a new run must not overwrite one; ``resume`` needs its `last` checkpoint),
     the datasets open, every annotated object is known to the config (``objects`` empty → the training
@@ -145,22 +151,24 @@ def plan_run(config: ExperimentConfig, data: str | Path, out: str | Path, *, spl
         raise DataError(f"split '{train_ds.split}' has no frames", train_ds.path)
     all_train = list(range(len(train_ds)))
     tcfg = config.train
-    if val_data is not None:
+    if val_data is not None and val_split != HELDOUT:
         val_ds = open_dataset(val_data, split=val_split)
         val_indices, val_source = list(range(len(val_ds))), _describe(val_ds)
         train_indices = all_train
-    elif val_split is not None and val_split in train_ds.splits() and val_split != train_ds.split:
-        val_ds = open_dataset(data, split=val_split)
+    elif val_split not in (None, HELDOUT) or (val_split is None and DEFAULT_VAL_SPLIT in train_ds.splits()
+                                                and train_ds.split != DEFAULT_VAL_SPLIT):
+        val_ds = open_dataset(data, split=val_split or DEFAULT_VAL_SPLIT)
         val_indices, val_source = list(range(len(val_ds))), _describe(val_ds)
         train_indices = all_train
     else:
-        # no validation split: hold out evenly spaced frames (at least one; all of them for a 1-frame set)
+        # hold out evenly spaced frames (at least one; all of them for a 1-frame set)
         n_hold = max(1, int(round(tcfg.val_holdout * len(all_train))))
         hold = sorted(set(np.linspace(0, len(all_train) - 1, n_hold).round().astype(int).tolist()))
         val_ds = train_ds
         val_indices = hold
         train_indices = [i for i in all_train if i not in set(hold)] or all_train
-        val_source = f"{len(hold)} frames held out of {_describe(train_ds)} (no '{val_split}' split)"
+        why = "--val-split heldout" if val_split == HELDOUT else f"no '{DEFAULT_VAL_SPLIT}' split"
+        val_source = f"{len(hold)} frames held out of {_describe(train_ds)} ({why})"
     if tcfg.val_max_frames is not None and len(val_indices) > tcfg.val_max_frames:
         pick = np.linspace(0, len(val_indices) - 1, tcfg.val_max_frames).round().astype(int)
         val_indices = [val_indices[i] for i in sorted(set(pick.tolist()))]
@@ -738,7 +746,7 @@ def _fmt_eta(seconds: float) -> str:
 
 
 def train(config: ExperimentConfig, data: str | Path, out: str | Path, *, split: str | None = "train",
-          val_data: str | Path | None = None, val_split: str | None = "test", resume: bool = False) -> TrainResult:
+          val_data: str | Path | None = None, val_split: str | None = None, resume: bool = False) -> TrainResult:
     """Train MPF6D jointly (segmentation + pose + refiner) and write the run folder.
 
     Runs as one process, or as one rank of a DDP group when started by ``torchrun`` (or any launcher that
@@ -750,8 +758,8 @@ def train(config: ExperimentConfig, data: str | Path, out: str | Path, *, split:
         config: the experiment (e.g. from :func:`mpf6d.config.load_config`).
         data: training dataset path (any format :func:`mpf6d.data.open_dataset` reads); split its split.
         out: the run folder.
-        val_data, val_split: validation dataset (default: ``data``'s ``val_split`` when it has one, else a
-            hold-out of the training frames).
+        val_data, val_split: validation frames (see :func:`plan_run`: by default ``data``'s ``test``
+            split, else a hold-out of the training frames; ``val_split="heldout"`` forces the hold-out).
         resume: continue the run in ``out`` from its ``last.pt`` exactly where it stopped.
 
     Raises:
