@@ -4,8 +4,9 @@ Data → loss → gradients → poses: if any link were wrong (a transposed rota
 points and targets, a detached head), the error would not go below the object's own size. The network
 is `small` shrunk by FAST (a tiny width/depth on 96 × 128 frames) to fit the 3-minute budget of 2
 cores; the learning rate is raised and the data kept fixed (no augmentation, no translation noise, no
-refiner, ground-truth masks throughout) as an overfitting run should be. The criterion is the trainer's own validation on the same
-frames (ADD over the model points, most confident hypothesis); ~150 steps reach it here.
+refiner, ground-truth masks throughout) as an overfitting run should be. The criterion is the trainer's
+own validation on the same frames (ADD over the model points, most confident hypothesis); ~150 steps
+reach it here.
 """
 from __future__ import annotations
 

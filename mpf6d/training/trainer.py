@@ -389,7 +389,8 @@ class Trainer:
         if self.tcfg.freeze_estimator_when_refining:
             self._freeze_estimator()
             self.model = self._wrap()
-        self.logger.info(f"schedule: {why} -> refiner starts ({self.cfg.model.refine_iters_train} iterations, model.refine_iters_train)")
+        self.logger.info(f"schedule: {why} -> refiner starts (model.refine_iters_train = "
+                         f"{self.cfg.model.refine_iters_train} iterations)")
 
     def _epoch_events(self) -> None:
         t = self.tcfg
@@ -405,7 +406,8 @@ class Trainer:
     def _margin_events(self) -> None:
         t = self.tcfg
         if not self.decayed and t.decay_margin is not None and self.best_any < t.decay_margin:
-            self._decay(f"best val distance {self.best_any * 1000:.2f} mm < decay_margin {t.decay_margin * 1000:.1f} mm")
+            self._decay(f"best val distance {self.best_any * 1000:.2f} mm < decay_margin "
+                        f"{t.decay_margin * 1000:.1f} mm")
         if t.refine and not self.refining and t.refine_margin is not None and self.best_any < t.refine_margin:
             self._start_refiner(f"best val distance {self.best_any * 1000:.2f} mm < refine_margin "
                                 f"{t.refine_margin * 1000:.1f} mm")
