@@ -123,9 +123,10 @@ def prepare_depth(depth: Any, depth_scale: float | None, size_hw: tuple[int, int
     else:
         raise Mpf6dError(f"depth has unsupported dtype {a.dtype}")
     d[~np.isfinite(d) | (d < 0)] = 0.0
-    valid = d > 0
+    sample = d[::7, ::7]  # the unit check needs a rough median only (a full one costs ~5 ms at 640×480)
+    valid = sample > 0
     if depth_scale is None and valid.any():
-        med = float(np.median(d[valid]))
+        med = float(np.median(sample[valid]))
         if med > _MAX_PLAUSIBLE_MEDIAN_DEPTH_M:
             raise Mpf6dError(f"float depth has median {med:.1f}: that looks like millimetres, but float depth must "
                              "be in metres (divide by 1000, or pass depth_scale=0.001)")
