@@ -1,0 +1,595 @@
+"""Synthetic-LineMOD ablation benchmark: MPF6D (`small`), the paper's three ablations and DenseFusion, trained
+with the same budget on the same synthetic frames of the six shared LineMOD meshes, scored with the LineMOD
+protocol on held-out test frames rendered from another master seed.
+
+    OMP_WAIT_POLICY=PASSIVE .venv/bin/python bench/linemod_synth.py --out runs/linemod_synth --device cuda
+
+Steps, every one an ``mpf6d`` subcommand run as a subprocess (printed as it goes, logged to OUT/logs/):
+
+1. ``mpf6d synth`` twice (LineMOD camera, table layout, 2-5 clutter shapes, a floating occluder in 30 % of
+   the frames, Kinect-like depth noise), meshes read in place from ../shared/data/linemod_models/:
+   * OUT/data/train_seed<A>: master seed A (``--data-seed``); its train split (``--train-frames``) trains,
+     its test split (``--val-frames``, seed A's test stream) is the validation set (warm-up switch,
+     schedule margins, ``best.pt``);
+   * OUT/data/test_seed<B>: master seed B (``--test-seed``), no train frames; its test split
+     (``--test-frames``) is the benchmark's test set. Every frame of it comes from the seed stream (B, test, i)
+     and every distractor shape, texture bank and noise field from seed B, none of which training touches.
+2. ``mpf6d train`` for every config × training seed (``train.seed`` = 0 .. N-1) with the same budget:
+   ``train.max_steps=--steps`` and ``train.epochs=ceil(steps / steps_per_epoch)`` (overriding each config's
+   own epochs), into OUT/runs/<config>/seed<s>/. A run whose ``bench_train.json`` records the requested
+   steps is skipped; an interrupted one (``last.pt``, no marker) is continued with ``--resume``; a larger
+   ``--steps`` extends a finished run with ``--resume``.
+3. ``mpf6d eval --protocol linemod`` of each run's ``last.pt`` (``--eval-checkpoint best``: the lowest
+   validation ADD(-S)) on the held-out test split, into OUT/eval/<config>/seed<s>/ (skipped when its
+   ``bench_eval.json`` names the same checkpoint bytes).
+4. The table (ADD(-S) < 0.1 d, %, rows: objects + average, columns: configs; cells mean (std) over seeds
+   and a best-of-N column for `small`), budget, seeds, data sizes and command: printed, written to
+   OUT/table.md, all numbers in OUT/results.json.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import platform
+import shlex
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+from mpf6d.errors import Mpf6dError
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_MODELS = REPO / ".." / "shared" / "data" / "linemod_models"
+
+# The paper's ablation-table columns, in its order, and the baseline.
+CONFIGS = ("small", "ablation1_no_pyramid_resnet", "ablation2_two_level_fusion", "ablation3_no_pyramid_fusion",
+           "densefusion")
+COLUMN_NAMES = {
+    "small": "MPF6D (`small`)",
+    "ablation1_no_pyramid_resnet": "Ablation 1 (no Pyramid ResNet34)",
+    "ablation2_two_level_fusion": "Ablation 2 (2-level Pyramid Fusion)",
+    "ablation3_no_pyramid_fusion": "Ablation 3 (no Pyramid Fusion)",
+    "densefusion": "DenseFusion (`densefusion`)",
+}
+ACC_KEY = "accuracy_add_s_0.1d"
+TRAIN_MARKER = "bench_train.json"
+EVAL_MARKER = "bench_eval.json"
+CHECKPOINT_LIMIT_MB = 20  # the largest checkpoint the repository takes (issue 8)
+
+
+@dataclass(frozen=True)
+class Budget:
+    """What every run gets. The defaults are the full benchmark; anything smaller is reported as reduced."""
+
+    train_frames: int = 5000
+    val_frames: int = 100
+    test_frames: int = 500
+    steps: int = 10000
+    seeds: int = 3
+
+
+FULL = Budget()
+SYNTH_SCENE = ["--camera", "linemod", "--layout", "table", "--objects-per-frame", "3-6", "--distractors", "2-5",
+               "--occluders", "0.3", "--depth-noise", "kinect"]
+
+
+@dataclass
+class RunRecord:
+    """One config × seed: where it lives and what came out."""
+
+    config: str
+    seed: int
+    run_dir: Path
+    eval_dir: Path
+    status: str = "pending"  # trained / evaluated / failed: ...
+    train_wall_s: float | None = None
+    eval_wall_s: float | None = None
+    checkpoint: Path | None = None
+    metrics: dict | None = None
+    notes: list[str] = field(default_factory=list)
+
+
+# ---------------------------------------------------------------------------------------------- subprocesses
+def _mpf6d(*args: str) -> list[str]:
+    return [sys.executable, "-m", "mpf6d", *args]
+
+
+def _shown(cmd: list[str]) -> str:
+    return " ".join(shlex.quote(c) for c in (["mpf6d"] + cmd[3:] if cmd[:3] == _mpf6d() else cmd))
+
+
+class StepFailed(RuntimeError):
+    pass
+
+
+def _run(cmd: list[str], what: str, log: Path, quiet: bool) -> float:
+    """Run one subcommand; its output goes to ``log`` (and the terminal unless ``quiet``). Returns wall s."""
+    print(f"\n== {what}\n$ {_shown(cmd)}", flush=True)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ)
+    env.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # spinning OpenMP threads starve everything on shared cores
+    t0 = time.perf_counter()
+    with open(log, "a") as f:
+        f.write(f"\n$ {_shown(cmd)}\n")
+        f.flush()
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1, env=env)
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            if not quiet:
+                sys.stdout.write(line)
+            f.write(line)
+        rc = proc.wait()
+    if rc != 0:
+        raise StepFailed(f"'{what}' failed (exit {rc}); its output is in {log}")
+    return time.perf_counter() - t0
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _write_json(path: Path, obj: dict) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, sort_keys=False, default=str) + "\n")
+    os.replace(tmp, path)
+
+
+# ------------------------------------------------------------------------------------------------------ data
+def render_data(a: argparse.Namespace, out: Path) -> tuple[Path, Path]:
+    """Render (or complete) the training/validation set and the held-out test set; returns their folders."""
+    train_data = out / "data" / f"train_seed{a.data_seed}"
+    test_data = out / "data" / f"test_seed{a.test_seed}"
+    common = ["--models", str(a.models), *SYNTH_SCENE, "--no-progress"]
+    if a.workers is not None:
+        common += ["--workers", str(a.workers)]
+    _run(_mpf6d("synth", "--out", str(train_data), "--train-frames", str(a.train_frames),
+                "--test-frames", str(a.val_frames), "--seed", str(a.data_seed), *common),
+         f"render the training set (seed {a.data_seed}: train split) and validation set (its test split)",
+         out / "logs" / "synth.log", quiet=False)
+    _run(_mpf6d("synth", "--out", str(test_data), "--train-frames", "0", "--test-frames", str(a.test_frames),
+                "--seed", str(a.test_seed), *common),
+         f"render the held-out test set (master seed {a.test_seed}, never used for training)",
+         out / "logs" / "synth.log", quiet=False)
+    return train_data, test_data
+
+
+def split_sizes(path: Path, split: str) -> tuple[int, int]:
+    """(frames, annotated instances) of a split, from the annotations only."""
+    from mpf6d.data import open_dataset
+
+    ds = open_dataset(path, split=split)
+    return len(ds), sum(len(ds.annotations(i).instances) for i in range(len(ds)))
+
+
+# -------------------------------------------------------------------------------------------------- training
+def budget_overrides(config: str, extra: list[str], steps: int, train_frames: int) -> tuple[list[str], int]:
+    """The ``--set`` overrides that give every config the same optimiser steps, and the epochs that takes."""
+    from mpf6d.config import load_config
+
+    batch = load_config(config, list(extra)).train.batch_size
+    steps_per_epoch = max(1, math.ceil(train_frames / batch))  # ShardedBatchSampler, one process
+    epochs = max(1, math.ceil(steps / steps_per_epoch))
+    return [f"train.max_steps={steps}", f"train.epochs={epochs}"], epochs
+
+
+def _checkpoint_step(path: Path) -> int:
+    from mpf6d.checkpoint import load_checkpoint
+
+    return load_checkpoint(path).step
+
+
+def train_one(r: RunRecord, a: argparse.Namespace, train_data: Path, out: Path) -> None:
+    budget, epochs = budget_overrides(r.config, a.extra_set, a.steps, a.train_frames)
+    overrides = list(a.extra_set) + budget + ["train.progress=false"]
+    if a.device:
+        overrides.append(f"train.device={a.device}")
+    if a.workers is not None:
+        overrides.append(f"train.workers={a.workers}")
+    marker = r.run_dir / TRAIN_MARKER
+    done = _read_json(marker)
+    last = r.run_dir / "last.pt"
+    if done is None and last.is_file() and _checkpoint_step(last) >= a.steps:
+        # finished, but stopped before the marker was written: resuming would train one step more
+        done = {"config": r.config, "seed": r.seed, "steps": _checkpoint_step(last), "wall_s": None,
+                "note": "marker written after the fact from last.pt"}
+        _write_json(marker, done)
+    if done is not None:
+        same = {"train_frames": a.train_frames, "extra_set": list(a.extra_set)}
+        differs = [f"{k} {done[k]} (now {v})" for k, v in same.items() if k in done and done[k] != v]
+        if differs:
+            raise StepFailed(f"{r.run_dir} was trained with {', '.join(differs)}; use another --out")
+        if done["steps"] == a.steps:
+            print(f"\n== {r.config} seed {r.seed}: trained ({a.steps} steps), skipped")
+            r.train_wall_s = done.get("wall_s")
+            r.status = "trained"
+            return
+        if done["steps"] > a.steps:
+            raise StepFailed(f"{r.run_dir} was trained for {done['steps']} steps, more than --steps {a.steps}; "
+                             f"use another --out for a smaller budget")
+    resume = last.is_file()
+    if not resume and r.run_dir.exists():
+        # the trainer stopped before its first checkpoint: nothing to continue, start over
+        print(f"\n== {r.config} seed {r.seed}: {r.run_dir} has no last.pt, starting it again")
+        shutil.rmtree(r.run_dir)
+    cmd = _mpf6d("train", "--config", r.config, "--data", str(train_data), "--val-split", "test",
+                 "--out", str(r.run_dir), "--seed", str(r.seed), "--set", *overrides)
+    if resume:
+        cmd.append("--resume")
+    what = (f"{'continue' if resume else 'train'} '{r.config}' seed {r.seed}: {a.steps} steps "
+            f"({epochs} epochs of {a.train_frames} frames)")
+    wall = _run(cmd, what, out / "logs" / f"train_{r.config}_seed{r.seed}.log", quiet=a.quiet)
+    r.train_wall_s = wall + ((done or {}).get("wall_s") or 0.0)  # an extended run adds its earlier part
+    if resume and done is None:
+        r.notes.append("resumed after an interruption: train wall time is of the last part only")
+    _write_json(marker, {"config": r.config, "seed": r.seed, "steps": a.steps, "epochs": epochs,
+                         "train_frames": a.train_frames, "extra_set": list(a.extra_set),
+                         "overrides": overrides, "command": _shown(cmd), "wall_s": r.train_wall_s,
+                         "finished": datetime.now(timezone.utc).isoformat(timespec="seconds")})
+    r.status = "trained"
+
+
+def evaluate_one(r: RunRecord, a: argparse.Namespace, test_data: Path, out: Path) -> None:
+    ckpt = r.run_dir / ("best.pt" if a.eval_checkpoint == "best" else "last.pt")
+    if not ckpt.is_file():
+        if a.eval_checkpoint == "best":
+            r.notes.append("no best.pt (no validation finished): evaluated last.pt")
+        ckpt = r.run_dir / "last.pt"
+    digest = _sha256(ckpt)
+    marker = _read_json(r.eval_dir / EVAL_MARKER)
+    metrics_path = r.eval_dir / "metrics.json"
+    if (marker is not None and marker.get("sha256") == digest and marker.get("test_frames") == a.test_frames
+            and metrics_path.is_file()):
+        print(f"\n== {r.config} seed {r.seed}: evaluated ({ckpt.name}), skipped")
+        r.eval_wall_s = marker.get("wall_s")
+    else:
+        cmd = _mpf6d("eval", "--checkpoint", str(ckpt), "--data", str(test_data), "--split", "test",
+                     "--protocol", "linemod", "--out", str(r.eval_dir), "--overlays", "2")
+        if a.device:
+            cmd += ["--device", a.device]
+        r.eval_wall_s = _run(cmd, f"evaluate '{r.config}' seed {r.seed} ({ckpt.name}) on the held-out test split",
+                             out / "logs" / f"eval_{r.config}_seed{r.seed}.log", quiet=a.quiet)
+        _write_json(r.eval_dir / EVAL_MARKER, {"checkpoint": str(ckpt), "sha256": digest, "test_frames": a.test_frames,
+                                               "command": _shown(cmd),
+                                               "wall_s": r.eval_wall_s})
+    r.checkpoint = ckpt
+    r.metrics = json.loads(metrics_path.read_text())
+    r.status = "evaluated"
+
+
+# ----------------------------------------------------------------------------------------------------- table
+def display_name(obj_id: int, name: str) -> str:
+    """LineMOD's object name for a mesh that synth named after its file (``obj_000001`` -> ``ape``)."""
+    from mpf6d.data.linemod import LINEMOD_NAMES
+
+    return LINEMOD_NAMES.get(obj_id, name) if name == f"obj_{obj_id:06d}" else name
+
+
+def _mean_std(values: list[float]) -> tuple[float | None, float | None]:
+    if not values:
+        return None, None
+    return statistics.fmean(values), (statistics.stdev(values) if len(values) > 1 else None)
+
+
+def _pct(x: float | None) -> str:
+    return "n/a" if x is None else f"{x * 100:.1f}"
+
+
+def _cell(values: list[float]) -> str:
+    m, s = _mean_std(values)
+    if m is None:
+        return "n/a"
+    return f"{m * 100:.1f} ({s * 100:.1f})" if s is not None else f"{m * 100:.1f}"
+
+
+def aggregate(records: list[RunRecord], configs: list[str]) -> dict:
+    """Per config: per object and average (class mean) accuracies of every evaluated seed, mean and std."""
+    objects: dict[str, dict] = {}
+    for r in records:
+        for oid, o in (r.metrics or {}).get("objects", {}).items():
+            objects.setdefault(oid, {"name": display_name(int(oid), o.get("name", oid)),
+                                     "symmetric": bool(o.get("symmetric")), "n": o.get("n")})
+    agg: dict[str, dict] = {}
+    for c in configs:
+        runs = [r for r in records if r.config == c and r.metrics is not None]
+        per_obj = {oid: [r.metrics["objects"][oid][ACC_KEY] for r in runs if oid in r.metrics["objects"]]
+                   for oid in objects}
+        avg = [r.metrics["class_mean"][ACC_KEY] for r in runs]
+        add = [r.metrics["class_mean"].get("add_s") for r in runs]
+        best = max(runs, key=lambda r: r.metrics["class_mean"][ACC_KEY]) if runs else None
+        agg[c] = {
+            "seeds": [r.seed for r in runs],
+            "objects": {oid: {"values": v, "mean": _mean_std(v)[0], "std": _mean_std(v)[1]}
+                        for oid, v in per_obj.items()},
+            "average": {"values": avg, "mean": _mean_std(avg)[0], "std": _mean_std(avg)[1]},
+            "class_mean_add_s_m": {"values": add, "mean": _mean_std([x for x in add if x is not None])[0],
+                                   "std": _mean_std([x for x in add if x is not None])[1]},
+            "best_seed": best.seed if best else None,
+            "best": ({oid: best.metrics["objects"].get(oid, {}).get(ACC_KEY) for oid in objects}
+                     | {"average": best.metrics["class_mean"][ACC_KEY]}) if best else None,
+        }
+    return {"objects": objects, "configs": agg}
+
+
+def _machine(device: str | None) -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        tv = version("torch")
+    except PackageNotFoundError:
+        tv = "?"
+    desc = f"{platform.machine()} {os.cpu_count()}-core CPU"
+    if device and device.startswith("cuda"):
+        import torch
+
+        if torch.cuda.is_available():
+            desc += f", {torch.cuda.get_device_name(torch.device(device))}"
+    return f"{desc}, torch {tv}, Python {platform.python_version()}"
+
+
+def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], sizes: dict, command: str) -> str:
+    configs = [c for c in a.configs]
+    objs = agg["objects"]
+    n_small = len(agg["configs"].get("small", {}).get("seeds", []))
+    has_small = "small" in configs
+    cols = []
+    for c in configs:
+        cols.append(COLUMN_NAMES.get(c, f"`{c}`"))
+        if c == "small":
+            cols.append(f"`small`, best of {n_small}")
+    lines = ["| Objects | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+
+    def row(label: str, key: str | None) -> str:
+        cells = []
+        for c in configs:
+            g = agg["configs"][c]
+            vals = g["average"]["values"] if key is None else g["objects"].get(key, {}).get("values", [])
+            cells.append(_cell(vals))
+            if c == "small":
+                b = g["best"]
+                cells.append(_pct(None if b is None else b["average" if key is None else key]))
+        return f"| {label} | " + " | ".join(cells) + " |"
+
+    for oid in sorted(objs, key=int):
+        name = display_name(int(oid), objs[oid]["name"])
+        lines.append(row(f"*{name}*" if objs[oid]["symmetric"] else name, oid))
+    lines.append(row("**Average**", None))
+    table = "\n".join(lines)
+
+    # honesty: seeds, budget, failures, and whether `small` is ahead
+    notes = []
+    seeds_done = {c: len(agg["configs"][c]["seeds"]) for c in configs}
+    if a.seeds < 3:
+        notes.append(f"**Fewer seeds than the paper's three: {a.seeds}.**" +
+                     (" With one seed there is no std and the best-of column equals the mean column." if a.seeds == 1
+                      else ""))
+    short = {c: n for c, n in seeds_done.items() if n < a.seeds}
+    if short:
+        notes.append("**Missing runs** (failed or not evaluated; cells average the evaluated seeds only): " +
+                     ", ".join(f"`{c}` {n}/{a.seeds}" for c, n in short.items()) + ".")
+    reduced = [f"{k.replace('_', ' ')} {getattr(a, k)} (full: {getattr(FULL, k)})"
+               for k in ("train_frames", "val_frames", "test_frames", "steps") if getattr(a, k) < getattr(FULL, k)]
+    if reduced:
+        notes.append("**Reduced budget** — " + ", ".join(reduced) + ": not the full benchmark.")
+    if has_small and agg["configs"]["small"]["average"]["mean"] is not None:
+        ms = agg["configs"]["small"]["average"]["mean"]
+        ahead, tied, behind = [], [], []
+        for c in configs:
+            if c == "small" or agg["configs"][c]["average"]["mean"] is None:
+                continue
+            mc = agg["configs"][c]["average"]["mean"]
+            (ahead if ms > mc else tied if ms == mc else behind).append(f"`{c}` ({mc * 100:.1f})")
+        parts = [("ahead of " + ", ".join(ahead)) if ahead else "ahead of none"]
+        if tied:
+            parts.append("**tied with " + ", ".join(tied) + "**")
+        if behind:
+            parts.append("**behind " + ", ".join(behind) + "**")
+        verdict = f"`small` average {ms * 100:.1f} %: " + "; ".join(parts) + "."
+        s_std = agg["configs"]["small"]["average"]["std"]
+        if s_std is None:
+            verdict += " (No std with one seed: differences of a few points may be noise.)"
+        notes.append(verdict)
+
+    add_rows = ["| | " + " | ".join(COLUMN_NAMES.get(c, c) for c in configs) + " |", "|---|" + "---|" * len(configs)]
+
+    def mm(c: str) -> str:
+        g = agg["configs"][c]["class_mean_add_s_m"]
+        if g["mean"] is None:
+            return "n/a"
+        return f"{g['mean'] * 1000:.1f}" + (f" ({g['std'] * 1000:.1f})" if g["std"] is not None else "")
+
+    add_rows.append("| mean ADD(-S), mean over objects (mm) | " + " | ".join(mm(c) for c in configs) + " |")
+
+    def walls(c: str, attr: str) -> str:
+        v = [getattr(r, attr) for r in records if r.config == c and getattr(r, attr) is not None]
+        return f"{statistics.fmean(v) / 60:.1f}" if v else "n/a"
+
+    add_rows.append("| train wall time per run (min) | " + " | ".join(walls(c, "train_wall_s") for c in configs) + " |")
+    add_rows.append("| eval wall time per run (min) | " + " | ".join(walls(c, "eval_wall_s") for c in configs) + " |")
+
+    seeds_txt = ", ".join(str(s) for s in range(a.seeds))
+    best_seed = agg["configs"].get("small", {}).get("best_seed")
+    body = [
+        "ADD(-S) < 0.1 d accuracy (%) on the held-out synthetic-LineMOD test split, LineMOD protocol "
+        "(`mpf6d eval --protocol linemod`: ADD, ADD-S for the symmetric *eggbox* and *glue*; a lost instance "
+        "is a failure). Cells: mean (sample std, n−1) over training seeds; the average row is the mean over "
+        "objects per run, then over seeds." + (f" Best of N: the `small` run with the best average "
+                                               f"(seed {best_seed})." if has_small else ""),
+        "",
+        table,
+        "",
+        *[f"- {n}" for n in notes],
+        "",
+        "\n".join(add_rows),
+        "",
+        f"- Budget: {a.steps} optimiser steps per run (`--set train.max_steps={a.steps} train.epochs=…`, "
+        f"the configs' own batch size), the same for every config; evaluated checkpoint: `{a.eval_checkpoint}.pt`.",
+        f"- Training seeds (`train.seed`): {seeds_txt}. Data: training master seed {a.data_seed}: "
+        f"{sizes['train'][0]} frames / {sizes['train'][1]} instances (train split), validation {sizes['val'][0]} "
+        f"frames / {sizes['val'][1]} instances (its test split); held-out test master seed {a.test_seed}: "
+        f"{sizes['test'][0]} frames / {sizes['test'][1]} instances (test split; no frame, clutter shape, texture "
+        f"or noise field of it is used in training).",
+        f"- Scene: `mpf6d synth {' '.join(SYNTH_SCENE)}` on the six meshes of `../shared/data/linemod_models/`.",
+        f"- Extra overrides: {' '.join(a.extra_set) if a.extra_set else 'none'}; device: {a.device or 'auto'}.",
+        f"- Machine: {_machine(a.device)}.",
+        f"- Command: `{command}`",
+    ]
+    failed = [r for r in records if r.status.startswith("failed")]
+    if failed:
+        body.append("- Failed: " + "; ".join(f"`{r.config}` seed {r.seed}: {r.status}" for r in failed))
+    notes_runs = [f"`{r.config}` seed {r.seed}: {n}" for r in records for n in r.notes]
+    if notes_runs:
+        body.append("- Notes: " + "; ".join(notes_runs))
+    return "\n".join(body) + "\n"
+
+
+def copy_best_small(agg: dict, records: list[RunRecord], dest: Path, command: str, test_data: Path) -> None:
+    seed = agg["configs"]["small"]["best_seed"]
+    r = next(r for r in records if r.config == "small" and r.seed == seed)
+    assert r.checkpoint is not None and r.metrics is not None
+    from mpf6d.checkpoint import load_checkpoint, save_checkpoint
+
+    # the weights without last.pt's optimiser / RNG state (a third of the size; inference needs none of it)
+    ck = load_checkpoint(r.checkpoint)
+    save_checkpoint(dest, model_state=ck.model_state, config=ck.config, obj_ids=ck.obj_ids,
+                    objects=[ck.objects[o] for o in ck.obj_ids], epoch=ck.epoch, step=ck.step, metrics=ck.metrics)
+    size_mb = dest.stat().st_size / 2**20
+    cfg_dest = dest.with_suffix(".yaml")
+    m = r.metrics
+    per_obj = ", ".join(f"{display_name(int(k), o['name'])} {o[ACC_KEY] * 100:.1f}"
+                        for k, o in sorted(m["objects"].items(), key=lambda kv: int(kv[0])))
+    header = [
+        f"# Resolved config of {dest.name}: the best `small` run (seed {seed}, by average accuracy) of",
+        f"#   {command}",
+        f"# ({r.checkpoint}). Held-out test split, LineMOD protocol: ADD(-S) < 0.1 d "
+        f"{m['class_mean'][ACC_KEY] * 100:.1f} % (mean over objects; {per_obj}).",
+        "# Check it (the test set is the benchmark's second `mpf6d synth` run, recreated by the command above):",
+        f"#   mpf6d eval --checkpoint {dest} --data {test_data} --split test --protocol linemod --out DIR",
+    ]
+    cfg_dest.write_text("\n".join(header) + "\n" + (r.run_dir / "config.yaml").read_text())
+    print(f"copied the weights of {r.checkpoint} -> {dest} ({size_mb:.1f} MB), config -> {cfg_dest}")
+    if size_mb > CHECKPOINT_LIMIT_MB:
+        print(f"warning: {dest} is {size_mb:.1f} MB, over the {CHECKPOINT_LIMIT_MB} MB the repository takes")
+
+
+# ------------------------------------------------------------------------------------------------------ main
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("runs/linemod_synth"), help="benchmark folder (data, runs, eval, "
+                   "table.md, results.json); default runs/linemod_synth")
+    p.add_argument("--models", type=Path, default=DEFAULT_MODELS, help="LineMOD meshes (read in place, never copied)")
+    p.add_argument("--train-frames", type=int, default=FULL.train_frames,
+                   help=f"training frames (full: {FULL.train_frames})")
+    p.add_argument("--val-frames", type=int, default=FULL.val_frames,
+                   help=f"validation frames (the training seed's test split; full: {FULL.val_frames})")
+    p.add_argument("--test-frames", type=int, default=FULL.test_frames,
+                   help=f"held-out test frames (full: {FULL.test_frames})")
+    p.add_argument("--steps", type=int, default=FULL.steps, help=f"optimiser steps per run (full: {FULL.steps})")
+    p.add_argument("--seeds", type=int, default=FULL.seeds,
+                   help=f"training seeds 0..N-1 per config (full: {FULL.seeds})")
+    p.add_argument("--configs", nargs="+", default=list(CONFIGS), help="configs (default: small, the three "
+                   "ablations, densefusion)")
+    p.add_argument("--data-seed", type=int, default=1, help="master seed of the training/validation frames (default 1)")
+    p.add_argument("--test-seed", type=int, default=2, help="master seed of the held-out test frames (default 2)")
+    p.add_argument("--device", default=None, help="torch device for training and evaluation (cuda for a GPU run; "
+                   "default: the configs' auto)")
+    p.add_argument("--workers", type=int, default=None, help="render processes and train.workers (default: "
+                   "synth one per core, the configs' train.workers)")
+    p.add_argument("--eval-checkpoint", choices=("last", "best"), default="last",
+                   help="last.pt after exactly --steps (default: the same budget for all) or best.pt (lowest "
+                        "validation ADD(-S))")
+    p.add_argument("--set", dest="extra_set", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="extra config overrides for every run (e.g. train.batch_size=16); shown in the table")
+    p.add_argument("--keep-going", action="store_true", help="on a failed run, go on with the others (table "
+                   "marks it; exit status 1)")
+    p.add_argument("--copy-best-small", type=Path, default=None, metavar="PATH",
+                   help="copy the best `small` checkpoint to PATH (e.g. checkpoints/linemod_synth_small.pt) and "
+                        "its config to PATH with .yaml")
+    p.add_argument("--quiet", action="store_true", help="train/eval output to the logs only")
+    a = p.parse_args(argv)
+    if a.data_seed == a.test_seed:
+        p.error("--data-seed and --test-seed must differ: the test frames' seed must never train")
+    if min(a.train_frames, a.val_frames, a.test_frames, a.steps, a.seeds) < 1:
+        p.error("--train-frames, --val-frames, --test-frames, --steps and --seeds must be >= 1")
+    if a.copy_best_small is not None and "small" not in a.configs:
+        p.error("--copy-best-small needs 'small' in --configs")
+    if not (a.models / "models_info.json").is_file():
+        p.error(f"no LineMOD meshes at {a.models} (models_info.json missing)")
+    return a
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = parse_args(argv)
+    out = a.out
+    out.mkdir(parents=True, exist_ok=True)
+    command = "OMP_WAIT_POLICY=PASSIVE .venv/bin/python bench/linemod_synth.py " + " ".join(
+        shlex.quote(x) for x in (sys.argv[1:] if argv is None else argv))
+    try:
+        train_data, test_data = render_data(a, out)
+    except StepFailed as e:
+        print(f"linemod_synth: {e}", file=sys.stderr)
+        return 2
+    sizes = {"train": split_sizes(train_data, "train"), "val": split_sizes(train_data, "test"),
+             "test": split_sizes(test_data, "test")}
+    records = [RunRecord(c, s, out / "runs" / c / f"seed{s}", out / "eval" / c / f"seed{s}")
+               for c in a.configs for s in range(a.seeds)]
+    for r in records:
+        try:
+            train_one(r, a, train_data, out)
+            evaluate_one(r, a, test_data, out)
+        except (StepFailed, Mpf6dError) as e:  # Mpf6dError: a config that does not load
+            r.status = f"failed: {e}"
+            print(f"linemod_synth: {e}", file=sys.stderr)
+            if not a.keep_going:
+                return 2
+    agg = aggregate(records, a.configs)
+    table = render_table(a, agg, records, sizes, command)
+    print("\n" + table)
+    (out / "table.md").write_text("# Synthetic-LineMOD ablation benchmark\n\n" + table)
+    _write_json(out / "results.json", {
+        "command": command, "machine": _machine(a.device),
+        "budget": {"steps": a.steps, "seeds": list(range(a.seeds)), "eval_checkpoint": a.eval_checkpoint,
+                   "extra_overrides": a.extra_set, "device": a.device, "full": FULL.__dict__},
+        "data": {"models": str(a.models), "synth": SYNTH_SCENE, "train_seed": a.data_seed, "test_seed": a.test_seed,
+                 "train": {"path": str(train_data), "split": "train", "frames": sizes["train"][0],
+                           "instances": sizes["train"][1]},
+                 "val": {"path": str(train_data), "split": "test", "frames": sizes["val"][0],
+                         "instances": sizes["val"][1]},
+                 "test": {"path": str(test_data), "split": "test", "frames": sizes["test"][0],
+                          "instances": sizes["test"][1]}},
+        "aggregate": agg,
+        "runs": [{"config": r.config, "seed": r.seed, "status": r.status, "run_dir": str(r.run_dir),
+                  "checkpoint": str(r.checkpoint) if r.checkpoint else None, "train_wall_s": r.train_wall_s,
+                  "eval_wall_s": r.eval_wall_s, "notes": r.notes,
+                  "metrics": None if r.metrics is None else {k: r.metrics[k] for k in ("objects", "all", "class_mean")}}
+                 for r in records],
+    })
+    print(f"wrote {out / 'table.md'} and {out / 'results.json'}")
+    if a.copy_best_small is not None:
+        if agg["configs"]["small"]["best_seed"] is None:
+            print("linemod_synth: no evaluated `small` run to copy", file=sys.stderr)
+            return 1
+        copy_best_small(agg, records, a.copy_best_small, command, test_data)
+    return 1 if any(r.status.startswith("failed") for r in records) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
