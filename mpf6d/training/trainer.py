@@ -646,6 +646,8 @@ class Trainer:
         it = iter(loader)
         try:
             while True:
+                if t.max_steps is not None and self.step >= t.max_steps:
+                    return True  # a run resumed at its budget takes no further step
                 t0 = time.perf_counter()
                 try:
                     batch = next(it)
