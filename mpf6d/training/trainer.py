@@ -646,7 +646,7 @@ class Trainer:
         it = iter(loader)
         try:
             while True:
-                if t.max_steps is not None and self.step >= t.max_steps:
+                if t.max_steps is not None and self.step >= t.max_steps and self.batch_in_epoch < spe:
                     return True  # a run resumed at its budget takes no further step
                 t0 = time.perf_counter()
                 try:
