@@ -15,18 +15,18 @@ from mpf6d.inference import Estimator, InputWarning
 OBJ_IDS = [5, 6, 7]
 
 
-def _estimator(arch: str = "mpf6d") -> tuple[Estimator, torch.nn.Module]:
+def _estimator(arch: str = "mpf6d", channels_last: bool | None = None) -> tuple[Estimator, torch.nn.Module]:
     model = calibrated_model(tiny_model_config(arch), len(OBJ_IDS))
-    return Estimator.from_model(model, OBJ_IDS, device="cpu"), model
+    return Estimator.from_model(model, OBJ_IDS, device="cpu", channels_last=channels_last), model
 
 
 @pytest.mark.parametrize("arch", ["mpf6d", "densefusion"])
 def test_predict_equals_the_networks_detect(arch):
-    est, model = _estimator(arch)
+    est, model = _estimator(arch, channels_last=False)
     rgb, depth, K = frame_with_depth()
-    poses = est.predict(rgb, depth, K)
     x = torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 255
     dets = model.detect(x, torch.from_numpy(depth)[None], torch.from_numpy(K).float()[None])[0]
+    poses = est.predict(rgb, depth, K)
     assert len(poses) == len(dets) > 0
     by_class = {d.obj_class: d for d in dets}
     for p in poses:
@@ -43,6 +43,11 @@ def test_predict_equals_the_networks_detect(arch):
     mm = np.round(depth * 1000).astype(np.uint16)
     scaled = est.predict(rgb, mm, K, depth_scale=0.001)
     assert [p.obj_id for p in scaled] == [p.obj_id for p in poses]
+    # the CPU default, channels-last memory format: the same poses within float rounding
+    fast = Estimator.from_model(model, OBJ_IDS, device="cpu").predict(rgb, depth, K)
+    assert [p.obj_id for p in fast] == [p.obj_id for p in poses]
+    for p, q in zip(fast, poses):
+        assert np.abs(p.R - q.R).max() < 1e-4 and np.abs(p.t - q.t).max() < 1e-5 and np.array_equal(p.mask, q.mask)
 
 
 def test_batch_threads_and_stream():

@@ -26,7 +26,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default=None, help="torch device (default: cuda when available)")
     p.add_argument("--refine-iters", type=int, default=None, help="refiner iterations (default: the config's)")
     p.add_argument("--image-size", default="480x640", metavar="HxW", help="frame size (default 480x640)")
-    p.add_argument("--channels-last", action="store_true", help="channels-last memory format (torch backend)")
+    p.add_argument("--memory-format", default="auto", choices=("auto", "channels_last", "contiguous"),
+                   help="torch backend's memory format (auto: channels-last on CPU)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
 
@@ -48,17 +49,18 @@ def run(args: argparse.Namespace) -> int:
         if args.threads < 1:
             raise Mpf6dError(f"--threads must be ≥ 1, got {args.threads}")
         torch.set_num_threads(args.threads)
+    cl = {"auto": None, "channels_last": True, "contiguous": False}[args.memory_format]
     if args.config:
         est, name = random_weight_estimator(args.config, args.set, backend=args.backend, device=args.device,
                                             refine_iters=args.refine_iters, objects=args.objects,
-                                            threads=args.threads, channels_last=args.channels_last)
+                                            threads=args.threads, channels_last=cl)
         weights = "random weights"
     else:
         if args.set:
             raise Mpf6dError("--set applies to --config only")
         est = Estimator.from_checkpoint(args.checkpoint, device=args.device, backend=args.backend,
                                         refine_iters=args.refine_iters, onnx=args.onnx, threads=args.threads,
-                                        channels_last=args.channels_last)
+                                        channels_last=cl)
         name, weights = str(est.config.get("name", "?")), f"checkpoint {args.checkpoint}"
     res = run_benchmark(est, config=name, weights=weights, frames=args.frames, warmup=args.warmup,
                         objects=args.objects, image_size=(h, w), threads=args.threads)

@@ -21,14 +21,18 @@ class TorchBackend:
 
     Args:
         model: an :class:`~mpf6d.models.MPF6D` (or the DenseFusion baseline), on its device.
-        channels_last: run the convolutional stages in channels-last memory format (see
-            ``docs/benchmarks.md`` for where it helps).
+        channels_last: run the convolutional stages in channels-last memory format; None (default):
+            on CPU, where it was measured to save ~10 % (``docs/benchmarks.md``), not on CUDA (not
+            measured). Same results within float rounding (the summation order changes); the
+            module's parameters are converted in place.
     """
 
     name = "torch"
 
-    def __init__(self, model: nn.Module, channels_last: bool = False) -> None:
+    def __init__(self, model: nn.Module, channels_last: bool | None = None) -> None:
         self.model = model.eval()
+        if channels_last is None:
+            channels_last = next(model.parameters()).device.type == "cpu"
         self.channels_last = channels_last
         if channels_last:
             self.model.to(memory_format=torch.channels_last)

@@ -179,7 +179,7 @@ def run_benchmark(est: Estimator, *, config: str, weights: str, frames: int = 20
 
 def random_weight_estimator(config_name: str, overrides: list[str] | None = None, *, backend: str = "torch",
                             device: str | None = None, refine_iters: int | None = None, objects: int = 1,
-                            threads: int | None = None, seed: int = 0, channels_last: bool = False
+                            threads: int | None = None, seed: int = 0, channels_last: bool | None = None
                             ) -> tuple[Estimator, str]:
     """An estimator on a freshly initialised network of a shipped config (for latency only).
 

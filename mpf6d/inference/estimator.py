@@ -216,7 +216,7 @@ class Estimator:
     @classmethod
     def from_model(cls, model: nn.Module, obj_ids: list[int] | None = None,
                    objects: Mapping[int, Any] | None = None, *, device: str | torch.device | None = None,
-                   refine_iters: int | None = None, config: dict | None = None, channels_last: bool = False,
+                   refine_iters: int | None = None, config: dict | None = None, channels_last: bool | None = None,
                    ) -> "Estimator":
         """An estimator on a network in memory (PyTorch backend).
 
@@ -236,7 +236,7 @@ class Estimator:
     @classmethod
     def from_checkpoint(cls, path: str | Path, *, device: str | torch.device | None = None, backend: str = "torch",
                         refine_iters: int | None = None, onnx: str | Path | None = None, threads: int | None = None,
-                        expect_config: dict | None = None, channels_last: bool = False) -> "Estimator":
+                        expect_config: dict | None = None, channels_last: bool | None = None) -> "Estimator":
         """Load a trained checkpoint (``mpf6d train``'s ``best.pt`` / ``last.pt``).
 
         Args:
@@ -247,7 +247,8 @@ class Estimator:
             refine_iters: refiner iterations (default: the config's ``refine_iters_eval``).
             threads: onnxruntime intra-op threads (PyTorch's are the process's: ``torch.set_num_threads``).
             expect_config: a resolved config dict the checkpoint must match (differences are named).
-            channels_last: channels-last memory format on the torch backend.
+            channels_last: channels-last memory format on the torch backend (default: on CPU only;
+                ~10 % faster there, same results within float rounding).
 
         Raises:
             Mpf6dError / ConfigError: missing or foreign file, a newer format, a model config or weights
