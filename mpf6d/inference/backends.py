@@ -78,7 +78,7 @@ class OnnxBackend:
             opts.inter_op_num_threads = 1
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         # onnxruntime's idle threads spin by default, stealing the cores from the torch glue that runs
-        # between the stages (measured: mask_crop 5-10x slower on 2 cores with spinning on).
+        # between the stages (measured, `small`, 2 threads: mask_crop 51-56 → 6 ms, total 127-147 → 29-31 ms).
         opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         providers = ["CPUExecutionProvider"]
         if str(device).startswith("cuda"):

@@ -123,6 +123,7 @@ def _export_one(module: nn.Module, args: tuple[Tensor, ...], path: Path, input_n
                 torch.onnx.export(module, args, str(tmp), dynamo=False, opset_version=OPSET, input_names=input_names,
                                   output_names=output_names, dynamic_axes=dynamic_axes, do_constant_folding=True)
         else:
+            logging.getLogger("onnxscript").setLevel(logging.WARNING)  # its optimiser logs every pass at INFO
             dims: dict[str, torch.export.Dim] = {}
 
             def dim(name: str) -> torch.export.Dim:
