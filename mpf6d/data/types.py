@@ -34,10 +34,9 @@ class Instance:
     @property
     def pose(self) -> np.ndarray:
         """Homogeneous 4×4 pose (t in metres)."""
-        T = np.eye(4)
-        T[:3, :3] = self.R
-        T[:3, 3] = self.t
-        return T
+        from mpf6d.geometry.numpy import pose_to_matrix
+
+        return pose_to_matrix(self.R, self.t)
 
 
 @dataclass

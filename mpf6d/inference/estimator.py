@@ -68,10 +68,9 @@ class ObjectPose:
     @property
     def pose(self) -> np.ndarray:
         """Homogeneous ``(4, 4)`` pose model → camera (translation in metres)."""
-        T = np.eye(4)
-        T[:3, :3] = self.R
-        T[:3, 3] = self.t
-        return T
+        from mpf6d.geometry.numpy import pose_to_matrix
+
+        return pose_to_matrix(self.R, self.t)
 
     def to_dict(self) -> dict:
         """JSON-ready: obj_id, name, confidence, R (row-major 3×3), t (m), pose (4×4), box, mask pixels."""
