@@ -69,6 +69,24 @@ def _overall(metrics_path: Path) -> dict:
     return m.get("all", {})
 
 
+def _learning_curve(run_dir: Path, out: Path, config: str) -> str:
+    """The training run's learning curve as ``out/learning_curve.png`` and a markdown section."""
+    from mpf6d.training.curves import plot_learning_curve, validation_points
+
+    pts = validation_points(run_dir)
+    if not pts:
+        return ""
+    plot_learning_curve(pts, out / "learning_curve.png", f"'{config}' trained by the demo (held-out validation frames)")
+    rows = "\n".join(
+        f"| {int(p['step'])} | {p.get('elapsed_s', float('nan')) / 60:.1f} | {p.get('miou', 0):.3f} | "
+        f"{p.get('found', 0) * 100:.1f}% | {p.get('acc_gt', 0) * 100:.1f}% | {p.get('acc_pred', 0) * 100:.1f}% |"
+        for p in pts)
+    return ("\n## Learning curve (validation frames held out of the training split)\n\n"
+            "![learning curve](learning_curve.png)\n\n"
+            "| step | training min | mIoU | found (mask IoU ≥ 0.5) | ADD(-S) < 0.1d, GT masks | "
+            "ADD(-S) < 0.1d, predicted masks |\n|---|---|---|---|---|---|\n" + rows + "\n")
+
+
 def run_demo(s: DemoSettings) -> int:
     out = s.out
     out.mkdir(parents=True, exist_ok=True)
@@ -101,7 +119,9 @@ def run_demo(s: DemoSettings) -> int:
         print(f"\n== 4/4 skipped: no shipped checkpoint at {SHIPPED}")
 
     report = out / "report.md"
+    curve_md = _learning_curve(run_dir, out, s.config)
     with open(report, "a") as f:
+        f.write(curve_md)
         f.write("\n## Demo timings (this machine)\n\n| step | seconds |\n|---|---|\n")
         for k, v in timings.items():
             f.write(f"| {k} | {v:.1f} |\n")

@@ -41,6 +41,8 @@ class ModelConfig:
         seg_aspp_channels: channels of the ASPP branches and of the head.
         seg_aspp_rates: the three atrous rates of ASPP (on the backbone's output grid).
         seg_dropout: dropout after the ASPP projection (training only).
+        seg_layers: blocks per stage of the segmentation backbone ((3, 4, 6, 3) = ResNet34, the paper's;
+            (2, 2, 2, 2) = ResNet18, fewer layers learn faster per CPU minute from random weights).
 
         mask_median_kernel: median filter of predicted masks (MaskedFusion: 3); 1 disables it.
         mask_dilate_kernel: dilation of predicted masks (MaskedFusion: 5); 1 disables it.
@@ -81,6 +83,9 @@ class ModelConfig:
         refiner_head_dims: hidden sizes of the refiner's residual-pose heads.
         refiner_extra_layers: MPF6D's two extra pyramid-style layers (False = DenseFusion's refiner).
         refine_iters_train: refiner iterations in training (DenseFusion: 2).
+        zero_init_residual: start every residual block's last BatchNorm at zero, so each block starts
+            as the identity (torchvision's ``zero_init_residual``, Goyal et al. 2017); the paper does not
+            say, False keeps the plain Kaiming init.
         refine_iters_eval: refiner iterations of :meth:`MPF6D.detect` by default (DenseFusion: 4 on
             LineMOD, 2 on YCB-Video).
     """
@@ -98,6 +103,7 @@ class ModelConfig:
     seg_aspp_channels: int = 256
     seg_aspp_rates: tuple[int, int, int] = (12, 24, 36)
     seg_dropout: float = 0.1
+    seg_layers: tuple[int, ...] = (3, 4, 6, 3)
 
     mask_median_kernel: int = 3
     mask_dilate_kernel: int = 5
@@ -136,6 +142,7 @@ class ModelConfig:
     refiner_extra_layers: bool = True
     refine_iters_train: int = 2
     refine_iters_eval: int = 4
+    zero_init_residual: bool = False
 
     def __post_init__(self) -> None:
         self.validate()
@@ -179,6 +186,8 @@ class ModelConfig:
         for k in ("mask_median_kernel", "mask_dilate_kernel"):
             if getattr(self, k) < 1 or getattr(self, k) % 2 == 0:
                 raise bad(k, "must be an odd integer ≥ 1")
+        if len(self.seg_layers) != 4 or min(self.seg_layers) < 1:
+            raise bad("seg_layers", "needs four stages of ≥ 1 block")
         if len(self.resnet_layers) != 4 or min(self.resnet_layers) < 1:
             raise bad("resnet_layers", "needs four stages of ≥ 1 block")
         if self.refine_iters_train < 0 or self.refine_iters_eval < 0:

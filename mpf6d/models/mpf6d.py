@@ -27,6 +27,7 @@ from mpf6d.models.pointnet import PointNet
 from mpf6d.models.pyramid_fusion import ConcatFusion, PyramidFusion, gather_cells
 from mpf6d.models.pyramid_resnet import PyramidResNet34
 from mpf6d.models.refiner import PoseRefiner
+from mpf6d.models.resnet import zero_init_residual
 from mpf6d.models.segmentation import SemanticSegmentation, downsample_frame
 
 
@@ -152,11 +153,13 @@ class MPF6D(nn.Module):
         self.num_classes = num_classes
         self.segmentation = SemanticSegmentation(
             num_classes + 1, cfg.seg_width, cfg.seg_output_stride, cfg.seg_aspp_channels, cfg.seg_aspp_rates,
-            cfg.seg_dropout, cfg.seg_input_downsample, (3, 4, 6, 3), cfg.norm, cfg.norm_groups)
+            cfg.seg_dropout, cfg.seg_input_downsample, cfg.seg_layers, cfg.norm, cfg.norm_groups)
         self.mask_postprocess = MaskPostprocess(cfg.mask_median_kernel, cfg.mask_dilate_kernel, cfg.mask_min_pixels)
         self.pose_net = self.build_pose_net()
         self.refiner = PoseRefiner(self.pose_net.emb_dim, num_classes, cfg.refiner_point_dims,
                                    cfg.refiner_global_dims, cfg.refiner_head_dims, cfg.refiner_extra_layers)
+        if cfg.zero_init_residual:
+            zero_init_residual(self)
         self.register_buffer("rgb_mean", torch.tensor(cfg.rgb_mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("rgb_std", torch.tensor(cfg.rgb_std).view(1, 3, 1, 1), persistent=False)
 

@@ -120,9 +120,17 @@ def init_weights(module: nn.Module) -> None:
             nn.init.zeros_(m.bias)
 
 
+def zero_init_residual(module: nn.Module) -> None:
+    """Zero the last norm's weight of every :class:`BasicBlock` in ``module``: each residual branch starts
+    at zero, so every block starts as the identity (torchvision's ``zero_init_residual``)."""
+    for m in module.modules():
+        if isinstance(m, BasicBlock) and m.bn2.weight is not None:
+            nn.init.zeros_(m.bn2.weight)
+
+
 def count_parameters(module: nn.Module) -> int:
     """Number of trainable parameters."""
     return sum(p.numel() for p in module.parameters() if p.requires_grad)
 
 
-__all__ = ["BasicBlock", "ResNet", "count_parameters", "dilated_resnet", "init_weights", "make_norm"]
+__all__ = ["BasicBlock", "ResNet", "count_parameters", "dilated_resnet", "init_weights", "make_norm", "zero_init_residual"]

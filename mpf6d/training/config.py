@@ -25,6 +25,9 @@ class TrainConfig:
     """Number of passes over the training split (the paper trains 50 epochs)."""
     max_steps: int | None = None
     """Stop after this many optimiser steps in total (None: run all epochs); a `last` checkpoint is written."""
+    max_minutes: float | None = None
+    """Stop after this many minutes of training (wall clock, validation included, summed over resumes) as
+    max_steps does; for fixed-time benchmarks (a step budget is reproducible, a time budget is not)."""
     batch_size: int = 8
     """Frames per optimiser step per process (under DDP the global batch is batch_size × world size)."""
     grad_accumulation: int = 1
@@ -35,6 +38,14 @@ class TrainConfig:
     """'adam' (the paper's) or 'sgd' (plain, no momentum; handy for exact-equivalence checks)."""
     lr: float = 1e-4
     weight_decay: float = 0.0
+    lr_schedule: str = "constant"
+    """Learning rate over the run, times ``lr`` (itself × lr_decay at DenseFusion's margin): 'constant'
+    (DenseFusion, the paper); 'poly' (DeepLab: (1 − p)^lr_poly_power); 'cosine' (0.5 (1 + cos πp)), with
+    p the share of the run done: steps / the run's total steps, or the share of max_minutes elapsed
+    when that comes first."""
+    lr_poly_power: float = 0.9
+    lr_warmup_steps: int = 0
+    """Linear learning-rate warm-up from lr / warmup_steps over this many first steps (0: none)."""
     grad_clip_norm: float | None = None
     """Clip the global gradient norm to this value (None: no clipping)."""
     amp: bool = False
@@ -57,9 +68,18 @@ class TrainConfig:
     the object's discrete symmetry transforms; 'auto' discrete when the object has discrete and no
     continuous symmetries, else nn."""
     seg_loss_weight: float = 1.0
+    seg_background_weight: float = 1.0
+    """Weight of the background class in the segmentation cross-entropy (objects: 1). Objects cover a few
+    per cent of a LineMOD frame; a lower weight stops the all-background plateau of a network trained
+    from random weights (1: plain cross-entropy, the paper)."""
     seg_loss_full_resolution: bool = True
     """Cross-entropy on logits upsampled to the frame (DeepLab); False: on the logits' grid (labels resized)."""
     pose_loss_weight: float = 1.0
+    pose_max_instances: int | None = None
+    """At most this many instances of each batch (the first ones, per chunk) go through the pose branch
+    and its losses; the segmentation still sees every frame. The segmentation is cheap and needs many
+    frames, the pose branch is dear: batch_size 8 with pose_max_instances 12 gives the segmentation 8
+    frames a step for the pose cost of ~4. None: all instances; 0: segmentation only (screening runs)."""
     refine_loss_weight: float = 1.0
     nn_chunk_elements: int = 1 << 24
     """Upper bound on distance-matrix elements per chunk in the no-grad nearest-neighbour search."""
@@ -101,6 +121,9 @@ class TrainConfig:
     # --- validation
     val_every: int = 1
     """Validate every this many epochs (and after the last)."""
+    val_every_steps: int | None = None
+    """Also validate every this many optimiser steps within epochs (learning curves; None: off). These
+    validations update `best` but not the warm-up or the margins, which stay per epoch."""
     val_max_frames: int | None = None
     """Validate on at most this many frames (evenly spaced; None: all)."""
     val_holdout: float = 0.05

@@ -226,15 +226,21 @@ def refiner_loss(refined: list[tuple[Tensor, Tensor]], valid: Tensor, R: Tensor,
     return total, distance
 
 
-def segmentation_loss(seg_logits: Tensor, label: Tensor, full_resolution: bool = True) -> Tensor:
+def segmentation_loss(seg_logits: Tensor, label: Tensor, full_resolution: bool = True,
+                      background_weight: float = 1.0) -> Tensor:
     """Pixel-wise cross-entropy of logits ``(B, C+1, h, w)`` against labels ``(B, H, W)`` (int64, 0 =
     background). When the sizes differ: ``full_resolution`` resizes the logits bilinearly to the labels
-    (DeepLab's training), else the labels are resized (nearest, cell centres) to the logits' grid."""
+    (DeepLab's training), else the labels are resized (nearest, cell centres) to the logits' grid.
+    ``background_weight`` weighs class 0 (objects weigh 1); the mean is the weighted mean (PyTorch's)."""
+    weight = None
+    if background_weight != 1.0:
+        weight = torch.ones(seg_logits.shape[1], device=seg_logits.device, dtype=seg_logits.dtype)
+        weight[0] = background_weight
     if full_resolution:
-        return F.cross_entropy(upsample_logits(seg_logits, label.shape[-2:]), label)
+        return F.cross_entropy(upsample_logits(seg_logits, label.shape[-2:]), label, weight=weight)
     from mpf6d.models.segmentation import resize_labels
 
-    return F.cross_entropy(seg_logits, resize_labels(label, tuple(seg_logits.shape[-2:])))
+    return F.cross_entropy(seg_logits, resize_labels(label, tuple(seg_logits.shape[-2:])), weight=weight)
 
 
 def upsample_logits(seg_logits: Tensor, size: tuple[int, int] | torch.Size) -> Tensor:

@@ -18,6 +18,7 @@ Entry points: :func:`plan_run` (every check, before any work), :func:`train` (pl
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import random
 import time
@@ -42,6 +43,8 @@ from mpf6d.training.distributed import (
     setup_distributed,
     teardown_distributed,
 )
+from mpf6d.models.mask_postprocess import mask_boxes
+from mpf6d.models.mpf6d import segmentation_labels, upsample_masks
 from mpf6d.training.losses import (
     ObjectTable,
     add_distance,
@@ -53,11 +56,14 @@ from mpf6d.training.losses import (
 )
 from mpf6d.training.run_log import RunLogger
 from mpf6d.training.sampler import EpochIndexed, ShardedBatchSampler, epoch_seed, shard_evenly
+from mpf6d.training.warm_start import check_init, load_init_weights
 from mpf6d.training.warmup import MaskWarmup
 
 #: config keys that may change when resuming (run length and logistics, not the experiment itself)
 RESUME_MUTABLE = ("train.epochs", "train.max_steps", "train.workers", "train.prefetch_factor", "train.log_every",
-                  "train.ckpt_every", "train.progress", "train.val_every", "train.device")
+                  "train.ckpt_every", "train.progress", "train.val_every", "train.device", "train.max_minutes",
+                  "train.val_every_steps")
+LR_SCHEDULES = ("constant", "poly", "cosine")
 LAST, BEST = "last.pt", "best.pt"
 DEFAULT_VAL_SPLIT = "test"  # validation split when none is named (if the dataset has it)
 HELDOUT = "heldout"  # val_split value: hold out train.val_holdout of the training frames
@@ -87,6 +93,7 @@ class RunPlan:
     val_source: str
     run_dir: Path
     resume: Checkpoint | None = None
+    init: Path | None = None  # a new run's starting weights (mpf6d.training.warm_start)
 
 
 @dataclass
@@ -124,7 +131,8 @@ def _describe(ds) -> str:
 
 
 def plan_run(config: ExperimentConfig, data: str | Path, out: str | Path, *, split: str | None = "train",
-             val_data: str | Path | None = None, val_split: str | None = None, resume: bool = False) -> RunPlan:
+             val_data: str | Path | None = None, val_split: str | None = None, resume: bool = False,
+             init: str | Path | None = None) -> RunPlan:
     """Check everything a run needs before any work starts; raise a one-line error otherwise.
 
     Validation frames: ``val_data``'s ``val_split``; without ``val_data``, ``data``'s ``val_split``; with
@@ -137,6 +145,7 @@ def plan_run(config: ExperimentConfig, data: str | Path, out: str | Path, *, spl
     """
     from mpf6d.data import open_dataset
 
+    init_path = check_init(init, resume)
     run_dir = Path(out)
     last = run_dir / LAST
     if resume and not last.is_file():
@@ -202,7 +211,7 @@ def plan_run(config: ExperimentConfig, data: str | Path, out: str | Path, *, spl
             raise ConfigError(f"--resume with a different config than the run's (run -> now): {shown}", last)
         if ckpt.train_state is None:
             raise ConfigError("checkpoint has no training state to resume from", last)
-    return RunPlan(resolved, train_ds, train_indices, val_ds, val_indices, val_source, run_dir, ckpt)
+    return RunPlan(resolved, train_ds, train_indices, val_ds, val_indices, val_source, run_dir, ckpt, init_path)
 
 
 # ------------------------------------------------------------------------------------------------ helpers
@@ -229,6 +238,15 @@ def split_frames(batch: FrameBatch, chunks: int) -> list[FrameBatch]:
             inst_t=batch.inst_t[sel], scene_id=batch.scene_id[a:b], im_id=batch.im_id[a:b],
             index=batch.index[a:b]))
     return out
+
+
+def keep_first_instances(batch: FrameBatch, n: int | None) -> FrameBatch:
+    """``batch`` with only its first ``n`` instances (all frames kept; None: unchanged)."""
+    if n is None or n >= batch.num_instances:
+        return batch
+    return dataclasses.replace(batch, inst_frame=batch.inst_frame[:n], inst_class=batch.inst_class[:n],
+                               inst_obj_id=batch.inst_obj_id[:n], inst_mask=batch.inst_mask[:n],
+                               inst_R=batch.inst_R[:n], inst_t=batch.inst_t[:n])
 
 
 def _rng_state() -> dict:
@@ -284,6 +302,8 @@ class Trainer:
         t = self.tcfg
         if t.optimizer not in ("adam", "sgd"):
             raise ConfigError(f"train.optimizer must be adam or sgd, got '{t.optimizer}'")
+        if t.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(f"train.lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got '{t.lr_schedule}'")
         self.obj_ids = list(self.cfg.objects)
         self.device = ctx.device
         self.collate = collate_frames
@@ -298,6 +318,9 @@ class Trainer:
 
         torch.manual_seed(t.seed)  # same initial weights on every rank (DDP also broadcasts them)
         self.module: nn.Module = build_model(self.cfg.model, num_classes=len(self.obj_ids)).to(self.device)
+        self.init_report = (load_init_weights(self.module, plan.init, self.obj_ids,
+                                              {i.obj_id: i.name for i in self.object_infos})
+                            if plan.init is not None and plan.resume is None else None)
         if t.sync_batchnorm and ctx.distributed and self.device.type == "cuda":
             self.module = nn.SyncBatchNorm.convert_sync_batchnorm(self.module)
         self.optimizer = self._make_optimizer()
@@ -314,13 +337,19 @@ class Trainer:
         self.best_path: Path | None = None
         self.last_path: Path | None = None
         self._saved_step: int | None = None
+        self._elapsed_before = 0.0  # seconds of training in earlier sittings (resumes), for max_minutes
+        self._t_start = time.perf_counter()
+        self._val_time = 0.0
+        self._total_steps = 0
         torch.manual_seed(_step_seed(t.seed, 0, 10_000 + ctx.rank))  # per-rank global stream for anything stochastic
         if plan.resume is not None:
             self._restore(plan.resume)
         self.model = self._wrap()
         self.logger = RunLogger(plan.run_dir if ctx.is_main else None,
                                 resume_step=self.step if plan.resume is not None else None)
-        self._perf = {"steps": 0, "time": 0.0, "wait": 0.0, "samples": 0}
+        if self.init_report is not None:
+            self.logger.info(self.init_report.message())
+        self._perf = {"steps": 0, "time": 0.0, "wait": 0.0, "samples": 0, "instances": 0}
         self._perf_start = self.step
         self._train_loader: DataLoader | None = None
         self._train_sampler: ShardedBatchSampler | None = None
@@ -355,6 +384,7 @@ class Trainer:
         self.epoch, self.batch_in_epoch, self.step = int(s["epoch"]), int(s["batch_in_epoch"]), int(s["step"])
         self.best_distance, self.best_any = float(s["best_distance"]), float(s["best_any"])
         self.history = list(s.get("history", []))
+        self._elapsed_before = float(s.get("elapsed_s", 0.0))
         self._saved_step = self.step
         self.metrics = dict(ckpt.metrics)
         if (self.plan.run_dir / BEST).is_file():
@@ -365,9 +395,38 @@ class Trainer:
             torch.manual_seed(_step_seed(self.tcfg.seed, self.step, 10_000 + self.ctx.rank))
 
     def _set_lr(self, lr: float) -> None:
+        """Set the base learning rate (DenseFusion's margin decays act on it); the schedule scales it."""
         self.lr = lr
+        self._apply_lr()
+
+    def elapsed_s(self) -> float:
+        """Seconds of training so far over every sitting of this run, validations left out (so that a
+        time budget buys the same training whatever the validation frequency)."""
+        return self._elapsed_before + time.perf_counter() - self._t_start - self._val_time
+
+    def lr_factor(self) -> float:
+        """Warm-up × schedule factor of the base learning rate at the current step (see TrainConfig)."""
+        t = self.tcfg
+        f = 1.0
+        if t.lr_warmup_steps > 0 and self.step < t.lr_warmup_steps:
+            f = (self.step + 1) / t.lr_warmup_steps
+        if t.lr_schedule == "constant":
+            return f
+        p = self.step / max(1, self._total_steps)
+        if t.max_minutes is not None:
+            p = max(p, self.elapsed_s() / (60.0 * t.max_minutes))
+        p = min(max(p, 0.0), 1.0)
+        if t.lr_schedule == "poly":
+            return f * (1.0 - p) ** t.lr_poly_power
+        return f * 0.5 * (1.0 + math.cos(math.pi * p))
+
+    def _apply_lr(self) -> None:
+        lr = self.lr * self.lr_factor()
         for g in self.optimizer.param_groups:
             g["lr"] = lr
+
+    def _out_of_time(self) -> bool:
+        return self.tcfg.max_minutes is not None and self.elapsed_s() >= 60.0 * self.tcfg.max_minutes
 
     def _freeze_estimator(self) -> None:
         refiner = getattr(self.module, "refiner", None)
@@ -428,7 +487,8 @@ class Trainer:
         target_t = batch.inst_t if noise is None else batch.inst_t + noise
         x = self.table.sample_points(cls, t.num_model_points, gen if t.resample_model_points else None)
         mode, syms = self.table.mode[cls], self.table.symmetries[cls]
-        seg = segmentation_loss(out.seg_logits.float(), batch.label, t.seg_loss_full_resolution)
+        seg = segmentation_loss(out.seg_logits.float(), batch.label, t.seg_loss_full_resolution,
+                                t.seg_background_weight)
         pl = pose_loss(out.quat.float(), out.trans.float(), out.conf.float(), out.valid, batch.inst_R, target_t, x,
                        mode, syms, self.w, t.nn_chunk_elements)
         total = t.seg_loss_weight * seg + t.pose_loss_weight * pl.loss
@@ -472,62 +532,109 @@ class Trainer:
                                                      self.ctx.world_size)
 
     # -- validation
+    def _pose_stats(self, out, batch, refined: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-class sums ``(C+1, 4)`` (n, n_found, distance sum in m, n_ok) of one validation forward,
+        and the per-instance ADD(-S) ``(I,)`` (inf where not found)."""
+        t, cls = self.tcfg, batch.inst_class
+        R, tt = out.refined[-1] if (refined and out.refined) else (out.R, out.t)
+        x = self.table.sample_points(cls, t.num_model_points, None)
+        d = add_distance(R.float(), tt.float(), batch.inst_R, batch.inst_t, x, self.table.symmetric[cls],
+                         t.nn_chunk_elements).double()
+        found = out.valid & torch.isfinite(d)
+        ok = found & (d < t.accuracy_threshold * self.table.diameter[cls].double())
+        upd = torch.stack([torch.ones_like(d), found.double(), torch.where(found, d, 0.0), ok.double()], 1)
+        C1 = len(self.obj_ids) + 1
+        stats = torch.zeros(C1, 4, dtype=torch.float64, device=self.device).index_add_(0, cls, upd)
+        return stats, torch.where(found, d, math.inf)
+
     @torch.no_grad()
     def validate(self) -> dict[str, float]:
-        """Validation metrics (all-reduced over ranks): ``val/seg_loss``, ``val/miou``, ``val/add_mean`` (m,
-        over found instances), ``val/acc`` (ADD(-S) < threshold·d, a lost instance is a failure),
-        ``val/lost``, per object ``val/acc/<obj>`` and ``val/add/<obj>``."""
+        """Validation metrics (all-reduced over ranks).
+
+        Every instance is posed twice, from its ground-truth visible mask and from the network's own
+        post-processed predicted mask, on the same segmentation forward:
+
+        * ``val/acc_gt`` / ``val/acc_pred``: ADD(-S) < threshold·d with GT / predicted masks (a lost
+          instance is a failure); ``val/add_gt`` / ``val/add_pred`` mean ADD(-S) in m over found instances;
+        * ``val/found``: share of instances whose predicted mask (the argmax of its class, before
+          post-processing) has IoU ≥ 0.5 with the visible GT mask; ``val/lost_pred``: instances the
+          predicted masks lose (no component);
+        * ``val/acc``, ``val/add_mean``, ``val/lost``: those of the masks training uses now (GT during the
+          warm-up), which drive `best`, the warm-up and the margins;
+        * ``val/seg_loss`` (the training cross-entropy), ``val/miou`` (object classes), per object
+          ``val/acc/<obj>``, ``val/add/<obj>``, ``val/iou/<obj>``.
+        """
         model = self.module
         model.eval()
         C1 = len(self.obj_ids) + 1
         t = self.tcfg
-        stats = torch.zeros(C1, 4, dtype=torch.float64, device=self.device)  # n, n_found, dist_sum, n_ok
+        stats = {k: torch.zeros(C1, 4, dtype=torch.float64, device=self.device) for k in ("gt", "pred")}
+        found_iou = torch.zeros(2, dtype=torch.float64, device=self.device)  # n IoU ≥ 0.5, n
         confusion = torch.zeros(C1, C1, dtype=torch.int64, device=self.device)
         seg = torch.zeros(2, dtype=torch.float64, device=self.device)  # loss sum over frames, frames
         idx = shard_evenly(self.plan.val_indices, self.ctx.rank, self.ctx.world_size)
+        iters = self.cfg.model.refine_iters_train if self.refining else 0
         if idx:
             if self._val_loader is None:
                 self._val_loader = self._loader(self.val_set, ShardedBatchSampler(idx, t.batch_size, shuffle=False))
             gen = torch.Generator(device=self.device).manual_seed(_step_seed(t.seed, 0, 0) + 7)
             for batch in self._val_loader:
                 batch = batch.to(self.device)
-                out = self._forward(model, batch, gen, None)
+                seg_logits = model.segment(batch.rgb).float()
                 B = batch.rgb.shape[0]
-                seg[0] += float(segmentation_loss(out.seg_logits.float(), batch.label,
-                                                  t.seg_loss_full_resolution)) * B
+                seg[0] += float(segmentation_loss(seg_logits, batch.label, t.seg_loss_full_resolution,
+                                                  t.seg_background_weight)) * B
                 seg[1] += B
-                confusion += segmentation_confusion(out.seg_logits.float(), batch.label)
-                cls = batch.inst_class
+                confusion += segmentation_confusion(seg_logits, batch.label)
+                cls, fr = batch.inst_class, batch.inst_frame
                 if len(cls) == 0:
                     continue
-                R, tt = (out.refined[-1] if (self.refining and out.refined) else (out.R, out.t))
-                x = self.table.sample_points(cls, t.num_model_points, None)
-                d = add_distance(R.float(), tt.float(), batch.inst_R, batch.inst_t, x, self.table.symmetric[cls],
-                                 t.nn_chunk_elements).double()
-                found = out.valid & torch.isfinite(d)
-                ok = found & (d < t.accuracy_threshold * self.table.diameter[cls].double())
-                upd = torch.stack([torch.ones_like(d), found.double(), torch.where(found, d, 0.0), ok.double()], 1)
-                stats.index_add_(0, cls, upd)
-        for tensor in (stats, confusion, seg):
+                gt_masks = batch.inst_mask.bool()
+                gt_boxes, gt_found = mask_boxes(gt_masks)
+                pred = model.predict_masks(seg_logits, fr, cls)
+                args = (batch.rgb, batch.depth, batch.K, fr, cls)
+                for key, (masks, stride, boxes, found) in {
+                        "gt": (gt_masks, 1, gt_boxes, gt_found),
+                        "pred": (pred.masks, pred.stride, pred.boxes, pred.found)}.items():
+                    out = model.estimate_poses(seg_logits, *args, masks, stride, boxes, found, iters, gen)
+                    stats[key] += self._pose_stats(out, batch, self.refining)[0]
+                # found: the raw predicted mask of the instance's class vs its visible GT mask
+                raw = segmentation_labels(seg_logits)[fr] == cls[:, None, None]
+                raw = upsample_masks(raw, self.cfg.model.seg_input_downsample, tuple(gt_masks.shape[-2:]))
+                inter = (raw & gt_masks).flatten(1).sum(1).double()
+                union = (raw | gt_masks).flatten(1).sum(1).double().clamp_min(1)
+                found_iou += torch.stack([(inter / union >= 0.5).sum().double(), inter.new_tensor(len(cls))])
+        for tensor in (*stats.values(), found_iou, confusion, seg):
             all_reduce_sum(tensor, self.ctx)
         model.train()
         if t.freeze_batchnorm:
             _freeze_batchnorm(model)
         iou = iou_from_confusion(confusion.cpu())
         obj_iou = iou[1:]
-        s = stats.cpu()
-        n, found, dsum, ok = s[:, 0], s[:, 1], s[:, 2], s[:, 3]
         m: dict[str, float] = {
             "val/seg_loss": float(seg[0] / seg[1].clamp_min(1)),
             "val/miou": float(torch.nanmean(obj_iou)) if bool(torch.isfinite(obj_iou).any()) else 0.0,
             "val/iou_background": float(iou[0]) if math.isfinite(float(iou[0])) else 0.0,
-            "val/add_mean": float(dsum.sum() / found.sum()) if found.sum() > 0 else math.inf,
-            "val/acc": float(ok.sum() / n.sum()) if n.sum() > 0 else 0.0,
-            "val/lost": float(n.sum() - found.sum()),
+            "val/found": float(found_iou[0] / found_iou[1]) if found_iou[1] > 0 else 0.0,
+        }
+        per_mode = {}
+        for key, st in stats.items():
+            s_ = st.cpu()
+            n, found, dsum, ok = s_[:, 0], s_[:, 1], s_[:, 2], s_[:, 3]
+            per_mode[key] = (n, found, dsum, ok)
+            m[f"val/acc_{key}"] = float(ok.sum() / n.sum()) if n.sum() > 0 else 0.0
+            m[f"val/add_{key}"] = float(dsum.sum() / found.sum()) if found.sum() > 0 else math.inf
+            m[f"val/lost_{key}"] = float(n.sum() - found.sum())
+        mode = "gt" if self.warmup.use_gt_masks else "pred"
+        n, found, dsum, ok = per_mode[mode]
+        m.update({
+            "val/add_mean": m[f"val/add_{mode}"],
+            "val/acc": m[f"val/acc_{mode}"],
+            "val/lost": m[f"val/lost_{mode}"],
             "val/instances": float(n.sum()),
             "val/gt_masks": float(self.warmup.use_gt_masks),
             "val/refined": float(self.refining),
-        }
+        })
         for k, name in enumerate(self.class_names, start=1):
             if n[k] > 0:
                 m[f"val/acc/{name}"] = float(ok[k] / n[k])
@@ -540,7 +647,8 @@ class Trainer:
         return {"optimizer": self.optimizer.state_dict(), "epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch,
                 "step": self.step, "lr": self.lr, "w": self.w, "decayed": self.decayed, "refining": self.refining,
                 "warmup": self.warmup.state_dict(), "best_distance": self.best_distance, "best_any": self.best_any,
-                "history": self.history, "rng": _rng_state(), "world_size": self.ctx.world_size}
+                "history": self.history, "rng": _rng_state(), "world_size": self.ctx.world_size,
+                "elapsed_s": self.elapsed_s()}
 
     def _save(self, name: str, with_state: bool) -> Path | None:
         if name == LAST:
@@ -571,6 +679,8 @@ class Trainer:
             save_config(self.cfg, self.plan.run_dir / "config.yaml")
         spe = self.steps_per_epoch()
         total_steps = spe * t.epochs if t.max_steps is None else min(t.max_steps, spe * t.epochs)
+        self._total_steps = total_steps
+        self._t_start = time.perf_counter()
         self.logger.info(
             f"{'resuming' if self.plan.resume is not None else 'training'} '{self.cfg.name}' on "
             f"{_describe(self.plan.train_ds)}: {len(self.plan.train_indices)} frames, {len(self.obj_ids)} objects "
@@ -591,7 +701,7 @@ class Trainer:
                 if self.epoch % t.val_every == 0 or self.epoch == t.epochs:
                     self._end_of_epoch_validation()
                 self.last_path = self._save(LAST, with_state=True)
-                if t.max_steps is not None and self.step >= t.max_steps:
+                if (t.max_steps is not None and self.step >= t.max_steps) or self._out_of_time():
                     break
         finally:
             self.logger.close()
@@ -600,8 +710,12 @@ class Trainer:
         return TrainResult(self.plan.run_dir, self.plan.run_dir / LAST, self.best_path, self.epoch, self.step,
                            dict(self.metrics), list(self.history), perf)
 
-    def _end_of_epoch_validation(self) -> None:
+    def _end_of_epoch_validation(self, epoch_end: bool = True) -> None:
+        """Validate, log, keep `best`; at an epoch's end also the warm-up decision and the margins."""
+        t0 = time.perf_counter()
         m = self.validate()
+        self._val_time += time.perf_counter() - t0
+        m["val/elapsed_s"] = self.elapsed_s()
         was_gt = self.warmup.use_gt_masks
         self.metrics = m
         d = m["val/add_mean"]
@@ -612,12 +726,17 @@ class Trainer:
             self.best_path = self._save(BEST, with_state=False) or self.plan.run_dir / BEST
         self.logger.scalars(m, self.step, self.epoch)
         per_obj = " ".join(f"{k.split('/')[-1]}={v * 100:.1f}%" for k, v in m.items() if k.startswith("val/acc/"))
+        where = f"epoch {self.epoch}" if epoch_end else f"step {self.step} (epoch {self.epoch + 1})"
         self.logger.info(
-            f"epoch {self.epoch}: val mean ADD(-S) {d * 1000:.2f} mm, acc<{self.tcfg.accuracy_threshold}d "
+            f"{where}: val mean ADD(-S) {d * 1000:.2f} mm, acc<{self.tcfg.accuracy_threshold}d "
             f"{m['val/acc'] * 100:.1f}% ({per_obj}), lost {int(m['val/lost'])}, mIoU {m['val/miou']:.3f}, "
             f"seg loss {m['val/seg_loss']:.4f}, {'GT' if was_gt else 'predicted'} masks"
-            + (", refined" if self.refining else "") + (" [best]" if improved else ""))
+            + (", refined" if self.refining else "") + (" [best]" if improved else "")
+            + f"; GT masks {m['val/acc_gt'] * 100:.1f}%, predicted masks {m['val/acc_pred'] * 100:.1f}%, "
+              f"found {m['val/found'] * 100:.1f}%")
         self.history.append({"epoch": float(self.epoch), "step": float(self.step), **m})
+        if not epoch_end:
+            return
         if self.tcfg.warmup:
             line = self.warmup.update(self.epoch, m["val/seg_loss"], m["val/miou"])
             self.logger.info(line)
@@ -642,7 +761,7 @@ class Trainer:
                    disable=not (ctx.is_main and t.progress), dynamic_ncols=True, leave=False)
         acc: dict[str, float] = {}
         acc_n = 0
-        window = {"time": 0.0, "wait": 0.0, "samples": 0}
+        window = {"time": 0.0, "wait": 0.0, "samples": 0, "instances": 0}
         it = iter(loader)
         try:
             while True:
@@ -660,6 +779,7 @@ class Trainer:
                     torch.cuda.synchronize(self.device)
                 dt = time.perf_counter() - t0
                 B = batch.rgb.shape[0] * ctx.world_size
+                n_inst = int(batch.inst_class.shape[0]) * ctx.world_size
                 self.step += 1
                 self.batch_in_epoch += 1
                 for k, v in losses.items():
@@ -668,11 +788,13 @@ class Trainer:
                 window["time"] += dt
                 window["wait"] += t_data
                 window["samples"] += B
+                window["instances"] += n_inst
                 if self.step > self._perf_start + PERF_WARMUP_STEPS:  # the first steps include start-up costs
                     self._perf["steps"] += 1
                     self._perf["time"] += dt
                     self._perf["wait"] += t_data
                     self._perf["samples"] += B
+                    self._perf["instances"] += n_inst
                 sps = window["samples"] / max(window["time"], 1e-9)
                 remaining = total_steps - self.step
                 bar.set_postfix(loss=f"{float(losses['loss']):.4f}", samples_s=f"{sps:.1f}",
@@ -681,12 +803,18 @@ class Trainer:
                 if self.step % t.log_every == 0:
                     self._log_train(acc, acc_n, window)
                     acc, acc_n = {}, 0
-                    window = {"time": 0.0, "wait": 0.0, "samples": 0}
-                stop = t.max_steps is not None and self.step >= t.max_steps and self.batch_in_epoch < spe
+                    window = {"time": 0.0, "wait": 0.0, "samples": 0, "instances": 0}
+                if t.val_every_steps and self.step % t.val_every_steps == 0 and self.batch_in_epoch < spe:
+                    self._end_of_epoch_validation(epoch_end=False)
+                stop = ((t.max_steps is not None and self.step >= t.max_steps) or self._out_of_time()) \
+                    and self.batch_in_epoch < spe
                 if stop or (self.step % t.ckpt_every == 0 and self.batch_in_epoch < spe):
                     self.last_path = self._save(LAST, with_state=True)
+                if stop and t.val_every_steps and (not self.history or self.history[-1]["step"] != self.step):
+                    self._end_of_epoch_validation(epoch_end=False)  # the learning curve's last point
                 if stop:
-                    self.logger.info(f"stopping at max_steps={t.max_steps} (epoch {self.epoch + 1}, "
+                    why = f"max_steps={t.max_steps}" if not self._out_of_time() else f"max_minutes={t.max_minutes}"
+                    self.logger.info(f"stopping at {why} (step {self.step}, epoch {self.epoch + 1}, "
                                      f"batch {self.batch_in_epoch}/{spe}); resume with --resume")
                     return True
         finally:
@@ -700,6 +828,9 @@ class Trainer:
         chunks = split_frames(batch, k)
         self.optimizer.zero_grad(set_to_none=True)
         total: dict[str, torch.Tensor] = {}
+        if t.pose_max_instances is not None:
+            per_chunk = math.ceil(t.pose_max_instances / len(chunks))
+            chunks = [keep_first_instances(ch, per_chunk) for ch in chunks]
         for c, chunk in enumerate(chunks):
             # chunk c of rank r is global chunk r·k + c: K ranks × k chunks sample exactly like 1 rank × K·k
             gen = self._generator(self.step, self.ctx.rank * k + c)
@@ -718,6 +849,7 @@ class Trainer:
         if not all_true(finite, self.ctx):
             self.logger.close()
             raise self._diverged(total, grad_norm)
+        self._apply_lr()
         self.optimizer.step()
         total["grad_norm"] = torch.tensor(grad_norm)
         return total
@@ -730,9 +862,10 @@ class Trainer:
         W = self.ctx.world_size
         scalars = {f"train/{k}": float(vals[i]) / W for i, k in enumerate(keys)}
         wait, total = float(vals[-2]), float(vals[-1])
-        scalars["train/lr"] = self.lr
+        scalars["train/lr"] = float(self.optimizer.param_groups[0]["lr"])  # what the last step used
         scalars["train/w"] = self.w
         scalars["perf/samples_per_s"] = window["samples"] / max(total / W, 1e-9)
+        scalars["perf/instances_per_s"] = window["instances"] / max(total / W, 1e-9)
         scalars["perf/data_wait_frac"] = wait / max(total, 1e-9)
         self.logger.scalars(scalars, self.step, self.epoch)
 
@@ -740,7 +873,8 @@ class Trainer:
         p = self._perf
         if p["steps"] == 0:
             return {}
-        return {"samples_per_s": p["samples"] / p["time"], "data_wait_frac": p["wait"] / p["time"],
+        return {"samples_per_s": p["samples"] / p["time"], "instances_per_s": p["instances"] / p["time"],
+                "data_wait_frac": p["wait"] / p["time"],
                 "step_time_s": p["time"] / p["steps"], "steps_measured": float(p["steps"])}
 
 
@@ -750,7 +884,8 @@ def _fmt_eta(seconds: float) -> str:
 
 
 def train(config: ExperimentConfig, data: str | Path, out: str | Path, *, split: str | None = "train",
-          val_data: str | Path | None = None, val_split: str | None = None, resume: bool = False) -> TrainResult:
+          val_data: str | Path | None = None, val_split: str | None = None, resume: bool = False,
+          init: str | Path | None = None) -> TrainResult:
     """Train MPF6D jointly (segmentation + pose + refiner) and write the run folder.
 
     Runs as one process, or as one rank of a DDP group when started by ``torchrun`` (or any launcher that
@@ -765,13 +900,16 @@ def train(config: ExperimentConfig, data: str | Path, out: str | Path, *, split:
         val_data, val_split: validation frames (see :func:`plan_run`: by default ``data``'s ``test``
             split, else a hold-out of the training frames; ``val_split="heldout"`` forces the hold-out).
         resume: continue the run in ``out`` from its ``last.pt`` exactly where it stopped.
+        init: start a new run from this checkpoint's weights (objects matched by obj_id; new optimiser and
+            schedule; see :mod:`mpf6d.training.warm_start`); not with ``resume``.
 
     Raises:
         ConfigError, DataError: bad input (before any work). TrainingDivergedError: NaN/inf loss.
     """
     ctx = setup_distributed(config.train.device)
     try:
-        plan = plan_run(config, data, out, split=split, val_data=val_data, val_split=val_split, resume=resume)
+        plan = plan_run(config, data, out, split=split, val_data=val_data, val_split=val_split, resume=resume,
+                        init=init)
         barrier(ctx)  # every rank has checked the run folder before rank 0 writes into it
         return Trainer(plan, ctx).run()
     finally:

@@ -1,0 +1,92 @@
+"""The training-recipe knobs: learning-rate schedules, background weight, pose instance budget,
+zero-initialised residuals, step validations with both mask sources, and the time budget."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from mpf6d.config import load_config
+from mpf6d.models import build_model
+from mpf6d.models.resnet import BasicBlock
+from mpf6d.training.curves import plot_learning_curve, validation_points
+from mpf6d.training.losses import segmentation_loss
+from mpf6d.training.run_log import read_metrics
+from mpf6d.training.trainer import train
+from train_data import write_bop
+from train_fast import FAST, one_thread  # noqa: F401 (fixture)
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def test_background_weight_is_a_weighted_mean():
+    logits = torch.tensor([[[[2.0, 0.0]], [[0.0, 1.0]]]])  # (1, 2 classes, 1, 2 pixels)
+    label = torch.tensor([[[0, 1]]])
+    ce = torch.nn.functional.cross_entropy(logits[0].permute(1, 2, 0).reshape(-1, 2), label.reshape(-1),
+                                           reduction="none")
+    w = 0.1
+    expect = (w * ce[0] + ce[1]) / (w + 1)
+    assert float(segmentation_loss(logits, label, background_weight=w)) == pytest.approx(float(expect))
+    assert float(segmentation_loss(logits, label)) == pytest.approx(float(ce.mean()))
+
+
+def test_zero_init_residual_makes_every_block_an_identity_branch():
+    cfg = load_config("small", ["model.zero_init_residual=true", "model.seg_layers=[2,2,2,2]"]).model
+    net = build_model(cfg, num_classes=2)
+    blocks = [m for m in net.modules() if isinstance(m, BasicBlock)]
+    assert len(blocks) > 0 and all(float(b.bn2.weight.detach().abs().sum()) == 0.0 for b in blocks)
+    assert sum(len(s) for s in (net.segmentation.backbone.layer1, net.segmentation.backbone.layer2,
+                                net.segmentation.backbone.layer3, net.segmentation.backbone.layer4)) == 8
+    plain = build_model(load_config("small").model, num_classes=2)
+    assert all(float(m.bn2.weight.detach().min()) == 1.0 for m in plain.modules() if isinstance(m, BasicBlock))
+
+
+@pytest.mark.parametrize("schedule", ["poly", "cosine"])
+def test_lr_schedule_warmup_and_decay_logged(tmp_path, schedule):
+    data = write_bop(tmp_path / "ds", num_frames=8)
+    cfg = load_config("small", FAST + ["train.epochs=1", "train.lr=1e-3", f"train.lr_schedule={schedule}",
+                                       "train.lr_warmup_steps=2", "train.val_holdout=0.25"])
+    train(cfg, data, tmp_path / "run", val_split="heldout")
+    lr = {r["step"]: r["value"] for r in read_metrics(tmp_path / "run") if r["name"] == "train/lr"}
+    # 6 train frames, batch 2: 3 steps; train/lr is the rate step k used: warm-up (k / 2) × schedule at
+    # progress (k - 1) / 3
+    assert sorted(lr) == [1, 2, 3]
+    f = (lambda q: (1 - q) ** 0.9) if schedule == "poly" else (lambda q: 0.5 * (1 + math.cos(math.pi * q)))
+    assert lr[1] == pytest.approx(1e-3 * 0.5)
+    assert lr[2] == pytest.approx(1e-3 * f(1 / 3))
+    assert lr[3] == pytest.approx(1e-3 * f(2 / 3))
+
+
+def test_step_validations_both_mask_sources_segmentation_only_and_time_budget(tmp_path):
+    data = write_bop(tmp_path / "ds", num_frames=8)
+    # segmentation only (pose_max_instances=0), validation every 2 steps, 3 steps per epoch
+    cfg = load_config("small", FAST + ["train.epochs=2", "train.val_every_steps=2", "train.pose_max_instances=0",
+                                       "train.val_holdout=0.25", "train.seg_background_weight=0.2"])
+    res = train(cfg, data, tmp_path / "run", val_split="heldout")
+    rows = read_metrics(tmp_path / "run")
+    names = {r["name"] for r in rows}
+    assert {"val/acc_gt", "val/acc_pred", "val/found", "val/add_gt", "val/lost_pred", "val/elapsed_s",
+            "perf/instances_per_s"} <= names
+    assert "train/pose_loss" in names and all(r["value"] == 0.0 for r in rows if r["name"] == "train/pose_loss")
+    val_steps = sorted({r["step"] for r in rows if r["name"] == "val/miou"})
+    assert val_steps == [2, 3, 4, 6]  # steps 2 and 4 within epochs, 3 and 6 at the epochs' ends
+    pts = validation_points(tmp_path / "run")
+    assert [p["step"] for p in pts] == val_steps and all(0 <= p["found"] <= 1 for p in pts)
+    assert plot_learning_curve(pts, tmp_path / "c.png").stat().st_size > 1000
+    assert res.perf["instances_per_s"] > 0
+    # a time budget too short for one step stops after the first one, with a closing validation
+    cfg = load_config("small", FAST + ["train.epochs=5", "train.max_minutes=0.0001", "train.val_every_steps=50",
+                                       "train.val_holdout=0.25"])
+    res = train(cfg, data, tmp_path / "timed", val_split="heldout")
+    assert res.step == 1 and len(res.history) == 1
+    assert "max_minutes=0.0001" in (tmp_path / "timed" / "train.log").read_text()
+
+
+def test_unknown_schedule_is_an_error(tmp_path):
+    from mpf6d.errors import ConfigError
+
+    data = write_bop(tmp_path / "ds", num_frames=2)
+    cfg = load_config("small", FAST + ["train.lr_schedule=step"])
+    with pytest.raises(ConfigError, match="lr_schedule must be one of constant, poly, cosine"):
+        train(cfg, data, tmp_path / "run")
