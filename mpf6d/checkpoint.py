@@ -3,7 +3,9 @@
 A checkpoint is a ``torch.save`` of plain containers, tensors and numbers only, so
 ``torch.load(..., weights_only=True)`` can read it: a checkpoint is never a code-execution vector.
 Writing goes to a temporary file in the same folder, fsync, then ``os.replace``: a crash leaves either
-the old file or the new one, never a truncated one.
+the old file or the new one, never a truncated one. A file that is not a checkpoint is refused with a
+:class:`CheckpointError` that says what it is instead (text, pickled objects, a bare state_dict ...);
+it never suggests ``weights_only=False``, PyTorch's unsafe way out.
 
 Contents (``format_version`` 1)::
 
@@ -25,6 +27,8 @@ from __future__ import annotations
 
 import os
 import pickle
+import re
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -144,22 +148,88 @@ def save_checkpoint(path: str | Path, *, model_state: dict[str, torch.Tensor], c
     return path
 
 
+class CheckpointError(Mpf6dError):
+    """A file that is not an mpf6d checkpoint, or one that cannot be read (missing, truncated)."""
+
+
+_ZIP_MAGIC = b"PK\x03\x04"  # torch.save's format since PyTorch 1.6
+_PICKLE_PROTO = 0x80  # first byte of a pickle of protocol ≥ 2
+# torch.save's legacy format: a pickle (protocol 2) that starts with torch's magic number
+_LEGACY_MAGIC = b"\x8a\x0a" + (0x1950A86A20F9469CFC6C).to_bytes(10, "little")
+_NO_OBJECTS = ("mpf6d never unpickles objects, since that can run code from the file (an mpf6d checkpoint is "
+               "written by `mpf6d train`)")
+_GLOBAL = re.compile(r"GLOBAL (\S+) was not an allowed global")
+
+
+def _sniff(path: Path) -> str | None:
+    """What the file is when it cannot be a torch.save file at all (empty, text, a plain pickle, other
+    binary), else None."""
+    with open(path, "rb") as f:
+        head = f.read(512)
+    if not head:
+        return "the file is empty"
+    if head.startswith(_ZIP_MAGIC) or head[0] == _PICKLE_PROTO and head[2:14] == _LEGACY_MAGIC:
+        return None
+    if head[0] == _PICKLE_PROTO:
+        return f"it is a plain Python pickle, not a file of torch.save; {_NO_OBJECTS}"
+    text = head.decode("utf-8", errors="replace")  # (512 bytes may end inside a character)
+    if "\x00" in text or sum(c.isprintable() or c.isspace() for c in text) < 0.95 * len(text):
+        return f"it is not a PyTorch file (it starts with the bytes {head[:8].hex(' ')})"
+    first = text.strip().splitlines()[0][:60] if text.strip() else ""
+    return f"it is a text file (it starts with {first!r})"
+
+
+def _unreadable(e: Exception) -> str:
+    """Why ``torch.load(weights_only=True)`` refused a torch/pickle file, in our words: PyTorch's own
+    message suggests ``weights_only=False``, which would run whatever code the file holds."""
+    text = str(e)
+    if isinstance(e, pickle.UnpicklingError) or "weights only" in text.lower():
+        m = _GLOBAL.search(text)
+        held = f" (e.g. {m.group(1)})" if m else ""
+        return (f"not an mpf6d checkpoint: it holds pickled Python objects{held}, not only tensors, numbers "
+                f"and strings; {_NO_OBJECTS}")
+    first = re.split(r"(?<=\.)\s", text.strip())[0][:200] if text.strip() else type(e).__name__
+    if "weights_only" in first:  # never pass on a hint to load unsafely
+        first = type(e).__name__
+    return f"not a readable mpf6d checkpoint: the file is truncated or corrupt ({first})"
+
+
+def _describe(d: Any) -> str:
+    """What a loaded object that is not a checkpoint holds."""
+    if isinstance(d, torch.Tensor):
+        return f"it holds a single tensor of shape {tuple(d.shape)}"
+    if isinstance(d, dict):
+        keys = [str(k) for k in list(d)[:3]]
+        if d and all(isinstance(v, torch.Tensor) for v in d.values()):
+            return (f"it holds a bare state_dict of {len(d)} tensor{'s' if len(d) > 1 else ''} (e.g. "
+                    f"{', '.join(keys)}), without the config and objects that a checkpoint of `mpf6d train` carries")
+        more = ", ..." if len(d) > 3 else ""
+        return f"it holds a dict (keys {', '.join(keys) or 'none'}{more}) without the entry 'format: {FORMAT}'"
+    return f"it holds a {type(d).__name__}"
+
+
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> Checkpoint:
     """Read a checkpoint with ``torch.load(weights_only=True)``.
 
     Raises:
-        Mpf6dError: the file is missing, not an mpf6d checkpoint, corrupt, or of a newer format.
+        CheckpointError: the file is missing or not an mpf6d checkpoint (the message says what it is:
+            text, another binary, pickled objects, a bare state_dict ...), or truncated.
+        Mpf6dError: a checkpoint of a newer format.
     """
     path = Path(path)
     if not path.is_file():
-        raise Mpf6dError("checkpoint not found", path)
+        raise CheckpointError("checkpoint not found", path)
+    sniffed = _sniff(path)
+    if sniffed is not None:
+        raise CheckpointError(f"not an mpf6d checkpoint: {sniffed}", path)
     try:
-        d = torch.load(path, map_location=map_location, weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as e:
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise Mpf6dError(f"not a readable mpf6d checkpoint ({first[:200]})", path) from None
+        with warnings.catch_warnings():  # (a plain pickle of protocol 4/5 makes torch warn before refusing it)
+            warnings.filterwarnings("ignore", message="Detected pickle protocol")
+            d = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # noqa: BLE001 - whatever fails to parse, the file is at fault
+        raise CheckpointError(_unreadable(e), path) from None
     if not isinstance(d, dict) or d.get("format") != FORMAT:
-        raise Mpf6dError("not an mpf6d checkpoint (no 'format: mpf6d-checkpoint' entry)", path)
+        raise CheckpointError(f"not an mpf6d checkpoint: {_describe(d)}", path)
     version = int(d.get("format_version", -1))
     if version > FORMAT_VERSION:
         raise Mpf6dError(f"checkpoint format version {version} is newer than this mpf6d supports "

@@ -126,7 +126,7 @@ def test_foreign_checkpoints_name_what_differs(tmp_path):
         Estimator.from_checkpoint(save("ok.pt"), device="cpu",
                                   expect_config={**config, "model": {**config["model"], "crop_size": 64}})
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(Mpf6dError, match="not a readable mpf6d checkpoint"):
+    with pytest.raises(Mpf6dError, match="not an mpf6d checkpoint: it is a text file"):
         Estimator.from_checkpoint(tmp_path / "junk.pt")
     with pytest.raises(Mpf6dError, match="unknown backend 'tensorrt'"):
         Estimator.from_checkpoint(save("ok.pt"), backend="tensorrt")

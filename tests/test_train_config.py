@@ -104,7 +104,7 @@ def test_checkpoint_rejects_code_and_reports_config_differences(tmp_path):
 
     evil = tmp_path / "evil.pt"
     torch.save({"format": "mpf6d-checkpoint", "x": Evil()}, evil)
-    with pytest.raises(Mpf6dError, match="not a readable mpf6d checkpoint"):
+    with pytest.raises(Mpf6dError, match="not an mpf6d checkpoint: it holds pickled Python objects"):
         load_checkpoint(evil)
     path = save_checkpoint(tmp_path / "c.pt", model_state={}, config={"train": {"lr": 1e-4, "epochs": 5}},
                            obj_ids=[1], objects=[], epoch=0, step=0)

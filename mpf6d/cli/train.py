@@ -12,7 +12,15 @@ EPILOG = """examples:
   mpf6d train --config small --data runs/synth --out runs/small
   mpf6d train --config paper --data Linemod_preprocessed --out runs/lm --set train.epochs=50 train.batch_size=8
   mpf6d train --out runs/lm --data Linemod_preprocessed --resume
+  mpf6d train --config small --data my_data --out runs/mine --init checkpoints/demo_small.pt
   torchrun --nproc_per_node=4 -m mpf6d train --config paper --data ycbv --out runs/ycbv
+
+--init CKPT (warm start, fine-tuning): a new run whose network starts from CKPT's weights, with a new
+optimiser, schedule and GT-mask warm-up. Objects are matched by obj_id: the class rows of the
+segmentation classifier, pose heads and refiner are copied for the obj_ids CKPT and the run share and
+start fresh for new ones; every other tensor of the same name and shape is loaded (a different width
+or architecture loads what fits). train.log and the console say what was loaded, what re-initialised
+and which objects matched. --init and --resume exclude each other.
 """
 
 
@@ -28,6 +36,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "train.val_holdout of the training frames are held out; 'heldout' forces the hold-out)")
     p.add_argument("--out", required=True, help="run folder (config.yaml, last.pt, best.pt, metrics.csv, tb/)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
+    p.add_argument("--init", metavar="CKPT", help="start a new run from the weights of checkpoint CKPT (objects "
+                   "matched by obj_id; new optimiser and schedule; see below)")
     p.add_argument("--seed", type=int, help="random seed (same as --set train.seed=S)")
     p.add_argument("--set", dest="overrides", nargs="+", default=[], metavar="KEY=VALUE",
                    help="config overrides, e.g. train.lr=5e-5 model.num_points=250 objects=[1,5]")
@@ -37,7 +47,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from mpf6d.config import load_config
     from mpf6d.training.trainer import train
+    from mpf6d.training.warm_start import check_init
 
+    check_init(args.init, args.resume)  # first: with --resume the config is read from --out, which may fail first
     config = args.config
     if config is None:
         if not args.resume:
@@ -48,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
         overrides.append(f"train.seed={args.seed}")
     cfg = load_config(config, overrides)
     result = train(cfg, args.data, args.out, split=args.split, val_data=args.val_data, val_split=args.val_split,
-                   resume=args.resume)
+                   resume=args.resume, init=args.init)
     if int(os.environ.get("RANK", "0")) != 0:  # under torchrun, one summary
         return 0
     m = result.metrics

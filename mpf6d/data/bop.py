@@ -11,10 +11,12 @@ Layout (https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_form
 
 Depth in mm = stored value × depth_scale; mpf6d converts everything to metres here. The frame list of
 a split is the keys of its ``scene_camera.json`` files (read when the dataset is opened); the ground
-truth of a scene is parsed on first use and cached.
+truth of a scene is parsed on first use and cached. Object names come from ``models_info.json``'s
+``"name"`` (an mpf6d extension; see :mod:`mpf6d.data.names` for the fallbacks).
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,6 +24,7 @@ import numpy as np
 
 from mpf6d.data.dataset import PoseDataset, choose_split, mask_bbox
 from mpf6d.data.io import read_depth, read_json, read_mask, read_rgb, require_dir
+from mpf6d.data.names import default_name, names_from_models_info
 from mpf6d.data.ply import read_ply_vertices
 from mpf6d.data.types import Frame, Instance, ObjectModel
 from mpf6d.data.units import check_extent_units, check_translations_units, model_diameter
@@ -94,6 +97,7 @@ class BopDataset(PoseDataset):
         self.models_dir = self._choose_models_dir(models_dir)
         self._default_camera = self._read_default_camera()
         self._model_info = self._read_models_info()
+        self._names = names_from_models_info(self._model_info, self._manifest_names())
         self._model_files = {
             int(p.stem[4:]): p
             for p in self.models_dir.glob("obj_*.ply")
@@ -147,6 +151,17 @@ class BopDataset(PoseDataset):
             return {int(k): v for k, v in raw.items()}
         except ValueError:
             raise DataError("models_info.json keys must be integer obj_ids", info_path) from None
+
+    def _manifest_names(self) -> dict[int, str]:
+        """obj_id → name from an mpf6d synthetic dataset's manifest (datasets rendered before
+        ``models_info.json`` carried names); ``{}`` for any other dataset."""
+        path = self.path / SYNTHETIC_MARKER_FILES[0]
+        if not path.is_file():
+            return {}
+        try:
+            return {int(k): str(v) for k, v in json.loads(path.read_text()).get("objects", {}).items()}
+        except (OSError, ValueError, AttributeError):
+            return {}  # names are labels: a damaged manifest must not stop the data from loading
 
     def _parse_scene_camera(self, path: Path) -> dict[int, tuple[np.ndarray, float]]:
         raw = read_json(path)
@@ -293,7 +308,7 @@ class BopDataset(PoseDataset):
         syms[:, :3, 3] *= MM
         return ObjectModel(
             obj_id=obj_id,
-            name=ply.stem,
+            name=self._names.get(obj_id, default_name(obj_id)),
             points=points,
             diameter=diameter,
             symmetric=bool(sym or cont),

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 import yaml
 
+from mpf6d.data.units import check_depth_bits
 from mpf6d.errors import DataError
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -97,7 +98,7 @@ def read_depth(
     """A depth image ``(H, W)`` float32 in metres: stored value × ``metres_per_unit``; 0 stays missing.
 
     Args:
-        path: a 16-bit (or 8/32-bit) single-channel PNG.
+        path: a 16-bit (or 32-bit) single-channel image; an 8-bit one is refused (:func:`check_depth_bits`).
         metres_per_unit: metres per stored unit (BOP: ``depth_scale / 1000``; YCB-V: ``1 / factor_depth``).
         shape: the expected ``(H, W)`` (the RGB image's); a different size raises :class:`DataError`.
     """
@@ -105,6 +106,7 @@ def read_depth(
     depth = _decode_image(path, "depth image", cv2.IMREAD_UNCHANGED)
     if depth.ndim == 3:
         raise DataError(f"depth image has {depth.shape[2]} channels, expected 1", path)
+    check_depth_bits(depth, path)
     if shape is not None and depth.shape[:2] != tuple(shape):
         raise DataError(
             f"depth image is {depth.shape[1]}x{depth.shape[0]} but the RGB image is {shape[1]}x{shape[0]}", path

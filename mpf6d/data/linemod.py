@@ -19,6 +19,7 @@ import numpy as np
 
 from mpf6d.data.dataset import PoseDataset, choose_split, mask_bbox
 from mpf6d.data.io import read_depth, read_lines, read_mask, read_rgb, read_yaml, require_dir
+from mpf6d.data.names import LINEMOD_NAMES, default_name
 from mpf6d.data.ply import read_ply_vertices
 from mpf6d.data.types import Frame, Instance, ObjectModel
 from mpf6d.data.units import check_extent_units, check_translation_units, model_diameter
@@ -27,10 +28,6 @@ from mpf6d.errors import DataError
 MM = 1e-3
 LINEMOD_K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
 LINEMOD_SYMMETRIC = frozenset({10, 11})  # eggbox, glue
-LINEMOD_NAMES = {
-    1: "ape", 2: "benchvise", 3: "bowl", 4: "camera", 5: "can", 6: "cat", 7: "cup", 8: "driller",
-    9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher", 13: "iron", 14: "lamp", 15: "phone",
-}
 
 
 def linemod_root(path: Path) -> Path | None:
@@ -178,7 +175,7 @@ class LinemodDataset(PoseDataset):
                                self.models_dir / "models_info.yml")
         return ObjectModel(
             obj_id=obj_id,
-            name=LINEMOD_NAMES.get(obj_id, f"obj_{obj_id:02d}"),
+            name=LINEMOD_NAMES.get(obj_id, default_name(obj_id)),
             points=points,
             diameter=float(info["diameter"]) * MM if "diameter" in info else model_diameter(points),
             symmetric=obj_id in LINEMOD_SYMMETRIC,

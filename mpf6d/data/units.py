@@ -2,7 +2,8 @@
 
 The classic mistake is a factor of 1000 between two files: models in mm with poses in m (or the
 reverse), or a mesh in m beside a ``models_info`` in mm. Both are caught with generous bands, since a
-true mix is off by three orders of magnitude.
+true mix is off by three orders of magnitude. Its cousin is an 8-bit depth image: a picture of depth
+(normalised or colour-mapped for viewing) whose values are no unit at all, refused on sight.
 """
 from __future__ import annotations
 
@@ -88,3 +89,18 @@ def check_translations_units(
     if bad.any():
         k = int(np.argmax(bad))
         check_translation_units(t_m[k], float(diameters_m[k]), int(obj_ids[k]), where, t_unit, model_unit)
+
+
+def check_depth_bits(depth: np.ndarray, where: str | Path | None = None, what: str = "depth image") -> None:
+    """Raise :class:`DataError` when ``depth`` is 8-bit: 256 levels cannot hold a depth map in any unit
+    (in millimetres they end at 25.5 cm), so it is a visualisation, and posing on it gives nonsense."""
+    if depth.dtype not in (np.uint8, np.int8):
+        return
+    lo, hi = (int(depth.min()), int(depth.max())) if depth.size else (0, 0)
+    raise DataError(
+        f"{what} is 8-bit (values {lo}..{hi}): that is a visualisation of depth, not a depth map. Depth must "
+        "be 16-bit integers (a 16-bit PNG) in depth_scale units, e.g. millimetres with depth_scale 0.001 m "
+        "per unit, or float in metres (a TIFF/EXR, or a float array); save the sensor's raw depth, not a "
+        "normalised or colour-mapped picture of it",
+        where,
+    )

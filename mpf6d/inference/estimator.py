@@ -34,6 +34,7 @@ import torch
 from torch import Tensor, nn
 
 from mpf6d import __version__
+from mpf6d.data.names import default_name
 from mpf6d.errors import ConfigError, Mpf6dError
 from mpf6d.inference.backends import BACKENDS, OnnxBackend, TorchBackend
 from mpf6d.inference.frames import InputFrame, iter_frames
@@ -418,7 +419,7 @@ class Estimator:
             info = self.objects.get(obj_id)
             x0, y0 = max(0, int(boxes[i, 0])), max(0, int(boxes[i, 1]))
             x1, y1 = min(W, int(np.ceil(boxes[i, 2]))), min(H, int(np.ceil(boxes[i, 3])))
-            results[f].append(ObjectPose(obj_id, info.name if info else f"obj_{obj_id:06d}", R_np[i], t_np[i],
+            results[f].append(ObjectPose(obj_id, info.name if info else default_name(obj_id), R_np[i], t_np[i],
                                          float(conf_np[i]), masks[i], (x0, y0, x1 - x0, y1 - y0)))
         for r in results:
             r.sort(key=lambda p: -p.confidence)
@@ -443,6 +444,6 @@ def _object_infos(obj_ids: list[int], objects: Mapping[int, Any] | None) -> dict
             continue
         pts = np.asarray(getattr(m, "points"), np.float64).reshape(-1, 3)
         diameter = float(getattr(m, "diameter", 0.0) or np.linalg.norm(pts.max(0) - pts.min(0)))
-        out[int(o)] = ObjectInfoLite(int(o), str(getattr(m, "name", f"obj_{int(o):06d}")), diameter, pts,
+        out[int(o)] = ObjectInfoLite(int(o), str(getattr(m, "name", default_name(o))), diameter, pts,
                                      bool(getattr(m, "symmetric", False)))
     return out

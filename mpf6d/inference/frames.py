@@ -23,6 +23,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from mpf6d.data.units import check_depth_bits
 from mpf6d.errors import Mpf6dError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
@@ -117,13 +118,15 @@ def read_rgb(path: str | Path) -> np.ndarray:
 
 
 def read_depth(path: str | Path) -> np.ndarray:
-    """A depth image file as stored (uint16 PNG units, or float for TIFF/EXR)."""
+    """A depth image file as stored (uint16 PNG units, or float for TIFF/EXR); an 8-bit image is refused
+    with a :class:`~mpf6d.errors.DataError` (a picture of depth, not a depth map)."""
     path = Path(path)
     d = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_UNCHANGED)
     if d is None:
         raise Mpf6dError("cannot read depth image (missing or not an image)", path)
     if d.ndim == 3:
         raise Mpf6dError(f"depth image has {d.shape[2]} channels; expected a single-channel (16-bit) image", path)
+    check_depth_bits(d, path)
     return d
 
 

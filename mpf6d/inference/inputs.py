@@ -9,7 +9,8 @@ Accepted inputs (numpy arrays or torch tensors, any device):
 * **Depth**: ``(H, W)`` (or ``(H, W, 1)``) of the RGB's size. Float depth is in **metres**; integer
   depth (uint16 PNGs) needs ``depth_scale`` = **metres per stored unit** (0.001 for millimetre PNGs;
   for a BOP ``camera.json`` that is its ``depth_scale`` × 0.001). A float depth with ``depth_scale``
-  is multiplied by it too. 0, NaN, inf and negative values mean "no depth".
+  is multiplied by it too. 0, NaN, inf and negative values mean "no depth". 8-bit depth is refused
+  (a :class:`~mpf6d.errors.DataError`): it is a picture of depth, not a depth map.
 * **K**: ``(3, 3)`` intrinsics in pixels, or ``(fx, fy, cx, cy)``; all finite, fx, fy > 0.
 """
 from __future__ import annotations
@@ -22,6 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from mpf6d.data.units import check_depth_bits
 from mpf6d.errors import Mpf6dError
 
 # A float depth whose median valid value exceeds this is almost surely millimetres, not metres.
@@ -111,6 +113,7 @@ def prepare_depth(depth: Any, depth_scale: float | None, size_hw: tuple[int, int
     if depth_scale is not None:
         if not (isinstance(depth_scale, (int, float)) and math.isfinite(depth_scale) and depth_scale > 0):
             raise Mpf6dError(f"depth_scale must be a positive number of metres per depth unit, got {depth_scale!r}")
+    check_depth_bits(a, what="depth")
     if np.issubdtype(a.dtype, np.integer) or a.dtype == bool:
         if depth_scale is None:
             raise Mpf6dError(f"depth has integer type {a.dtype}: pass depth_scale in metres per unit "

@@ -31,6 +31,9 @@ class PoseHeads(nn.Module):
     ``(I, N, 3)`` metres, confidence ``(I, N)`` in (0, 1).
     """
 
+    # rows per class of each head's last layer (its output is class 1's group, class 2's, ...)
+    CLASS_GROUPS = {"rotation": 4, "translation": 3, "confidence": 1}
+
     def __init__(self, in_dim: int, num_classes: int, hidden: Sequence[int] = (640, 256, 128)) -> None:
         super().__init__()
         self.num_classes = num_classes
@@ -39,7 +42,8 @@ class PoseHeads(nn.Module):
         self.confidence = nn.Sequential(pointwise_mlp(in_dim, hidden), nn.Conv1d(hidden[-1], num_classes, 1))
 
     def forward(self, feat: Tensor, inst_class: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        q = select_class(self.rotation(feat), inst_class, 4).transpose(1, 2)
-        t = select_class(self.translation(feat), inst_class, 3).transpose(1, 2)
-        c = torch.sigmoid(select_class(self.confidence(feat), inst_class, 1)[:, 0])
+        g = self.CLASS_GROUPS
+        q = select_class(self.rotation(feat), inst_class, g["rotation"]).transpose(1, 2)
+        t = select_class(self.translation(feat), inst_class, g["translation"]).transpose(1, 2)
+        c = torch.sigmoid(select_class(self.confidence(feat), inst_class, g["confidence"])[:, 0])
         return normalize_quaternion(q), t, c

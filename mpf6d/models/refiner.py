@@ -48,6 +48,9 @@ class PoseRefiner(nn.Module):
         extra_layers: MPF6D's two extra pyramid-style layers (False = DenseFusion's refiner).
     """
 
+    # rows per class of each head's last layer (its output is class 1's group, class 2's, ...)
+    CLASS_GROUPS = {"rotation": 4, "translation": 3}
+
     def __init__(self, emb_dim: int, num_classes: int, point_dims: Sequence[int] = (64, 128),
                  global_dims: Sequence[int] = (512, 1024), head_dims: Sequence[int] = (512, 128),
                  extra_layers: bool = True) -> None:
@@ -77,8 +80,8 @@ class PoseRefiner(nn.Module):
         if self.extra is not None:
             deeper = self.extra(torch.cat([shallow, deep], dim=1))
             pooled = torch.cat([pooled, deeper.mean(dim=2)], dim=1)
-        q = select_class(self.rotation(pooled), inst_class, 4)
-        t = select_class(self.translation(pooled), inst_class, 3)
+        q = select_class(self.rotation(pooled), inst_class, self.CLASS_GROUPS["rotation"])
+        t = select_class(self.translation(pooled), inst_class, self.CLASS_GROUPS["translation"])
         return normalize_quaternion(q), t
 
     def refine(self, points: Tensor, emb: Tensor, inst_class: Tensor, R: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:

@@ -122,7 +122,7 @@ def write_default_models(out_dir: str | Path) -> list[Path]:
     for obj in default_objects():
         path = out_dir / f"obj_{obj.obj_id:06d}.ply"
         write_bop_ply(obj.mesh, path)
-        info[str(obj.obj_id)] = models_info_entry(obj.mesh, obj.symmetries)
+        info[str(obj.obj_id)] = models_info_entry(obj.mesh, obj.symmetries, name=obj.name)
         paths.append(path)
     (out_dir / "models_info.json").write_text(json.dumps(info, indent=2))
     return paths

@@ -401,10 +401,12 @@ def sample_texture(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return texture[rows, cols].astype(np.float32) / 255.0
 
 
-def models_info_entry(mesh: RenderMesh, symmetries: dict | None = None, diameter_m: float | None = None) -> dict:
+def models_info_entry(mesh: RenderMesh, symmetries: dict | None = None, diameter_m: float | None = None,
+                      name: str | None = None) -> dict:
     """The BOP ``models_info.json`` entry (mm) of ``mesh``: diameter (computed unless ``diameter_m`` is
-    given), ``min_*``, ``size_*`` and the symmetry keys of ``symmetries`` (``symmetries_discrete`` /
-    ``symmetries_continuous``, mm) when given."""
+    given), ``min_*``, ``size_*``, the symmetry keys of ``symmetries`` (``symmetries_discrete`` /
+    ``symmetries_continuous``, mm) when given, and the object's ``name`` (an mpf6d extension of BOP's
+    keys, read by :mod:`mpf6d.data.bop`) when given."""
     v = mesh.vertices.astype(np.float64) * MM_PER_M
     lo, hi = v.min(0), v.max(0)
     info = {"diameter": mesh_diameter(v) if diameter_m is None else float(diameter_m) * MM_PER_M}
@@ -415,4 +417,6 @@ def models_info_entry(mesh: RenderMesh, symmetries: dict | None = None, diameter
     for key in ("symmetries_discrete", "symmetries_continuous"):
         if symmetries and symmetries.get(key):
             info[key] = symmetries[key]
+    if name:
+        info["name"] = name
     return info

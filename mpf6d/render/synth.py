@@ -71,6 +71,9 @@ def load_models(models: str | Path, units: str = "auto") -> ModelSet:
     the embedded default objects for ``"default"``.
 
     Object ids: BOP file names ``obj_000005.ply`` give their number; otherwise 1..N in name order.
+    Names: a ``"name"`` in ``models_info.json``, else the file's stem (``cat.ply`` → ``cat``); BOP file
+    names of LineMOD's models get LineMOD's names (:mod:`mpf6d.data.names`). They go into the written
+    ``models_info.json`` and from there into checkpoints, reports, overlays and ``poses.json``.
     Raises DataError (no meshes, unreadable mesh, ambiguous units).
     """
     if str(models) == "default":
@@ -78,7 +81,7 @@ def load_models(models: str | Path, units: str = "auto") -> ModelSet:
 
         objs = default_objects()
         return ModelSet([o.obj_id for o in objs], [o.name for o in objs], [o.mesh for o in objs],
-                        {o.obj_id: models_info_entry(o.mesh, o.symmetries) for o in objs},
+                        {o.obj_id: models_info_entry(o.mesh, o.symmetries, name=o.name) for o in objs},
                         ["default:" + o.name for o in objs])
     folder = Path(models)
     if not folder.is_dir():
@@ -116,7 +119,14 @@ def load_models(models: str | Path, units: str = "auto") -> ModelSet:
         mesh = load_mesh(path, units=file_units)
         meshes.append(mesh)
         info[obj_id] = models_info_entry(mesh, given)
-    return ModelSet(ids, [p.stem for p in files], meshes, info, [str(p) for p in files])
+    # (imported here: the render workers import this module and need none of mpf6d.data's dependencies)
+    from mpf6d.data.names import names_from_models_info
+
+    named = {o: {**info[o], **({"name": info_in[o]["name"]} if "name" in info_in.get(o, {}) else {})} for o in ids}
+    names = names_from_models_info(named, known={o: p.stem for o, p in zip(ids, files)})
+    for o in ids:
+        info[o]["name"] = names[o]
+    return ModelSet(ids, [names[o] for o in ids], meshes, info, [str(p) for p in files])
 
 
 def _stage_models(models: ModelSet) -> tuple[Path, dict[str, str]]:
@@ -124,8 +134,16 @@ def _stage_models(models: ModelSet) -> tuple[Path, dict[str, str]]:
     tmp = Path(tempfile.mkdtemp(prefix="mpf6d_models_"))
     for obj_id, mesh in zip(models.obj_ids, models.meshes):
         write_bop_ply(mesh, tmp / f"obj_{obj_id:06d}.ply")
-    (tmp / "models_info.json").write_text(json.dumps({str(k): models.info[k] for k in sorted(models.info)}, indent=2))
+
+    def info_text(keep_names: bool) -> str:
+        return json.dumps({str(k): {f: v for f, v in models.info[k].items() if keep_names or f != "name"}
+                           for k in sorted(models.info)}, indent=2)
+
+    (tmp / "models_info.json").write_text(info_text(True))
     digests = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(tmp.iterdir())}
+    # names are labels, not rendering input: a dataset rendered before models_info.json carried them, or
+    # from a renamed mesh, is the same dataset (its names are refreshed, see synthesize)
+    digests["models_info.json"] = hashlib.sha256(info_text(False).encode()).hexdigest()
     return tmp, digests
 
 
@@ -229,6 +247,8 @@ def synthesize(models: str | Path, out: str | Path, cfg: SynthConfig, units: str
             if (out / "models").exists():
                 shutil.rmtree(out / "models")
             shutil.copytree(staged, out / "models")
+        else:  # the same dataset: bring its object names up to date
+            atomic_write_text(out / "models" / "models_info.json", (staged / "models_info.json").read_text())
     finally:
         shutil.rmtree(staged, ignore_errors=True)
     cam = cfg.camera

@@ -1,0 +1,115 @@
+"""`mpf6d train --init CKPT`: a new run from a checkpoint's weights, objects matched by obj_id."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from mpf6d.checkpoint import ObjectInfo, save_checkpoint
+from mpf6d.cli.main import main
+from mpf6d.config import available_configs, config_to_dict, load_config
+from mpf6d.errors import ConfigError
+from mpf6d.models import build_model
+from mpf6d.training.distributed import DistContext
+from mpf6d.training.trainer import Trainer, plan_run
+from mpf6d.training.warm_start import class_indexed_tensors, load_init_weights
+from train_data import write_bop
+from train_fast import FAST, one_thread  # noqa: F401 (fixture)
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+SEG = "segmentation.head.4.weight"  # background row, then one row per class
+ROT = "pose_net.heads.rotation.1.weight"  # 4 rows per class
+REF = "refiner.rotation.4.weight"
+
+
+def _checkpoint(path, obj_ids, names, over=(), seed=0):
+    cfg = load_config("small", FAST + list(over))
+    torch.manual_seed(seed)
+    model = build_model(cfg.model, len(obj_ids))
+    objects = [ObjectInfo(o, n, 0.1, False, np.zeros((10, 3), np.float32)) for o, n in zip(obj_ids, names)]
+    save_checkpoint(path, model_state=model.state_dict(), config=config_to_dict(cfg), obj_ids=obj_ids,
+                    objects=objects, epoch=1, step=10)
+    return {k: v.clone() for k, v in model.state_dict().items()}
+
+
+def test_class_rows_follow_obj_ids_and_the_rest_loads_by_name_and_shape(tmp_path):
+    src = _checkpoint(tmp_path / "ck.pt", [1, 2, 3], ["drill", "mug", "duck"])
+    # the run: obj 3 and obj 1 in another order, a new obj 7, and a narrower refiner head
+    cfg = load_config("small", FAST + ["model.refiner_head_dims=[64,16]"])
+    torch.manual_seed(1)
+    model = build_model(cfg.model, 3)
+    fresh = {k: v.clone() for k, v in model.state_dict().items()}
+    rep = load_init_weights(model, tmp_path / "ck.pt", [3, 1, 7], names={3: "duck", 1: "drill", 7: "cat"})
+    now = model.state_dict()
+
+    assert (rep.matched, rep.new, rep.dropped) == ([3, 1], [7], [2])
+    backbone = next(k for k in now if k.startswith("segmentation.backbone") and k.endswith("weight"))
+    assert not torch.equal(fresh[backbone], src[backbone])  # (the test can tell loaded from fresh)
+    assert torch.equal(now[backbone], src[backbone]) and backbone in rep.loaded
+    # segmentation classifier: background, then obj 3 (checkpoint row 3), obj 1 (row 1), obj 7 fresh
+    assert torch.equal(now[SEG][0], src[SEG][0])
+    assert torch.equal(now[SEG][1], src[SEG][3]) and torch.equal(now[SEG][2], src[SEG][1])
+    assert torch.equal(now[SEG][3], fresh[SEG][3]) and not torch.equal(now[SEG][3], src[SEG][2])
+    assert torch.equal(now[SEG.replace("weight", "bias")][1], src[SEG.replace("weight", "bias")][3])
+    # pose heads: 4 quaternion rows per class
+    assert torch.equal(now[ROT][0:4], src[ROT][8:12]) and torch.equal(now[ROT][4:8], src[ROT][0:4])
+    assert torch.equal(now[ROT][8:12], fresh[ROT][8:12])
+    assert SEG in rep.by_class and ROT in rep.by_class and "refiner.translation.4.bias" not in rep.loaded
+    # the narrower refiner head does not fit: fresh, and said so
+    assert torch.equal(now[REF], fresh[REF]) and REF in rep.reinitialised
+    msg = rep.message()
+    assert f"init from {tmp_path / 'ck.pt'}: loaded {len(now) - len(rep.reinitialised)}/{len(now)} tensors" in msg
+    assert "classes matched by obj_id: duck, drill (2 of 3)" in msg
+    assert "re-initialised for new objects: cat" in msg and "refiner.rotation" in msg
+    assert "checkpoint objects not in this run: mug" in msg
+
+
+@pytest.mark.parametrize("name", available_configs())
+def test_every_tensor_sized_by_the_classes_is_known_as_class_indexed(name):
+    # a new per-class layer that warm start did not know would be copied whole (wrong rows) or dropped
+    cfg = load_config(name, FAST)
+    a, b = build_model(cfg.model, 2), build_model(cfg.model, 3)
+    sized = {k for k, v in a.state_dict().items() if v.shape != b.state_dict()[k].shape}
+    known = class_indexed_tensors(a)
+    assert sized == set(known)
+    for k in sized:
+        assert a.state_dict()[k].shape[0] == known[k].rows(2) and b.state_dict()[k].shape[0] == known[k].rows(3)
+
+
+def test_train_init_starts_a_new_run_from_the_weights_and_says_what_it_loaded(tmp_path):
+    data = write_bop(tmp_path / "ds", num_frames=2, obj_id=3)
+    src = _checkpoint(tmp_path / "ck.pt", [1, 3], ["drill", "bracket"], seed=5)
+    plan = plan_run(load_config("small", FAST), data, tmp_path / "run", init=tmp_path / "ck.pt")
+    assert plan.init == tmp_path / "ck.pt"
+    trainer = Trainer(plan, DistContext())
+    try:
+        now = trainer.module.state_dict()
+        assert torch.equal(now[SEG][1], src[SEG][2])  # the run's only class is the checkpoint's obj 3
+        assert all(torch.equal(now[k], src[k]) for k in trainer.init_report.loaded)
+        assert len(trainer.init_report.loaded) + len(trainer.init_report.by_class) == len(now)
+        assert trainer.step == 0 and trainer.epoch == 0  # a new run: schedule and optimiser start anew
+        assert not trainer.optimizer.state
+    finally:
+        trainer.logger.close()
+    log = (tmp_path / "run" / "train.log").read_text()
+    assert "init from" in log and "classes matched by obj_id: obj_000003 (1 of 1)" in log
+    assert "note: obj_id 3 is 'bracket' in the checkpoint but 'obj_000003' here" in log
+
+
+def test_init_with_resume_or_a_missing_file_is_refused(tmp_path, capsys):
+    data = write_bop(tmp_path / "ds", num_frames=1)
+    rc = main(["train", "--data", str(data), "--out", str(tmp_path / "run"), "--resume",
+               "--init", str(tmp_path / "ck.pt")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--init and --resume exclude each other" in err
+    with pytest.raises(ConfigError, match="--init and --resume exclude each other"):
+        plan_run(load_config("small"), data, tmp_path / "run", resume=True, init=tmp_path / "ck.pt")
+    rc = main(["train", "--config", "small", "--data", str(data), "--out", str(tmp_path / "run"),
+               "--init", str(tmp_path / "missing.pt")])
+    assert rc == 2 and "--init: checkpoint not found" in capsys.readouterr().err
+    (tmp_path / "notes.txt").write_text("not weights\n")
+    rc = main(["train", "--config", "small", "--data", str(data), "--out", str(tmp_path / "run"),
+               "--init", str(tmp_path / "notes.txt"), "--set", *FAST])
+    assert rc == 2 and "notes.txt: not an mpf6d checkpoint: it is a text file" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()  # refused before the run folder is written
