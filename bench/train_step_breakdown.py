@@ -46,7 +46,8 @@ def measure(config: str, overrides: list[str], data: Path, batch_size: int, step
     td = TrainingDataset(ds, obj_ids, augment=True, seed=0, validate=False)
     model = build_model(cfg.model, len(obj_ids))
     model.train()
-    table = ObjectTable.from_models(ds.models, obj_ids, pool_size=max(2000, t.num_model_points))
+    table = ObjectTable.from_models(ds.models, obj_ids, pool_size=max(2000, t.num_model_points),
+                                    symmetric_loss=t.symmetric_loss, continuous_steps=t.continuous_symmetry_steps)
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-4)
     rng = np.random.default_rng(0)
     times: dict[str, list[float]] = {k: [] for k in ("data", "seg", "pose", "adam")}

@@ -31,11 +31,11 @@ class DemoSettings:
 
     out: Path
     seed: int = 1
-    train_frames: int = 600
+    train_frames: int = 1200
     test_frames: int = 40
     objects_per_frame: str = "2-4"
-    train_steps: int = 600
-    epochs: int = 4
+    train_steps: int = 800
+    epochs: int = 100  # the step budget ends the run (about 6 epochs of batch 8)
     lr: float = 1e-3
     config: str = "small"
 

@@ -135,7 +135,8 @@ def test_predicted_mask_path_and_not_found_classes() -> None:
     with torch.no_grad():
         out = model(rgb, depth, K, torch.tensor([0, 1, 1]), torch.tensor([2, 1, 2]), None, refine_iters=1)
     assert out.mask_found.tolist() == [True, False, True] and out.valid.tolist() == [True, False, True]
-    assert out.mask_stride == 4 and out.masks.shape == (3, H // 4, W // 4)
+    s = tiny().seg_input_downsample
+    assert out.mask_stride == s and out.masks.shape == (3, H // s, W // s)
     assert out.points.shape == (3, tiny().num_points, 3) and (out.points[1] == 0).all()
 
 

@@ -16,7 +16,8 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 def test_run_folder_warmup_switch_decay_and_refiner(tmp_path):
     data = write_bop(tmp_path / "ds", num_frames=3, extra_split="test")
     # 3 train frames, batch 2: 2 steps per epoch; the epoch-based events happen at the start of epoch 1
-    cfg = load_config("small", FAST + ["train.epochs=2", "train.warmup_epochs=1", "train.decay_epoch=1",
+    cfg = load_config("small", FAST + ["train.epochs=2", "train.lr=3e-4", "train.warmup_epochs=1",
+                                       "train.decay_epoch=1",
                                        "train.refine_start_epoch=1", "train.decay_margin=null",
                                        "train.refine_margin=null"])
     res = train(cfg, data, tmp_path / "run")

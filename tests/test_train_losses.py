@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 import torch
 
 from mpf6d.data.types import ObjectModel
@@ -154,3 +155,30 @@ def test_warmup_switches_after_patience_stable_epochs():
     for e in range(1, 5):
         mi.update(e, 0.5, 0.5)
     assert mi.use_gt_masks  # stable but mIoU too low
+
+
+def test_discretized_continuous_symmetry_matches_adds_within_the_sampling_bound():
+    # a cylinder (r = 4 cm) symmetric about z: rotated 73° about z its ADD is large, its ADD-S ~0, and the
+    # discretized loss (36 steps of 10°) is within the bound r·(angle to the nearest step) of 3°
+    rng = np.random.default_rng(0)
+    a = rng.uniform(0, 2 * np.pi, 3000)
+    r, z = 0.04, rng.uniform(-0.05, 0.05, 3000)
+    pts = np.stack([r * np.cos(a), r * np.sin(a), z], 1)
+    model = ObjectModel(1, "can", pts, 0.13, symmetric=True,
+                        continuous_symmetries=[{"axis": (0.0, 0.0, 1.0), "offset": (0.0, 0.0, 0.0)}])
+    table = ObjectTable.from_models({1: model}, [1], pool_size=2000, symmetric_loss="discretized")
+    assert table.mode[1] == MODE_DISCRETE and table.symmetries.shape[1] == 36
+    assert ObjectTable.from_models({1: model}, [1], symmetric_loss="auto").mode[1] == MODE_NN
+    ang = math.radians(73.0)
+    Rz = torch.tensor([[math.cos(ang), -math.sin(ang), 0.0], [math.sin(ang), math.cos(ang), 0.0], [0.0, 0.0, 1.0]])
+    R, t = torch.eye(3)[None], torch.tensor([[0.0, 0.0, 0.7]])
+    R_hat = (R @ Rz).requires_grad_()
+    x = table.sample_points(torch.tensor([1]), 500, None)
+    add = hypothesis_distances(R_hat[:, None], t[:, None], R, t, x, torch.tensor([MODE_ADD]))
+    disc = hypothesis_distances(R_hat[:, None], t[:, None], R, t, x, torch.tensor([MODE_DISCRETE]),
+                                table.symmetries[[1]])
+    bound = 2 * r * math.sin(math.radians(3.0) / 2)  # chord of the 3° left to the nearest 70° step
+    assert add.item() > 0.04
+    assert disc.item() == pytest.approx(bound, rel=0.02)
+    disc.sum().backward()
+    assert R_hat.grad is not None and float(R_hat.grad.abs().sum()) > 0

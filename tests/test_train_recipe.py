@@ -90,3 +90,52 @@ def test_unknown_schedule_is_an_error(tmp_path):
     cfg = load_config("small", FAST + ["train.lr_schedule=step"])
     with pytest.raises(ConfigError, match="lr_schedule must be one of constant, poly, cosine"):
         train(cfg, data, tmp_path / "run")
+
+
+def test_frame_cache_gives_the_same_samples_and_is_not_mutated_by_augmentation(tmp_path):
+    from mpf6d.data import open_dataset
+    from mpf6d.data.training_dataset import TrainingDataset
+
+    ds = open_dataset(write_bop(tmp_path / "ds", num_frames=3), split="train")
+    plain = TrainingDataset(ds, [1], augment=True, seed=3, synthetic=True, occluder_prob=1.0)
+    cached = TrainingDataset(ds, [1], augment=True, seed=3, synthetic=True, occluder_prob=1.0, cache_frames=True)
+    for epoch in (0, 1, 2):  # the occluder cuts the masks of each epoch's copy, never the cached frame
+        plain.set_epoch(epoch)
+        cached.set_epoch(epoch)
+        a, b = plain[1], cached[1]
+        for k in ("rgb", "depth", "label", "inst_mask"):
+            assert torch.equal(a[k], b[k]), k
+    assert list(cached._cache) == [1]
+    assert bool(cached._cache[1].instances[0].mask.sum() == ds[1].instances[0].mask.sum())
+
+
+def test_segmentation_crops_are_windows_of_the_frames_centred_on_objects():
+    from mpf6d.training.seg_crops import segmentation_crops
+
+    B, H, W = 2, 120, 160
+    rgb = torch.rand(B, 3, H, W)
+    label = torch.zeros(B, H, W, dtype=torch.int64)
+    masks = torch.zeros(2, H, W, dtype=torch.bool)
+    masks[0, 10:20, 140:150] = True  # frame 0: an object in the top-right corner
+    masks[1, 100:110, 5:15] = True  # frame 1: bottom-left
+    label[0][masks[0]] = 1
+    label[1][masks[1]] = 2
+    gen = torch.Generator().manual_seed(0)
+    crops, labels = segmentation_crops(rgb, label, torch.tensor([0, 1]), masks, 64, 3, 1.0, gen)
+    assert crops.shape == (6, 3, 64, 64) and labels.shape == (6, 64, 64)
+    # every crop is centred on its frame's object: it contains the whole 10 × 10 object
+    assert [int((lab > 0).sum()) for lab in labels] == [100] * 6
+    assert set(labels[:3].unique().tolist()) == {0, 1} and set(labels[3:].unique().tolist()) == {0, 2}
+    # crops are exact windows: find crop 0 in frame 0
+    found = any(torch.equal(rgb[0, :, y:y + 64, x:x + 64], crops[0]) for y in range(H - 63) for x in range(W - 63))
+    assert found
+    with pytest.raises(ValueError, match="larger than the frames"):
+        segmentation_crops(rgb, label, torch.tensor([0, 1]), masks, 128, 1, 1.0, gen)
+
+
+def test_training_on_segmentation_crops_runs_and_validates_on_whole_frames(tmp_path):
+    data = write_bop(tmp_path / "ds", num_frames=5)
+    cfg = load_config("small", FAST + ["train.epochs=1", "train.seg_crop_size=64", "train.seg_crops_per_frame=2",
+                                       "train.val_holdout=0.2", "train.warmup=false"])
+    res = train(cfg, data, tmp_path / "run", val_split="heldout")
+    assert res.step == 2 and math.isfinite(res.metrics["val/seg_loss"]) and 0 <= res.metrics["val/miou"] <= 1

@@ -1,14 +1,16 @@
-# MPF6D's architecture (every module of `paper`) at a size that trains on 2 CPU cores: segmentation on
-# the frame downsampled 4× with a narrow ResNet34, 64×64 crops, narrow ResNet34s, fewer points.
-# Measured figures: docs/benchmarks.md ("Network: parameters and latency").
+# MPF6D's architecture (every module of `paper`) at a size that trains on 2 CPU cores from random
+# weights: DeepLabV3 on the frame pooled 2× with a narrow ResNet18, 48×48 crops, Pyramid ResNets of one
+# block per stage, fewer points. Every departure from `paper` is a knob chosen on the learning curves of
+# docs/benchmarks.md ("Learning curves"); docs/training.md says what each one does and bought.
 name: small
 model:
   architecture: mpf6d
   image_size: [480, 640]
   norm: batch
-  seg_input_downsample: 4
+  seg_input_downsample: 2   # was 4: objects were ~2 logit cells wide
   seg_output_stride: 8
   seg_width: 8
+  seg_layers: [2, 2, 2, 2]  # ResNet18: learns the objects ~2.5× faster per CPU minute than ResNet34 here
   seg_aspp_channels: 32
   seg_aspp_rates: [2, 4, 6]
   mask_median_kernel: 3
@@ -19,7 +21,7 @@ model:
   densefusion_rounding: false
   mask_rgb: true
   num_points: 128
-  resnet_layers: [3, 4, 6, 3]
+  resnet_layers: [1, 1, 1, 1]  # the pose step was bound by the per-op cost of four narrow ResNet34s
   rgb_width: 12
   mask_width: 8
   resnet_output_stride: 8
@@ -42,14 +44,18 @@ model:
   refine_iters_train: 2
   refine_iters_eval: 4
 # Training (every knob: mpf6d/training/config.py, TrainConfig; docs/training.md). DenseFusion's schedule
-# (margins 16 mm → lr, w × 0.3; 13 mm → refiner; ±3 cm translation noise) with a higher learning rate
-# and smaller batches for CPU-scale runs (not tuned on real data; the paper's values are in `paper`).
+# (margins 16 mm → lr, w × 0.3; 13 mm → refiner; ±3 cm translation noise) with the CPU recipe of
+# docs/training.md: lr 1e-3, 8 frames a step for the segmentation and at most 16 instances for the pose
+# branch, background weight 0.1, continuous symmetries discretized, 200 model points in the loss.
 train:
   epochs: 30
-  batch_size: 4
-  lr: 3.0e-4
+  batch_size: 8
+  pose_max_instances: 16
+  lr: 1.0e-3
+  seg_background_weight: 0.1
+  symmetric_loss: discretized
   w: 0.015
-  num_model_points: 500
+  num_model_points: 200
   decay_margin: 0.016
   refine_margin: 0.013
   translation_noise: 0.03

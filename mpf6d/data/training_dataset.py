@@ -21,6 +21,7 @@ and number of workers, and workers never share a stream. After :meth:`TrainingDa
 """
 from __future__ import annotations
 
+import copy
 import os
 from pathlib import Path
 from typing import Sequence
@@ -55,6 +56,9 @@ class TrainingDataset(Dataset):
         min_visible_pixels: instances with fewer visible mask pixels are left out of the instance list
             (they still label their pixels in ``label``).
         validate: check every frame's obj_ids against ``obj_ids`` up front (reads annotations only).
+        cache_frames: keep every decoded frame in this process's memory (each DataLoader worker has its
+            own cache, filled during the first epoch): later epochs skip the PNG decoding, about half of
+            a frame's loading time. Costs ~3 MB per 640×480 frame with 3 objects, per worker.
 
     Raises:
         DataError: a frame has an instance whose obj_id is not in ``obj_ids``, an obj_id has no model,
@@ -74,6 +78,7 @@ class TrainingDataset(Dataset):
         background_images: Sequence[str | Path] | None = None,
         min_visible_pixels: int = 1,
         validate: bool = True,
+        cache_frames: bool = False,
     ) -> None:
         self.dataset = pose_dataset
         self.obj_ids = [int(o) for o in obj_ids]
@@ -95,6 +100,8 @@ class TrainingDataset(Dataset):
         self._rng: np.random.Generator | None = None
         self._rng_pid = -1
         self.epoch: int | None = None
+        self.cache_frames = cache_frames
+        self._cache: dict[int, Frame] = {}
 
     @property
     def num_classes(self) -> int:
@@ -138,7 +145,7 @@ class TrainingDataset(Dataset):
         ``inst_mask`` (I, H, W) bool, ``inst_R`` (I, 3, 3) float32, ``inst_t`` (I, 3) float32 m,
         and ints ``scene_id``, ``im_id``, ``index``.
         """
-        frame = self.dataset[index]
+        frame = self._frame(index)
         for inst in frame.instances:
             if inst.obj_id not in self.class_of:
                 raise DataError(f"frame (scene {frame.scene_id}, image {frame.im_id}) has obj_id {inst.obj_id}, "
@@ -156,6 +163,14 @@ class TrainingDataset(Dataset):
             if self.jitter is not None:
                 frame.rgb = self.jitter(frame.rgb, rng)
         return self._to_tensors(frame, index)
+
+    def _frame(self, index: int) -> Frame:
+        if not self.cache_frames:
+            return self.dataset[index]
+        if index not in self._cache:
+            self._cache[index] = self.dataset[index]
+        # augmentation writes into the frame's arrays (occluders cut the masks): hand out a copy
+        return copy.deepcopy(self._cache[index])
 
     # -- augmentation ---------------------------------------------------------------------------------
     def _texture(self, rng: np.random.Generator, h: int, w: int) -> np.ndarray:

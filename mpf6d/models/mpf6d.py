@@ -183,7 +183,7 @@ class MPF6D(nn.Module):
     # ------------------------------------------------------------------ training / evaluation entry point
     def forward(self, rgb: Tensor, depth: Tensor, K: Tensor, inst_frame: Tensor, inst_class: Tensor,
                 inst_mask: Tensor | None = None, refine_iters: int = 0, generator: torch.Generator | None = None,
-                *, cloud_shift: Tensor | None = None) -> MPF6DOutput:
+                *, cloud_shift: Tensor | None = None, seg_rgb: Tensor | None = None) -> MPF6DOutput:
         """Segment the frames and estimate the poses of the given instances.
 
         Args:
@@ -196,9 +196,17 @@ class MPF6D(nn.Module):
             generator: random source of the point sampling (None: torch's global one).
             cloud_shift: optional ``(I, 3)`` metres added to each sampled cloud (DenseFusion's translation
                 noise; add the same shift to the target translation).
+            seg_rgb: optional ``(B', 3, h', w')`` [0, 1] images the segmentation is trained on instead of
+                the frames (training crops); the output's ``seg_logits`` are then theirs, and the frames
+                are segmented without gradient only where predicted masks are needed.
         """
         self._check_inputs(rgb, depth, K)
-        seg_logits = self.segment(rgb)
+        if seg_rgb is None:
+            seg_logits = self.segment(rgb)
+            frame_logits = seg_logits
+        else:
+            seg_logits = self.segment(seg_rgb)
+            frame_logits = None
         if inst_mask is not None:
             if inst_mask.shape != (inst_frame.shape[0],) + tuple(rgb.shape[-2:]):
                 raise ValueError(f"inst_mask must be (I, H, W) = ({inst_frame.shape[0]}, {rgb.shape[-2]}, "
@@ -206,7 +214,10 @@ class MPF6D(nn.Module):
             masks, stride = inst_mask.bool(), 1
             boxes, found = mask_boxes(masks)
         else:
-            processed = self.predict_masks(seg_logits.detach(), inst_frame, inst_class)
+            if frame_logits is None:
+                with torch.no_grad():
+                    frame_logits = self.segment(rgb)
+            processed = self.predict_masks(frame_logits.detach(), inst_frame, inst_class)
             masks, stride, boxes, found = processed.masks, processed.stride, processed.boxes, processed.found
         return self.estimate_poses(seg_logits, rgb, depth, K, inst_frame, inst_class, masks, stride, boxes, found,
                                    refine_iters, generator, cloud_shift)

@@ -66,8 +66,20 @@ class TrainConfig:
     symmetric_loss: str = "auto"
     """Symmetric objects: 'nn' nearest-neighbour matching (ADD-S, DenseFusion); 'discrete' minimum over
     the object's discrete symmetry transforms; 'auto' discrete when the object has discrete and no
-    continuous symmetries, else nn."""
+    continuous symmetries, else nn; 'discretized' as auto, but continuous symmetries are sampled into
+    ``continuous_symmetry_steps`` rotations and scored like discrete ones (the exact minimum ADD over
+    them: far cheaper than nn's M × M matching, which took half of `small`'s pose step on CPU)."""
+    continuous_symmetry_steps: int = 36
+    """Rotations a continuous symmetry is sampled into with symmetric_loss 'discretized' (36: 10°;
+    the error bound is r·sin(5°), 3.5 mm at r = 4 cm, well under 0.1 d)."""
     seg_loss_weight: float = 1.0
+    seg_crop_size: int | None = None
+    """Train the segmentation on square crops of this many (full-resolution) pixels instead of whole
+    frames (None: whole frames, the paper); see ``mpf6d/training/seg_crops.py``. A multiple of
+    model.seg_input_downsample × model.seg_output_stride keeps the grids aligned."""
+    seg_crops_per_frame: int = 2
+    seg_crop_object_prob: float = 0.8
+    """Share of the crops centred on an annotated instance (the others anywhere in the frame)."""
     seg_background_weight: float = 1.0
     """Weight of the background class in the segmentation cross-entropy (objects: 1). Objects cover a few
     per cent of a LineMOD frame; a lower weight stops the all-background plateau of a network trained
@@ -135,6 +147,9 @@ class TrainConfig:
     workers: int = 2
     """DataLoader worker processes per rank (0: load in the training process)."""
     prefetch_factor: int = 2
+    cache_frames: bool = False
+    """Keep decoded training and validation frames in memory (per worker process; ~3 MB a 640×480
+    frame): every epoch after the first skips the PNG decoding. For datasets that fit in RAM."""
 
     # --- logging and checkpoints
     log_every: int = 10

@@ -26,6 +26,30 @@ from mpf6d.geometry import quaternion_to_matrix
 MODE_ADD, MODE_NN, MODE_DISCRETE = 0, 1, 2
 
 
+SYMMETRIC_LOSSES = ("auto", "nn", "discrete", "discretized")
+
+
+def symmetry_transforms(discrete: np.ndarray, continuous: list[dict], steps: int) -> np.ndarray:
+    """All symmetry transforms ``(S, 4, 4)`` (metres, identity first) of an object: its discrete ones
+    ``(D, 4, 4)`` (identity excluded) combined with each continuous symmetry (``{"axis": (3,),
+    "offset": (3,) m}``: rotations about the axis through the offset) sampled at ``steps`` angles."""
+    out = [np.eye(4)] + list(np.asarray(discrete, np.float64).reshape(-1, 4, 4))
+    for c in continuous:
+        axis = np.asarray(c["axis"], np.float64)
+        axis = axis / np.linalg.norm(axis)
+        off = np.asarray(c.get("offset", (0.0, 0.0, 0.0)), np.float64)
+        Kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+        rots = []
+        for i in range(steps):
+            a = 2 * np.pi * i / steps
+            T = np.eye(4)
+            T[:3, :3] = np.eye(3) + np.sin(a) * Kx + (1 - np.cos(a)) * Kx @ Kx  # Rodrigues
+            T[:3, 3] = off - T[:3, :3] @ off
+            rots.append(T)
+        out = [r @ d for r in rots for d in out]  # identity first: rots[0] is the identity
+    return np.stack(out)
+
+
 def transform(R: Tensor, t: Tensor, x: Tensor) -> Tensor:
     """``x R^T + t``: R ``(..., 3, 3)``, t ``(..., 3)``, x ``(..., M, 3)`` → ``(..., M, 3)``."""
     return x @ R.transpose(-1, -2) + t.unsqueeze(-2)
@@ -55,10 +79,18 @@ class ObjectTable:
 
     @staticmethod
     def from_models(models: dict[int, ObjectModel], obj_ids: list[int], pool_size: int = 2000,
-                    symmetric_loss: str = "auto", seed: int = 0) -> "ObjectTable":
-        """Build the table for ``obj_ids`` (class order) from the dataset's object models."""
-        if symmetric_loss not in ("auto", "nn", "discrete"):
-            raise ConfigError(f"train.symmetric_loss must be auto, nn or discrete, got '{symmetric_loss}'")
+                    symmetric_loss: str = "auto", seed: int = 0,
+                    continuous_steps: int = 36) -> "ObjectTable":
+        """Build the table for ``obj_ids`` (class order) from the dataset's object models.
+
+        ``symmetric_loss="discretized"``: an object's continuous symmetries become ``continuous_steps``
+        rotations each (as the BOP toolkit's ``get_symmetry_transformations``), combined with its
+        discrete ones, and the loss is the exact minimum ADD over them (MODE_DISCRETE) instead of the
+        nearest-neighbour matching, whose cost grows with M² per hypothesis.
+        """
+        if symmetric_loss not in SYMMETRIC_LOSSES:
+            raise ConfigError(f"train.symmetric_loss must be one of {', '.join(SYMMETRIC_LOSSES)}, "
+                              f"got '{symmetric_loss}'")
         rng = np.random.default_rng(seed)
         C = len(obj_ids)
         pts = np.zeros((C + 1, pool_size, 3), np.float32)
@@ -77,6 +109,11 @@ class ObjectTable:
             diam[k] = m.diameter
             sym[k] = bool(m.symmetric)
             discrete = np.asarray(m.symmetries, np.float64).reshape(-1, 4, 4)
+            if symmetric_loss == "discretized" and m.continuous_symmetries:
+                discrete = symmetry_transforms(discrete, m.continuous_symmetries, continuous_steps)[1:]
+                sym_lists.append(np.concatenate([np.eye(4)[None], discrete]))
+                mode[k] = MODE_DISCRETE
+                continue
             sym_lists.append(np.concatenate([np.eye(4)[None], discrete]))
             if m.symmetric:
                 can_discrete = len(discrete) > 0 and not m.continuous_symmetries
@@ -158,8 +195,12 @@ def hypothesis_distances(R_hat: Tensor, t_hat: Tensor, R: Tensor, t: Tensor, x: 
         Rs = Rg.unsqueeze(1) @ S[..., :3, :3]  # (G, S, 3, 3)
         ts = (Rg.unsqueeze(1) @ S[..., :3, 3:]).squeeze(-1) + tg.unsqueeze(1)  # (G, S, 3)
         targets = transform(Rs, ts, x[disc].unsqueeze(1))  # (G, S, M, 3)
-        d = (pred[disc].unsqueeze(2) - targets.unsqueeze(1)).norm(dim=-1).mean(-1)  # (G, N, S)
-        out = out.masked_scatter(disc[:, None].expand(I, N), d.min(-1).values)
+        pg = pred[disc]  # (G, N, M, 3)
+        with torch.no_grad():  # which symmetric pose is nearest: no graph through all S of them
+            best = (pg.detach().unsqueeze(2) - targets.unsqueeze(1)).norm(dim=-1).mean(-1).argmin(-1)  # (G, N)
+        G, _, M, _ = pg.shape
+        chosen = torch.gather(targets, 1, best[..., None, None].expand(G, N, M, 3))  # (G, N, M, 3)
+        out = out.masked_scatter(disc[:, None].expand(I, N), (pg - chosen).norm(dim=-1).mean(-1))
     return out
 
 

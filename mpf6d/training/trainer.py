@@ -55,6 +55,7 @@ from mpf6d.training.losses import (
     segmentation_loss,
 )
 from mpf6d.training.run_log import RunLogger
+from mpf6d.training.seg_crops import segmentation_crops
 from mpf6d.training.sampler import EpochIndexed, ShardedBatchSampler, epoch_seed, shard_evenly
 from mpf6d.training.warm_start import check_init, load_init_weights
 from mpf6d.training.warmup import MaskWarmup
@@ -62,7 +63,7 @@ from mpf6d.training.warmup import MaskWarmup
 #: config keys that may change when resuming (run length and logistics, not the experiment itself)
 RESUME_MUTABLE = ("train.epochs", "train.max_steps", "train.workers", "train.prefetch_factor", "train.log_every",
                   "train.ckpt_every", "train.progress", "train.val_every", "train.device", "train.max_minutes",
-                  "train.val_every_steps")
+                  "train.val_every_steps", "train.cache_frames")
 LR_SCHEDULES = ("constant", "poly", "cosine")
 LAST, BEST = "last.pt", "best.pt"
 DEFAULT_VAL_SPLIT = "test"  # validation split when none is named (if the dataset has it)
@@ -308,11 +309,14 @@ class Trainer:
         self.device = ctx.device
         self.collate = collate_frames
         # (plan_run has checked the objects of every frame used)
-        self.train_set = TrainingDataset(plan.train_ds, self.obj_ids, augment=t.augment, seed=t.seed, validate=False)
-        self.val_set = TrainingDataset(plan.val_ds, self.obj_ids, augment=False, seed=t.seed, validate=False)
+        self.train_set = TrainingDataset(plan.train_ds, self.obj_ids, augment=t.augment, seed=t.seed, validate=False,
+                                         cache_frames=t.cache_frames)
+        self.val_set = TrainingDataset(plan.val_ds, self.obj_ids, augment=False, seed=t.seed, validate=False,
+                                       cache_frames=t.cache_frames)
         models = plan.train_ds.models
         self.table = ObjectTable.from_models(models, self.obj_ids, pool_size=max(2000, t.num_model_points),
-                                             symmetric_loss=t.symmetric_loss, seed=t.seed).to(self.device)
+                                             symmetric_loss=t.symmetric_loss, seed=t.seed,
+                                             continuous_steps=t.continuous_symmetry_steps).to(self.device)
         self.object_infos = [ObjectInfo.from_model(models[o]) for o in self.obj_ids]
         self.class_names = [f"{o:02d}_{_tag(models[o].name)}" for o in self.obj_ids]
 
@@ -472,23 +476,27 @@ class Trainer:
                                 f"{t.refine_margin * 1000:.1f} mm")
 
     # -- one forward
-    def _forward(self, model: nn.Module, batch, gen: torch.Generator, noise: torch.Tensor | None):
+    def _forward(self, model: nn.Module, batch, gen: torch.Generator, noise: torch.Tensor | None,
+                 seg_rgb: torch.Tensor | None = None):
         kwargs = {"inst_mask": batch.inst_mask if self.warmup.use_gt_masks else None,
                   "refine_iters": self.cfg.model.refine_iters_train if self.refining else 0, "generator": gen}
         if noise is not None:
             kwargs["cloud_shift"] = noise
+        if seg_rgb is not None:
+            kwargs["seg_rgb"] = seg_rgb
         amp = self.tcfg.amp and self.device.type == "cuda"
         with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=amp):
             return model(batch.rgb, batch.depth, batch.K, batch.inst_frame, batch.inst_class, **kwargs)
 
-    def _losses(self, out, batch, gen: torch.Generator | None, noise: torch.Tensor | None) -> dict[str, torch.Tensor]:
+    def _losses(self, out, batch, gen: torch.Generator | None, noise: torch.Tensor | None,
+                seg_label: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         t = self.tcfg
         cls = batch.inst_class
         target_t = batch.inst_t if noise is None else batch.inst_t + noise
         x = self.table.sample_points(cls, t.num_model_points, gen if t.resample_model_points else None)
         mode, syms = self.table.mode[cls], self.table.symmetries[cls]
-        seg = segmentation_loss(out.seg_logits.float(), batch.label, t.seg_loss_full_resolution,
-                                t.seg_background_weight)
+        seg = segmentation_loss(out.seg_logits.float(), batch.label if seg_label is None else seg_label,
+                                t.seg_loss_full_resolution, t.seg_background_weight)
         pl = pose_loss(out.quat.float(), out.trans.float(), out.conf.float(), out.valid, batch.inst_R, target_t, x,
                        mode, syms, self.w, t.nn_chunk_elements)
         total = t.seg_loss_weight * seg + t.pose_loss_weight * pl.loss
@@ -828,6 +836,7 @@ class Trainer:
         chunks = split_frames(batch, k)
         self.optimizer.zero_grad(set_to_none=True)
         total: dict[str, torch.Tensor] = {}
+        full_chunks = chunks
         if t.pose_max_instances is not None:
             per_chunk = math.ceil(t.pose_max_instances / len(chunks))
             chunks = [keep_first_instances(ch, per_chunk) for ch in chunks]
@@ -835,10 +844,16 @@ class Trainer:
             # chunk c of rank r is global chunk r·k + c: K ranks × k chunks sample exactly like 1 rank × K·k
             gen = self._generator(self.step, self.ctx.rank * k + c)
             noise = self._noise(chunk.num_instances, gen)
+            seg_rgb = seg_label = None
+            if t.seg_crop_size:  # the crops come from every frame of the chunk (before the pose budget)
+                full = full_chunks[c]
+                seg_rgb, seg_label = segmentation_crops(full.rgb, full.label, full.inst_frame, full.inst_mask,
+                                                        t.seg_crop_size, t.seg_crops_per_frame,
+                                                        t.seg_crop_object_prob, gen)
             sync = c == len(chunks) - 1 or not self.ctx.distributed
             with contextlib.nullcontext() if sync else self.model.no_sync():
-                out = self._forward(self.model, chunk, gen, noise)
-                losses = self._losses(out, chunk, gen, noise)
+                out = self._forward(self.model, chunk, gen, noise, seg_rgb)
+                losses = self._losses(out, chunk, gen, noise, seg_label)
                 (losses["loss"] / len(chunks)).backward()
             for name, v in losses.items():
                 total[name] = total.get(name, 0.0) + v.detach() / len(chunks)
