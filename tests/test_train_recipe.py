@@ -139,3 +139,19 @@ def test_training_on_segmentation_crops_runs_and_validates_on_whole_frames(tmp_p
                                        "train.val_holdout=0.2", "train.warmup=false"])
     res = train(cfg, data, tmp_path / "run", val_split="heldout")
     assert res.step == 2 and math.isfinite(res.metrics["val/seg_loss"]) and 0 <= res.metrics["val/miou"] <= 1
+
+
+def test_untrained_refiner_is_not_applied_by_default(tmp_path):
+    from mpf6d.inference.estimator import Estimator
+
+    data = write_bop(tmp_path / "ds", num_frames=4)
+    cfg = load_config("small", FAST + ["train.epochs=1", "train.val_holdout=0.25", "train.refine_margin=null"])
+    train(cfg, data, tmp_path / "run", val_split="heldout")
+    est = Estimator.from_checkpoint(tmp_path / "run" / "best.pt", device="cpu")
+    assert est.refine_iters == 0  # the refiner never started: its random weights would move the poses
+    forced = Estimator.from_checkpoint(tmp_path / "run" / "best.pt", device="cpu", refine_iters=2)
+    assert forced.refine_iters == 2
+    cfg = load_config("small", FAST + ["train.epochs=1", "train.val_holdout=0.25", "train.refine_start_epoch=0"])
+    train(cfg, data, tmp_path / "refined", val_split="heldout")
+    assert Estimator.from_checkpoint(tmp_path / "refined" / "last.pt", device="cpu").refine_iters == \
+        cfg.model.refine_iters_eval

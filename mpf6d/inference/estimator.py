@@ -177,6 +177,17 @@ def load_network(path: str | Path, expect_config: dict | None = None) -> tuple[n
     return model.eval(), ckpt
 
 
+def refiner_trained(ckpt) -> bool:
+    """Whether the run that wrote checkpoint ``ckpt`` had trained its refiner by then: its last validation
+    ran refined (``val/refined``), or its training state says the refiner had started. A checkpoint
+    without either record (not written by ``mpf6d train``) counts as trained."""
+    state = ckpt.train_state or {}
+    if bool(state.get("refining", False)):
+        return True
+    refined = (ckpt.metrics or {}).get("val/refined")
+    return refined is None or float(refined) > 0
+
+
 class Estimator:
     """6D pose estimation of known objects in RGB-D frames (see the module docstring).
 
@@ -258,6 +269,11 @@ class Estimator:
             raise Mpf6dError(f"unknown backend '{backend}' (known: {', '.join(BACKENDS)})")
         model, ckpt = load_network(path, expect_config)
         mcfg = model.cfg
+        if refine_iters is None and not refiner_trained(ckpt):
+            # an untrained refiner only moves the poses away; DenseFusion's margin had not started it
+            refine_iters = 0
+            log.info("%s: the refiner was never trained (the run stopped before its refine margin): "
+                     "0 refiner iterations (pass refine_iters to force them)", ckpt.path)
         objects = {o: ObjectInfoLite(i.obj_id, i.name, i.diameter, np.asarray(i.points, np.float64), i.symmetric)
                    for o, i in ckpt.objects.items()}
         source = f"{ckpt.path} (config '{ckpt.config.get('name', '?')}', epoch {ckpt.epoch}, step {ckpt.step})"
