@@ -34,8 +34,8 @@ class DemoSettings:
     train_frames: int = 1200
     test_frames: int = 40
     objects_per_frame: str = "2-4"
-    train_steps: int = 800
-    epochs: int = 100  # the step budget ends the run (about 6 epochs of batch 8)
+    train_steps: int = 1000
+    epochs: int = 100  # the step budget ends the run (about 7 epochs of batch 8)
     lr: float = 1e-3
     config: str = "small"
 
@@ -133,11 +133,13 @@ def run_demo(s: DemoSettings) -> int:
     print(f"\nmpf6d demo: report in {report}")
     print(f"  fresh '{s.config}' ({s.train_steps} steps, {timings['train'] / 60:.1f} min): "
           f"ADD(-S) < 0.1d {fresh.get('accuracy_add_s_0.1d', 0) * 100:.1f}% "
-          f"(mean ADD(-S) {fresh.get('add_s', float('nan')) * 1000:.1f} mm) on {fresh.get('n', 0)} test instances")
+          f"(mean ADD(-S) {fresh.get('add_s', float('nan')) * 1000:.1f} mm) on {fresh.get('n', 0)} test instances, "
+          f"{fresh.get('not_found', 0)} not found")
     if shipped_ok:
         sh = _overall(out / "shipped" / "metrics.json")
         print(f"  shipped {SHIPPED.name}: ADD(-S) < 0.1d {sh.get('accuracy_add_s_0.1d', 0) * 100:.1f}% "
-              f"(mean ADD(-S) {sh.get('add_s', float('nan')) * 1000:.1f} mm)")
+              f"(mean ADD(-S) {sh.get('add_s', float('nan')) * 1000:.1f} mm), {sh.get('not_found', 0)} of "
+              f"{sh.get('n', 0)} not found")
     else:
         print("  shipped checkpoint: not present")
     print(f"  total {sum(timings.values()) / 60:.1f} min (synth {timings['synth']:.0f} s, "

@@ -129,8 +129,9 @@ def test_segmentation_crops_are_windows_of_the_frames_centred_on_objects():
     # crops are exact windows: find crop 0 in frame 0
     found = any(torch.equal(rgb[0, :, y:y + 64, x:x + 64], crops[0]) for y in range(H - 63) for x in range(W - 63))
     assert found
-    with pytest.raises(ValueError, match="larger than the frames"):
-        segmentation_crops(rgb, label, torch.tensor([0, 1]), masks, 128, 1, 1.0, gen)
+    # a crop larger than the frames is a square of their shorter side
+    crops, labels = segmentation_crops(rgb, label, torch.tensor([0, 1]), masks, 256, 1, 1.0, gen)
+    assert crops.shape == (2, 3, H, H) and [int((lab > 0).sum()) for lab in labels] == [100, 100]
 
 
 def test_training_on_segmentation_crops_runs_and_validates_on_whole_frames(tmp_path):

@@ -45,14 +45,17 @@ model:
   refine_iters_eval: 4
 # Training (every knob: mpf6d/training/config.py, TrainConfig; docs/training.md). DenseFusion's schedule
 # (margins 16 mm → lr, w × 0.3; 13 mm → refiner; ±3 cm translation noise) with the CPU recipe of
-# docs/training.md: lr 1e-3, 8 frames a step for the segmentation and at most 16 instances for the pose
-# branch, background weight 0.1, continuous symmetries discretized, 200 model points in the loss.
+# docs/training.md: lr 1e-3, 8 frames a step (the segmentation on 2 object-centred crops of each) and at
+# most 16 instances for the pose branch, background weight 0.1, continuous symmetries discretized,
+# 200 model points in the loss.
 train:
   epochs: 30
   batch_size: 8
   pose_max_instances: 16
   lr: 1.0e-3
   seg_background_weight: 0.1
+  seg_crop_size: 256         # the segmentation trains on 2 crops of 256² a frame, 80 % on an object
+  seg_crops_per_frame: 2
   symmetric_loss: discretized
   w: 0.015
   num_model_points: 200

@@ -26,14 +26,13 @@ def segmentation_crops(rgb: Tensor, label: Tensor, inst_frame: Tensor, inst_mask
     Args:
         rgb: ``(B, 3, H, W)`` frames; label: ``(B, H, W)`` int64 semantic labels.
         inst_frame: ``(I,)`` frame of each instance; inst_mask: ``(I, H, W)`` bool visible masks.
-        size: crop side in pixels (≤ min(H, W)).
+        size: crop side in pixels (frames smaller than that give crops of their shorter side).
 
     Returns:
-        (crops ``(B·per_frame, 3, size, size)``, labels ``(B·per_frame, size, size)``).
+        (crops ``(B·per_frame, 3, s, s)``, labels ``(B·per_frame, s, s)``), s = min(size, H, W).
     """
     B, _, H, W = rgb.shape
-    if size > min(H, W):
-        raise ValueError(f"segmentation crop size {size} is larger than the frames ({W}x{H})")
+    size = min(size, H, W)  # frames smaller than the crop: squares of their shorter side
     boxes, found = mask_boxes(inst_mask.bool()) if inst_mask.shape[0] else (rgb.new_zeros(0, 4), None)
     centres = ((boxes[:, :2] + boxes[:, 2:]) / 2).cpu()
     frames = inst_frame.cpu()
