@@ -68,6 +68,7 @@ LR_SCHEDULES = ("constant", "poly", "cosine")
 LAST, BEST = "last.pt", "best.pt"
 DEFAULT_VAL_SPLIT = "test"  # validation split when none is named (if the dataset has it)
 HELDOUT = "heldout"  # val_split value: hold out train.val_holdout of the training frames
+VAL_MODEL_POINTS = 500  # validation distances use at least this many model points, whatever the loss's M
 PERF_WARMUP_STEPS = 2  # steps of a run left out of its throughput figures (allocator and worker start-up)
 
 
@@ -540,20 +541,18 @@ class Trainer:
                                                      self.ctx.world_size)
 
     # -- validation
-    def _pose_stats(self, out, batch, refined: bool) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-class sums ``(C+1, 4)`` (n, n_found, distance sum in m, n_ok) of one validation forward,
-        and the per-instance ADD(-S) ``(I,)`` (inf where not found)."""
+    def _pose_stats(self, out, batch, refined: bool) -> torch.Tensor:
+        """Per-class sums ``(C+1, 4)`` (n, n_found, distance sum in m, n_ok) of one validation forward."""
         t, cls = self.tcfg, batch.inst_class
         R, tt = out.refined[-1] if (refined and out.refined) else (out.R, out.t)
-        x = self.table.sample_points(cls, t.num_model_points, None)
+        x = self.table.sample_points(cls, max(t.num_model_points, VAL_MODEL_POINTS), None)
         d = add_distance(R.float(), tt.float(), batch.inst_R, batch.inst_t, x, self.table.symmetric[cls],
                          t.nn_chunk_elements).double()
         found = out.valid & torch.isfinite(d)
         ok = found & (d < t.accuracy_threshold * self.table.diameter[cls].double())
         upd = torch.stack([torch.ones_like(d), found.double(), torch.where(found, d, 0.0), ok.double()], 1)
         C1 = len(self.obj_ids) + 1
-        stats = torch.zeros(C1, 4, dtype=torch.float64, device=self.device).index_add_(0, cls, upd)
-        return stats, torch.where(found, d, math.inf)
+        return torch.zeros(C1, 4, dtype=torch.float64, device=self.device).index_add_(0, cls, upd)
 
     @torch.no_grad()
     def validate(self) -> dict[str, float]:
@@ -605,7 +604,7 @@ class Trainer:
                         "gt": (gt_masks, 1, gt_boxes, gt_found),
                         "pred": (pred.masks, pred.stride, pred.boxes, pred.found)}.items():
                     out = model.estimate_poses(seg_logits, *args, masks, stride, boxes, found, iters, gen)
-                    stats[key] += self._pose_stats(out, batch, self.refining)[0]
+                    stats[key] += self._pose_stats(out, batch, self.refining)
                 # found: the raw predicted mask of the instance's class vs its visible GT mask
                 raw = segmentation_labels(seg_logits)[fr] == cls[:, None, None]
                 raw = upsample_masks(raw, self.cfg.model.seg_input_downsample, tuple(gt_masks.shape[-2:]))
