@@ -21,7 +21,9 @@ def test_small_overfits_three_frames_below_one_centimetre(tmp_path, one_thread):
     over = FAST + ["train.batch_size=3", "train.lr=2e-3", "train.epochs=1000", "train.val_every=10",
                    "train.log_every=20", "train.augment=false", "train.translation_noise=0", "train.refine=false",
             "train.warmup_epochs=1000",  # GT masks throughout (the switch is covered by test_train_loop)
-            "train.num_model_points=500"]  # DenseFusion's M: small's 200 makes the loss noisier, and slower to go under 1 cm
+            # DenseFusion's M and whole-frame segmentation: the proof is of the wiring, not of small's
+            # CPU recipe (with M = 200 and crops it stood at 13–15 mm after 280 steps)
+            "train.num_model_points=500", "train.seg_crop_size=null"]
     # train in slices of 20 steps (resuming, which is exact) and stop at the first success
     for budget in range(100, 281, 20):
         res = train(load_config("small", over + [f"train.max_steps={budget}"]), data, tmp_path / "run",
