@@ -36,7 +36,7 @@ from mpf6d.training.curves import plot_learning_curve
 from mpf6d.training.trainer import train
 
 CURVE_KEYS = ("val/miou", "val/found", "val/acc_gt", "val/acc_pred", "val/add_gt", "val/add_pred",
-              "val/seg_loss", "val/elapsed_s")
+              "val/terr_gt", "val/radd_gt", "val/seg_loss", "val/elapsed_s")
 
 
 def run_curve(config: str, data: Path, out: Path, name: str, minutes: float | None, steps: int | None,
@@ -73,8 +73,9 @@ def run_curve(config: str, data: Path, out: Path, name: str, minutes: float | No
 def table(out: Path) -> str:
     """Markdown table, one row per run folder of ``out`` with a curve.json (in order of creation)."""
     rows = ["| lever (run) | overrides | steps | min | inst/s | frames/s | mIoU | found | ADD<0.1d GT | ADD<0.1d pred | "
-            "best pred (min) | load |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+            "best pred (min) | mean ADD(-S) GT masks (translation / rotation alone), mm | load |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    nan = float("nan")
     for f in sorted(out.glob("*/curve.json"), key=lambda p: p.stat().st_mtime):
         c = json.loads(f.read_text())
         last = c["points"][-1] if c["points"] else {}
@@ -86,7 +87,8 @@ def table(out: Path) -> str:
             f"{last.get('miou', float('nan')):.3f} | {last.get('found', 0) * 100:.1f}% | "
             f"{last.get('acc_gt', 0) * 100:.1f}% | {last.get('acc_pred', 0) * 100:.1f}% | "
             f"{best.get('acc_pred', 0) * 100:.1f}% ({best.get('elapsed_s', 0) / 60:.1f}) | "
-            f"{c.get('load_at_start', float('nan')):.1f} |")
+            f"{last.get('add_gt', nan) * 1e3:.1f} ({last.get('terr_gt', nan) * 1e3:.1f} / "
+            f"{last.get('radd_gt', nan) * 1e3:.1f}) | {c.get('load_at_start', nan):.1f} |")
     return "\n".join(rows)
 
 

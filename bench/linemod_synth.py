@@ -465,12 +465,9 @@ def copy_best_small(agg: dict, records: list[RunRecord], dest: Path, command: st
     seed = agg["configs"]["small"]["best_seed"]
     r = next(r for r in records if r.config == "small" and r.seed == seed)
     assert r.checkpoint is not None and r.metrics is not None
-    from mpf6d.checkpoint import load_checkpoint, save_checkpoint
+    from mpf6d.checkpoint import save_weights_only
 
-    # the weights without last.pt's optimiser / RNG state (a third of the size; inference needs none of it)
-    ck = load_checkpoint(r.checkpoint)
-    save_checkpoint(dest, model_state=ck.model_state, config=ck.config, obj_ids=ck.obj_ids,
-                    objects=[ck.objects[o] for o in ck.obj_ids], epoch=ck.epoch, step=ck.step, metrics=ck.metrics)
+    save_weights_only(r.checkpoint, dest)  # inference needs none of last.pt's optimiser / RNG state
     size_mb = dest.stat().st_size / 2**20
     cfg_dest = dest.with_suffix(".yaml")
     m = r.metrics

@@ -19,7 +19,8 @@ Contents (``format_version`` 1)::
     model             the network's state_dict (no 'module.' / '_orig_mod.' prefixes)
     epoch, step       epochs completed / optimiser steps done when written
     metrics           {name: float}, the last validation figures
-    train_state       None in `best`; in `last`: optimiser, schedule, warm-up, RNG states, ...
+    train_state       None in `best`; in `last`: optimiser, schedule, warm-up, RNG states, ...; in a
+                      weights-only copy (`save_weights_only`): refining, elapsed_s, history only
 
 This module sits below training and inference (it imports neither).
 """
@@ -118,14 +119,15 @@ def strip_prefixes(state_dict: dict[str, torch.Tensor]) -> dict[str, torch.Tenso
 
 def save_checkpoint(path: str | Path, *, model_state: dict[str, torch.Tensor], config: dict, obj_ids: list[int],
                     objects: list[ObjectInfo], epoch: int, step: int, metrics: dict[str, float] | None = None,
-                    train_state: dict | None = None) -> Path:
-    """Write a checkpoint atomically (temporary file + fsync + ``os.replace``). Returns the path."""
+                    train_state: dict | None = None, mpf6d_version: str = __version__) -> Path:
+    """Write a checkpoint atomically (temporary file + fsync + ``os.replace``). Returns the path.
+    ``mpf6d_version``: the version that trained the weights (a copy keeps its source's)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
-        "mpf6d_version": __version__,
+        "mpf6d_version": mpf6d_version,
         "config": config,
         "obj_ids": [int(o) for o in obj_ids],
         "objects": [o.to_dict() for o in objects],
@@ -146,6 +148,45 @@ def save_checkpoint(path: str | Path, *, model_state: dict[str, torch.Tensor], c
         if tmp.exists():
             tmp.unlink()
     return path
+
+
+#: what a weights-only copy keeps of ``train_state``: whether the refiner had started (inference skips an
+#: untrained one), the training time and the validation history, for model cards
+WEIGHTS_ONLY_STATE = ("refining", "elapsed_s", "history")
+
+
+#: model-config keys that only change how the trained weights are used, never what they learnt: a
+#: weights-only copy may set them (`mpf6d export --weights-only --set model.KEY=VALUE`)
+INFERENCE_KEYS = ("translation_vote", "seg_background_logit_bias", "mask_median_kernel", "mask_dilate_kernel",
+                  "mask_min_pixels", "refine_iters_eval")
+
+
+def save_weights_only(src: str | Path, dest: str | Path, inference: dict[str, Any] | None = None) -> Path:
+    """Copy checkpoint ``src`` to ``dest`` without its optimiser moments and RNG states (about two thirds
+    of a ``last.pt``), as a shipped model is committed: the weights, config, objects, step, last
+    validation figures, writer's version and :data:`WEIGHTS_ONLY_STATE` stay, so inference, ``mpf6d
+    eval`` and ``train --init`` work from it; ``--resume`` needs the run folder's ``last.pt``.
+    ``inference``: new values of :data:`INFERENCE_KEYS` for the copy's model config (e.g. a translation
+    vote chosen on validation frames after training). Returns ``dest`` (which may be ``src``)."""
+    ck = load_checkpoint(src)
+    config = ck.config
+    if inference:
+        bad = sorted(set(inference) - set(INFERENCE_KEYS))
+        if bad:
+            raise ConfigError(f"only inference settings can change in a copy of trained weights "
+                              f"({', '.join(INFERENCE_KEYS)}); not {', '.join(bad)}")
+        config = {**config, "model": {**config.get("model", {}), **inference}}
+        from mpf6d.configtools import from_dict  # checked as a model config would be
+        from mpf6d.models.config import ModelConfig
+
+        from_dict(ModelConfig, dict(config["model"]), "model")
+    state = None
+    if ck.train_state is not None:
+        state = {k: ck.train_state[k] for k in WEIGHTS_ONLY_STATE if k in ck.train_state}
+        state["weights_only"] = True
+    return save_checkpoint(dest, model_state=ck.model_state, config=config, obj_ids=ck.obj_ids,
+                           objects=[ck.objects[o] for o in ck.obj_ids], epoch=ck.epoch, step=ck.step,
+                           metrics=ck.metrics, train_state=state, mpf6d_version=ck.mpf6d_version)
 
 
 class CheckpointError(Mpf6dError):

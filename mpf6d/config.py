@@ -15,7 +15,7 @@ import yaml
 
 from mpf6d.configtools import from_dict, merge, parse_overrides, read_yaml, to_dict
 from mpf6d.errors import ConfigError
-from mpf6d.models.config import ModelConfig
+from mpf6d.models.config import ModelConfig, resolve_background_bias
 from mpf6d.training.config import TrainConfig
 
 
@@ -87,7 +87,10 @@ def config_from_dict(data: dict, source: str = "config") -> ExperimentConfig:
     data = dict(data)
     data.pop("base", None)
     try:
-        return from_dict(ExperimentConfig, data, "config")
+        cfg = from_dict(ExperimentConfig, data, "config")
+        # the segmentation's label bias follows from the training's background weight (one source)
+        cfg.model = resolve_background_bias(cfg.model, cfg.train.seg_background_weight)
+        return cfg
     except ConfigError as e:
         raise ConfigError(f"{e} (in {source})") from None
 

@@ -74,11 +74,18 @@ def test_output_shapes_and_unit_quaternions(name: str) -> None:
     for R, t in out.refined:
         assert R.shape == (3, 3, 3) and t.shape == (3, 3)
         torch.testing.assert_close(R @ R.transpose(1, 2), torch.eye(3).expand(3, 3, 3), atol=1e-5, rtol=0)
-    # the pose is the most confident point's; the translation is that point + its offset
+    # the rotation is the most confident point's; the translation that point's (point + its offset) or,
+    # with translation_vote=mean (small's), the confidence-weighted mean of every point's
     best = out.conf.argmax(dim=1)
     ar = torch.arange(3)
     torch.testing.assert_close(out.R, quaternion_to_matrix(out.quat[ar, best]))
-    torch.testing.assert_close(out.t, out.trans[ar, best])
+    if model.cfg.translation_vote == "best":
+        torch.testing.assert_close(out.t, out.trans[ar, best])
+    elif model.cfg.translation_vote == "median":
+        torch.testing.assert_close(out.t, out.trans.median(dim=1).values)
+    else:
+        w = out.conf / out.conf.sum(dim=1, keepdim=True)
+        torch.testing.assert_close(out.t, (w[..., None] * out.trans).sum(dim=1))
     assert resize_labels(torch.zeros(2, H, W, dtype=torch.long), out.seg_logits.shape[-2:]).shape == (2, H // d, W // d)
 
 
@@ -205,6 +212,81 @@ def test_refiner_composes_residual_poses() -> None:
     ref.register_forward_hook(keep_input)
     ref.refine(cloud, emb, torch.tensor([1, 2]), R, t)
     torch.testing.assert_close(seen["points"], model_points, atol=1e-6, rtol=1e-5)
+
+
+@pytest.mark.parametrize("name", ["small", "densefusion"])
+def test_centered_points_make_the_pose_branch_translation_equivariant(name: str) -> None:
+    """With ``center_points``, the pose branch sees each cloud minus its mean: a cloud shifted by s
+    (metres) gives the same rotations and confidences and translations shifted by exactly s. Without it
+    the branch sees camera coordinates, and the same shift changes what it predicts."""
+    torch.manual_seed(0)
+    I, N, S = 2, 20, 32
+    rgb, mask = torch.randn(I, 3, S, S), torch.ones(I, 1, S, S)
+    points = torch.randn(I, N, 3) * 0.03 + torch.tensor([0.05, -0.02, 0.8])
+    choose = torch.randint(S * S, (I, N))
+    cls = torch.tensor([1, 3])
+    shift = torch.tensor([0.2, -0.1, 0.4])
+    for centered in (True, False):
+        net = build_model(tiny(name, center_points=centered), C).pose_net.eval()
+        with torch.no_grad():
+            q0, o0, c0, _ = net(rgb, mask, points, choose, cls)
+            q1, o1, c1, _ = net(rgb, mask, points + shift, choose, cls)
+        if centered:
+            torch.testing.assert_close(q1, q0)
+            torch.testing.assert_close(c1, c0)
+            # offsets are added to the (shifted) points: the translations move with the cloud
+            torch.testing.assert_close((points + shift) + o1, points + o0 + shift, atol=1e-6, rtol=0)
+        else:
+            assert (q1 - q0).abs().max() > 1e-4
+
+
+def test_select_pose_best_point_or_confidence_weighted_mean_translation() -> None:
+    """``select_pose``: the rotation is always the most confident point's; the translation is that
+    point's ("best", the paper's), the confidence-weighted mean of all points' ("mean") or their
+    per-axis median ("median", torch.median's)."""
+    from mpf6d.models.heads import select_pose
+
+    quat = torch.zeros(1, 3, 4)
+    quat[0, :, 0] = 1.0  # identity for points 0 and 2 ...
+    quat[0, 1] = torch.tensor([0.0, 0.0, 0.0, 1.0])  # ... and 180° about z for point 1, the most confident
+    trans = torch.tensor([[[0.0, 0.0, 1.0], [0.3, 0.0, 1.0], [0.0, 0.6, 1.0]]])  # metres
+    conf = torch.tensor([[0.2, 0.5, 0.3]])
+    Rb, tb, best = select_pose(quat, trans, conf, "best")
+    Rm, tm, _ = select_pose(quat, trans, conf, "mean")
+    _, tmed, _ = select_pose(quat, trans, conf, "median")
+    torch.testing.assert_close(tmed[0], torch.tensor([0.0, 0.0, 1.0]))  # per axis
+    far = torch.cat([trans, torch.tensor([[[0.0, 0.0, 9.0], [0.0, 0.0, 9.0]]])], dim=1)  # 2 of 5 votes far off
+    _, tfar, _ = select_pose(torch.cat([quat, quat[:, :2]], 1), far, torch.cat([conf, conf[:, :2]], 1), "median")
+    assert float(tfar[0, 2]) == 1.0 and torch.equal(tfar[0], far[0].median(dim=0).values)
+    assert int(best[0]) == 1
+    torch.testing.assert_close(Rb[0], torch.diag(torch.tensor([-1.0, -1.0, 1.0])))
+    torch.testing.assert_close(Rm, Rb)
+    torch.testing.assert_close(tb[0], torch.tensor([0.3, 0.0, 1.0]))
+    torch.testing.assert_close(tm[0], torch.tensor([0.5 * 0.3, 0.3 * 0.6, 1.0]))  # Σ c_i t_i / Σ c_i, Σ c = 1
+
+
+def test_background_logit_bias_undoes_the_class_weight_where_labels_are_taken() -> None:
+    """A cross-entropy with background weight w shifts the background logit by log w; labels (masks,
+    detection, mIoU) add −log w back, the loss's logits stay raw. Resolved from the training config."""
+    import math
+
+    from mpf6d.models.config import resolve_background_bias
+
+    assert load_config("small").train.seg_background_weight == pytest.approx(0.1)
+    assert load_config("small").model.seg_background_logit_bias == pytest.approx(math.log(10))
+    assert load_config("paper").model.seg_background_logit_bias == 0.0
+    assert load_config("small", ["model.seg_background_logit_bias=0.5"]).model.seg_background_logit_bias == 0.5
+    assert resolve_background_bias(tiny(seg_background_logit_bias=None), 0.25).seg_background_logit_bias == pytest.approx(math.log(4))
+    assert resolve_background_bias(tiny(), 0.25).seg_background_logit_bias == pytest.approx(math.log(10))  # set: kept
+    with pytest.raises(ConfigError, match="seg_background_weight"):
+        resolve_background_bias(tiny(seg_background_logit_bias=None), 0.0)
+    logits = torch.zeros(1, C + 1, 1, 3)
+    logits[0, 0] = 0.0
+    logits[0, 2, 0] = torch.tensor([1.0, 3.0, -1.0])  # class 2 above the raw background by 1, 3, −1
+    for bias, expect in ((math.log(10), [0, 2, 0]), (0.0, [2, 2, 0])):
+        model = build_model(tiny(seg_background_logit_bias=bias), C)
+        assert model.labels(logits)[0, 0].tolist() == expect
+    torch.testing.assert_close(model.label_logits(logits), logits)
 
 
 def test_group_norm_trains_one_instance() -> None:

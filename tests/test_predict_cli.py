@@ -19,8 +19,16 @@ def test_predict_on_a_bop_split_writes_poses_csv_and_overlays(tmp_path, capsys):
     data, ckpt = synth_dataset(), trained_checkpoint()
     out = tmp_path / "pred"
     assert main(["predict", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--out", str(out)]) == 0
-    assert "2 frames" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "2 frames" in printed
     frames = sorted(p for p in out.iterdir() if p.is_dir())
+    # one printed line per pose (or one saying the frame has none), in the frame's order
+    for f in frames:
+        poses = read_poses_json(f / "poses.json")
+        lines = [ln for ln in printed.splitlines() if ln.startswith(f"{f.name}: ")]
+        assert len(lines) == max(1, len(poses))
+        for ln, p in zip(lines, poses):
+            assert f"{p['name']} (obj {p['obj_id']}) confidence {p['confidence']:.2f}" in ln and " m  R = rotvec [" in ln
     assert [f.name for f in frames] == ["000000_000000", "000000_000001"]
     csv_rows = read_bop_results(out / "mpf6d_synth-test.csv")
     from_json = []

@@ -58,6 +58,29 @@ def test_lr_schedule_warmup_and_decay_logged(tmp_path, schedule):
     assert lr[3] == pytest.approx(1e-3 * f(2 / 3))
 
 
+def test_pose_lr_scale_gives_the_pose_branch_its_own_rate(tmp_path):
+    """train.pose_lr_scale: the segmentation at lr, the pose branch and refiner at scale × lr (and both
+    follow the schedule and the margin decay together); the parameter groups cover the network once."""
+    data = write_bop(tmp_path / "ds", num_frames=8)
+    cfg = load_config("small", FAST + ["train.epochs=1", "train.lr=1e-3", "train.pose_lr_scale=4",
+                                       "train.lr_schedule=poly", "train.val_holdout=0.25"])
+    train(cfg, data, tmp_path / "run", val_split="heldout")
+    rows = read_metrics(tmp_path / "run")
+    seg = {r["step"]: r["value"] for r in rows if r["name"] == "train/lr"}
+    pose = {r["step"]: r["value"] for r in rows if r["name"] == "train/lr_pose"}
+    assert sorted(seg) == sorted(pose) == [1, 2, 3]
+    assert seg[1] == pytest.approx(1e-3) and seg[2] == pytest.approx(1e-3 * (2 / 3) ** 0.9)
+    for k in seg:
+        assert pose[k] == pytest.approx(4 * seg[k])
+    from mpf6d.checkpoint import load_checkpoint
+
+    groups = load_checkpoint(tmp_path / "run" / "last.pt").train_state["optimizer"]["param_groups"]
+    net = build_model(cfg.model, num_classes=3)
+    n_seg = len(list(net.segmentation.parameters()))
+    assert [len(g["params"]) for g in groups] == [n_seg, len(list(net.parameters())) - n_seg]
+    assert [g["lr_scale"] for g in groups] == [1.0, 4.0]
+
+
 def test_step_validations_both_mask_sources_segmentation_only_and_time_budget(tmp_path):
     data = write_bop(tmp_path / "ds", num_frames=8)
     # segmentation only (pose_max_instances=0), validation every 2 steps, 3 steps per epoch
@@ -66,7 +89,7 @@ def test_step_validations_both_mask_sources_segmentation_only_and_time_budget(tm
     res = train(cfg, data, tmp_path / "run", val_split="heldout")
     rows = read_metrics(tmp_path / "run")
     names = {r["name"] for r in rows}
-    assert {"val/acc_gt", "val/acc_pred", "val/found", "val/add_gt", "val/lost_pred", "val/elapsed_s",
+    assert {"val/acc_gt", "val/acc_pred", "val/found", "val/add_gt", "val/lost_pred", "val/elapsed_s", "val/terr_gt", "val/radd_pred",
             "perf/instances_per_s"} <= names
     assert "train/pose_loss" in names and all(r["value"] == 0.0 for r in rows if r["name"] == "train/pose_loss")
     val_steps = sorted({r["step"] for r in rows if r["name"] == "val/miou"})

@@ -72,3 +72,29 @@ def test_nan_loss_stops_with_a_clear_message_and_keeps_the_last_checkpoint(data,
     ck = load_checkpoint(tmp_path / "run" / "last.pt")
     assert ck.step == 2
     assert all(torch.isfinite(v).all() for v in ck.model_state.values() if v.is_floating_point())
+
+
+def test_a_run_written_before_a_config_field_existed_resumes_and_a_weights_only_copy_does_not(data, tmp_path):
+    """Fields added to the configs after a run started take their defaults (the old behaviour) and are no
+    'different config'; a real change still is. A weights-only copy cannot be resumed: --init it."""
+    from mpf6d.checkpoint import save_checkpoint, save_weights_only
+    from mpf6d.errors import ConfigError
+
+    over = FAST + ["train.epochs=50", "train.val_every=50", "model.translation_vote=best"]
+    train(load_config("small", over + ["train.max_steps=2"]), data, tmp_path / "old", split="train_synth")
+    last = tmp_path / "old" / "last.pt"
+    ck = load_checkpoint(last)
+    cfg = {**ck.config, "train": dict(ck.config["train"]), "model": dict(ck.config["model"])}
+    del cfg["train"]["pose_lr_scale"], cfg["model"]["translation_vote"]  # as an older mpf6d wrote it
+    save_checkpoint(last, model_state=ck.model_state, config=cfg, obj_ids=ck.obj_ids,
+                    objects=list(ck.objects.values()), epoch=ck.epoch, step=ck.step, metrics=ck.metrics,
+                    train_state=ck.train_state)
+    assert train(load_config("small", over + ["train.max_steps=3"]), data, tmp_path / "old", split="train_synth",
+                 resume=True).step == 3
+    with pytest.raises(ConfigError, match="translation_vote"):  # mean is not the missing field's default
+        train(load_config("small", FAST + ["train.epochs=50", "train.val_every=50", "train.max_steps=4"]), data,
+              tmp_path / "old", split="train_synth", resume=True)
+    save_weights_only(last, last)
+    with pytest.raises(ConfigError, match="--init"):
+        train(load_config("small", over + ["train.max_steps=4"]), data, tmp_path / "old", split="train_synth",
+              resume=True)

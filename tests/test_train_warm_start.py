@@ -113,3 +113,42 @@ def test_init_with_resume_or_a_missing_file_is_refused(tmp_path, capsys):
                "--init", str(tmp_path / "notes.txt"), "--set", *FAST])
     assert rc == 2 and "notes.txt: not an mpf6d checkpoint: it is a text file" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()  # refused before the run folder is written
+
+
+def test_weights_only_copy_drops_the_training_state_and_still_warm_starts(tmp_path, capsys):
+    """`mpf6d export --weights-only`: what a shipped model is (no optimiser state), loadable by --init."""
+    cfg = load_config("small", FAST)
+    torch.manual_seed(0)
+    model = build_model(cfg.model, 2)
+    objects = [ObjectInfo(o, n, 0.1, False, np.zeros((10, 3), np.float32)) for o, n in ((1, "drill"), (2, "mug"))]
+    # a last.pt-like file: an Adam state as large as the weights, twice over
+    moments = {i: {"exp_avg": p.detach().clone(), "exp_avg_sq": p.detach().clone()}
+               for i, p in enumerate(model.parameters())}
+    save_checkpoint(tmp_path / "last.pt", model_state=model.state_dict(), config=config_to_dict(cfg), obj_ids=[1, 2],
+                    objects=objects, epoch=3, step=120, metrics={"val/refined": 0.0},
+                    train_state={"optimizer": {"state": moments}, "step": 120, "refining": True, "elapsed_s": 61.5})
+    assert main(["export", "--checkpoint", str(tmp_path / "last.pt"), "--out", str(tmp_path / "ship.pt"),
+                 "--weights-only"]) == 0
+    assert "without training state" in capsys.readouterr().out
+    from mpf6d.checkpoint import load_checkpoint
+
+    ship = load_checkpoint(tmp_path / "ship.pt")
+    assert ship.train_state == {"refining": True, "elapsed_s": 61.5, "weights_only": True}
+    assert (ship.step, ship.epoch, ship.obj_ids) == (120, 3, [1, 2])
+    from mpf6d.inference.network import refiner_trained
+
+    assert refiner_trained(ship)  # started after the last validation (val/refined 0): still known
+    assert ship.metrics == {"val/refined": 0.0} and ship.objects[2].name == "mug"
+    assert (tmp_path / "ship.pt").stat().st_size < 0.5 * (tmp_path / "last.pt").stat().st_size
+    # inference settings may change in the copy, what the weights learnt may not
+    assert main(["export", "--checkpoint", str(tmp_path / "ship.pt"), "--out", str(tmp_path / "median.pt"),
+                 "--weights-only", "--set", "model.translation_vote=median"]) == 0
+    assert load_checkpoint(tmp_path / "median.pt").config["model"]["translation_vote"] == "median"
+    assert main(["export", "--checkpoint", str(tmp_path / "ship.pt"), "--out", str(tmp_path / "x.pt"),
+                 "--weights-only", "--set", "model.rgb_width=16"]) != 0
+    assert "only inference settings" in capsys.readouterr().err and not (tmp_path / "x.pt").exists()
+    fresh = build_model(cfg.model, 2)
+    rep = load_init_weights(fresh, tmp_path / "ship.pt", [1, 2], names={1: "drill", 2: "mug"})
+    assert rep.matched == [1, 2] and not rep.reinitialised
+    for k, v in model.state_dict().items():
+        assert torch.equal(fresh.state_dict()[k], v), k

@@ -33,6 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--refine-iters", type=int, default=None, help="refiner iterations (default: the checkpoint's)")
     p.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's)")
     p.add_argument("--no-overlay", action="store_true", help="do not write overlay PNGs")
+    p.add_argument("--quiet", action="store_true", help="do not print each pose (name, confidence, t, R)")
     p.set_defaults(func=run)
 
 
@@ -57,8 +58,11 @@ def run(args: argparse.Namespace) -> int:
                                     refine_iters=args.refine_iters, onnx=args.onnx, threads=args.threads)
     if dataset is not None:
         est.set_models(dataset.models, only_missing=True)
+    from tqdm import tqdm
+
     summary = predict_to_folder(est, source, Path(args.out), camera=camera, dataset=dataset,
-                                max_frames=args.max_frames, overlays=not args.no_overlay, progress=True)
+                                max_frames=args.max_frames, overlays=not args.no_overlay, progress=True,
+                                report=None if args.quiet else tqdm.write)
     print(f"{summary.frames} frames, {summary.detections} poses, {summary.fps:.2f} frames/s; wrote {args.out}/"
           + (f" and {summary.csv_path}" if summary.csv_path else ""))
     return 0

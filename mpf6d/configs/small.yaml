@@ -37,6 +37,7 @@ model:
   fusion_channels: [8, 32, 64]
   global_dims: [64, 128]
   head_dims: [64, 32]
+  translation_vote: median  # the points' translations' median: 26.6 → 17.8 mm error from GT masks, robust to stray mask pixels
   refiner_point_dims: [32, 32]
   refiner_global_dims: [64, 128]
   refiner_head_dims: [64, 32]

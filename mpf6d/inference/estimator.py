@@ -33,12 +33,12 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from mpf6d import __version__
 from mpf6d.data.names import default_name
 from mpf6d.errors import ConfigError, Mpf6dError
 from mpf6d.inference.backends import BACKENDS, OnnxBackend, TorchBackend
 from mpf6d.inference.frames import InputFrame, iter_frames
 from mpf6d.inference.inputs import PreparedFrame, prepare_frame
+from mpf6d.inference.network import load_network, model_config_of, refiner_trained
 from mpf6d.inference.stages import STAGES, Glue
 from mpf6d.models.config import ModelConfig
 
@@ -123,69 +123,6 @@ class _NoTimer:
 def default_device() -> str:
     """"cuda" when PyTorch sees a GPU, else "cpu"."""
     return "cuda" if torch.cuda.is_available() else "cpu"
-
-
-def _model_config(config: dict, where: Path, written_by: str) -> ModelConfig:
-    from mpf6d.configtools import from_dict
-
-    try:
-        return from_dict(ModelConfig, dict(config.get("model", {})), "model")
-    except ConfigError as e:
-        note = "" if written_by == __version__ else f" (written by mpf6d {written_by}; this is mpf6d {__version__})"
-        raise ConfigError(f"its model config does not fit this mpf6d: {e}{note}", where) from None
-
-
-def _check_weights(model: nn.Module, state: Mapping[str, Tensor], where: Path, cfg_name: str, written_by: str) -> None:
-    """Raise :class:`ConfigError` naming the first tensors that do not fit ``model``."""
-    own = model.state_dict()
-    missing = [k for k in own if k not in state]
-    unexpected = [k for k in state if k not in own]
-    shapes = [f"{k} {tuple(state[k].shape)} vs {tuple(v.shape)}" for k, v in own.items()
-              if k in state and tuple(state[k].shape) != tuple(v.shape)]
-    if not (missing or unexpected or shapes):
-        return
-    parts = []
-    if shapes:
-        parts.append(f"{len(shapes)} tensors of another shape (checkpoint vs network), e.g. {'; '.join(shapes[:2])}")
-    if missing:
-        parts.append(f"{len(missing)} missing, e.g. {', '.join(missing[:2])}")
-    if unexpected:
-        parts.append(f"{len(unexpected)} unexpected, e.g. {', '.join(unexpected[:2])}")
-    version = f"written by mpf6d {written_by}, this is mpf6d {__version__}"
-    raise ConfigError(f"weights do not fit the network of its config '{cfg_name}' ({version}): " + "; ".join(parts),
-                      where)
-
-
-def load_network(path: str | Path, expect_config: dict | None = None) -> tuple[nn.Module, Any]:
-    """The network of a checkpoint (any architecture, eval mode, CPU) and the loaded checkpoint.
-
-    Raises :class:`ConfigError` naming what differs when the model config or the weights do not fit
-    this version of mpf6d, or when ``expect_config`` differs from the checkpoint's config.
-    """
-    from mpf6d.checkpoint import check_config, load_checkpoint
-    from mpf6d.models import build_model
-
-    ckpt = load_checkpoint(path)
-    if expect_config is not None:
-        check_config(ckpt, expect_config)
-    mcfg = _model_config(ckpt.config, ckpt.path, ckpt.mpf6d_version)
-    if ckpt.num_classes < 1:
-        raise ConfigError("checkpoint lists no objects (obj_ids is empty)", ckpt.path)
-    model = build_model(mcfg, ckpt.num_classes)
-    _check_weights(model, ckpt.model_state, ckpt.path, str(ckpt.config.get("name", "?")), ckpt.mpf6d_version)
-    model.load_state_dict(ckpt.model_state)
-    return model.eval(), ckpt
-
-
-def refiner_trained(ckpt) -> bool:
-    """Whether the run that wrote checkpoint ``ckpt`` had trained its refiner by then: its last validation
-    ran refined (``val/refined``), or its training state says the refiner had started. A checkpoint
-    without either record (not written by ``mpf6d train``) counts as trained."""
-    state = ckpt.train_state or {}
-    if bool(state.get("refining", False)):
-        return True
-    refined = (ckpt.metrics or {}).get("val/refined")
-    return refined is None or float(refined) > 0
 
 
 class Estimator:
@@ -305,7 +242,7 @@ class Estimator:
         from mpf6d.inference.export import read_manifest
 
         doc = read_manifest(path)
-        mcfg = _model_config(doc["config"], doc["path"], str(doc.get("mpf6d_version", "?")))
+        mcfg = model_config_of(doc["config"], doc["path"], str(doc.get("mpf6d_version", "?")))
         objects = {int(o["obj_id"]): ObjectInfoLite(int(o["obj_id"]), str(o["name"]), float(o["diameter"]),
                                                     np.asarray(o["points"], np.float64).reshape(-1, 3),
                                                     bool(o.get("symmetric", False))) for o in doc["objects"]}

@@ -27,6 +27,7 @@ from torch import Tensor, nn
 
 from mpf6d import __version__
 from mpf6d.errors import Mpf6dError
+from mpf6d.inference.network import load_network
 from mpf6d.inference.stages import NETWORK_STAGES, FeatureStage, HeadsStage, RefinerStage
 from mpf6d.models.config import ModelConfig
 
@@ -50,7 +51,7 @@ class _SegmentationExport(nn.Module):
         self.model = model
 
     def forward(self, rgb: Tensor) -> tuple[Tensor, Tensor]:
-        logits = self.model.segmentation(self.model.normalize(rgb))
+        logits = self.model.label_logits(self.model.segmentation(self.model.normalize(rgb)))
         return logits, logits.argmax(dim=1)
 
 
@@ -296,8 +297,6 @@ def export_checkpoint(path: str | Path, out: str | Path, *, exporter: str = "aut
                       image_size: tuple[int, int] | None = None, tolerance: float = DEFAULT_TOLERANCE) -> ExportResult:
     """Export a trained checkpoint's network (see :func:`export_onnx`); the manifest carries its config,
     objects and versions, so ``Estimator.from_onnx(manifest)`` needs nothing else."""
-    from mpf6d.inference.estimator import load_network
-
     model, ckpt = load_network(path)
     return export_onnx(model, out, config=ckpt.config, obj_ids=ckpt.obj_ids, objects=objects_for_manifest(ckpt.objects),
                        image_size=image_size, tolerance=tolerance, exporter=exporter)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import re
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -131,6 +131,17 @@ def bop_csv_name(dataset: Any, method: str = "mpf6d") -> str:
     return f"{method}_{name}-{str(dataset.split).replace('_', '-')}.csv"
 
 
+def describe_pose(p: Any) -> str:
+    """One line for a person: name, obj_id, confidence, translation (m) and rotation as a rotation vector
+    (axis × angle, degrees) of an :class:`~mpf6d.inference.estimator.ObjectPose`."""
+    import cv2
+
+    rvec = cv2.Rodrigues(np.asarray(p.R, np.float64))[0][:, 0]
+    t = np.asarray(p.t, np.float64)
+    return (f"{p.name} (obj {p.obj_id}) confidence {p.confidence:.2f}  t = [{t[0]:+.3f} {t[1]:+.3f} {t[2]:+.3f}] m  "
+            f"R = rotvec [{' '.join(f'{v:+.1f}' for v in np.degrees(rvec))}] deg")
+
+
 def predict_to_folder(
     est: Any,
     source: Iterable[InputFrame],
@@ -141,6 +152,7 @@ def predict_to_folder(
     overlays: bool = True,
     progress: bool = False,
     overlay_frames: int | None = None,
+    report: Callable[[str], None] | None = None,
 ) -> PredictSummary:
     """Estimate poses on every frame of ``source``; write poses.json, overlays and (dataset) the BOP CSV.
 
@@ -153,6 +165,8 @@ def predict_to_folder(
         max_frames: stop after this many frames.
         overlays: write overlay PNGs; ``overlay_frames`` limits them to the first N frames.
         progress: show a tqdm bar with frames/s.
+        report: called with one line per pose (:func:`describe_pose`, the frame's name first) and one for a
+            frame without any (the CLI passes ``tqdm.write``, which prints above the progress bar).
     """
     from mpf6d.evaluation.bop_csv import PoseEstimate, write_bop_results
     from mpf6d.inference.visualize import write_png
@@ -191,6 +205,10 @@ def predict_to_folder(
             if frame.scene_id is not None and frame.im_id is not None:
                 estimates += [PoseEstimate(frame.scene_id, frame.im_id, p.obj_id, p.confidence, p.R, p.t, seconds)
                               for p in poses]
+            if report is not None:
+                lines = [f"{frame.name}: {describe_pose(p)}" for p in poses] or [f"{frame.name}: no known object found"]
+                for line in lines:
+                    report(line)
             n_frames += 1
             n_dets += len(poses)
             if bar is not None:

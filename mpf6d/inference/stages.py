@@ -13,8 +13,8 @@ mask_crop          :meth:`Glue.propose_and_crop`: classes present, median + dila
                    crop windows, S × S crops, N points (glue, torch, no weights)
 features           :class:`FeatureStage`: Pyramid ResNet34 (RGB, mask) + PointNet, or DenseFusion's
                    PSPNet embedding (network)
-fusion_heads       :class:`HeadsStage`: Pyramid Fusion / dense fusion, heads, most confident point →
-                   (R, t, confidence) and the refiner's embedding (network)
+fusion_heads       :class:`HeadsStage`: Pyramid Fusion / dense fusion, heads, pose of the hypotheses
+                   (``select_pose``) → (R, t, confidence) and the refiner's embedding (network)
 refinement         :class:`RefinerStage`, one iteration per call (network, looped in Python)
 =================  ===========================================================================
 
@@ -29,9 +29,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from mpf6d.geometry import quaternion_to_matrix
 from mpf6d.models.config import ModelConfig
 from mpf6d.models.crop import crop_objects, densefusion_boxes, square_boxes
+from mpf6d.models.heads import select_pose
 from mpf6d.models.mask_postprocess import MaskPostprocess, ProcessedMasks, mask_boxes
 
 STAGES = ("segmentation", "mask_crop", "features", "fusion_heads", "refinement")
@@ -46,7 +46,7 @@ class SegmentationStage(nn.Module):
         self.model = model
 
     def forward(self, rgb: Tensor) -> Tensor:
-        return self.model.segmentation(self.model.normalize(rgb)).argmax(dim=1)
+        return self.model.label_logits(self.model.segmentation(self.model.normalize(rgb))).argmax(dim=1)
 
 
 class FeatureStage(nn.Module):
@@ -64,10 +64,11 @@ class FeatureStage(nn.Module):
 
 
 class HeadsStage(nn.Module):
-    """Features → fusion and heads → the most confident point's pose.
+    """Features → fusion and heads → the pose of the per-point hypotheses (``select_pose``).
 
     ``forward(*features, points (I, N, 3), choose (I, N), inst_class (I,))`` → R ``(I, 3, 3)``, t ``(I, 3)``
-    metres, confidence ``(I,)``, embedding ``(I, E, N)`` (the refiner's input).
+    metres (as :func:`~mpf6d.models.heads.select_pose`), confidence ``(I,)`` of the most confident point,
+    embedding ``(I, E, N)`` (the refiner's input).
     """
 
     def __init__(self, model: nn.Module) -> None:
@@ -77,11 +78,8 @@ class HeadsStage(nn.Module):
     def forward(self, *args: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         *features, points, choose, inst_class = args
         quat, offset, conf, emb = self.model.pose_net.fuse_and_heads(tuple(features), choose, inst_class)
-        best = conf.argmax(dim=1)
-        ar = torch.arange(conf.shape[0], device=conf.device)
-        R = quaternion_to_matrix(quat[ar, best])
-        t = points[ar, best] + offset[ar, best]
-        return R, t, conf[ar, best], emb
+        R, t, best = select_pose(quat, points + offset, conf, self.model.cfg.translation_vote)
+        return R, t, conf.gather(1, best[:, None])[:, 0], emb
 
 
 class RefinerStage(nn.Module):

@@ -12,6 +12,8 @@ architecture reads:
 """
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass
 
 from mpf6d.errors import ConfigError
@@ -19,6 +21,7 @@ from mpf6d.errors import ConfigError
 ARCHITECTURES = ("mpf6d", "densefusion")
 FUSIONS = ("pyramid", "concat")
 NORMS = ("batch", "group")
+TRANSLATION_VOTES = ("best", "mean", "median")
 
 
 @dataclass
@@ -72,11 +75,16 @@ class ModelConfig:
         psp_sizes, psp_channels: DenseFusion's pyramid pooling (bins and output channels).
 
         pointnet_dims: channels of the per-point MLP layers of PointNet.
+        center_points: PointNet (and DenseFusion's point branch) sees each cloud minus its mean point
+            instead of camera coordinates (the paper and DenseFusion: camera coordinates, False).
         fusion: "pyramid" (Pyramid Fusion) or "concat" (ablation 3: concatenation + conv + ReLU).
         fusion_levels: resolutions of Pyramid Fusion: 3 (scales 1, ½, ¼) or 2 (ablation 2: 1, ½).
         fusion_channels: channels of the conv block at each fusion scale (≥ fusion_levels entries).
         global_dims: channels of the two per-point layers before the global average pooling.
         head_dims: hidden channels of the rotation / translation / confidence heads.
+        translation_vote: the instance's translation from its per-point hypotheses: "best" (the most
+            confident point's, DenseFusion and the paper), "mean" (their confidence-weighted mean) or
+            "median" (per axis; ``heads.select_pose``). The rotation is always the most confident point's.
 
         refiner_point_dims: per-point layers of the refiner (points and embedding branches).
         refiner_global_dims: layers before the refiner's global pooling.
@@ -86,6 +94,11 @@ class ModelConfig:
         zero_init_residual: start every residual block's last BatchNorm at zero, so each block starts
             as the identity (torchvision's ``zero_init_residual``, Goyal et al. 2017); the paper does not
             say, False keeps the plain Kaiming init.
+        seg_background_logit_bias: added to the background logit wherever labels are taken from the
+            segmentation (masks, detection, mIoU; not the loss): a cross-entropy with background weight
+            w learns logits shifted by log w for the background (the weighted posterior ∝ w·p), and
+            −log w undoes that prior shift. None (default): resolved from the experiment's
+            ``train.seg_background_weight`` (:func:`resolve_background_bias`; 0 for weight 1).
         refine_iters_eval: refiner iterations of :meth:`MPF6D.detect` by default (DenseFusion: 4 on
             LineMOD, 2 on YCB-Video).
     """
@@ -130,11 +143,13 @@ class ModelConfig:
     psp_channels: int = 1024
 
     pointnet_dims: tuple[int, ...] = (64, 128)
+    center_points: bool = False
     fusion: str = "pyramid"
     fusion_levels: int = 3
     fusion_channels: tuple[int, ...] = (128, 256, 256)
     global_dims: tuple[int, int] = (512, 1024)
     head_dims: tuple[int, ...] = (640, 256, 128)
+    translation_vote: str = "best"
 
     refiner_point_dims: tuple[int, int] = (64, 128)
     refiner_global_dims: tuple[int, int] = (512, 1024)
@@ -143,6 +158,7 @@ class ModelConfig:
     refine_iters_train: int = 2
     refine_iters_eval: int = 4
     zero_init_residual: bool = False
+    seg_background_logit_bias: float | None = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -157,6 +173,8 @@ class ModelConfig:
             raise bad("architecture", f"must be one of {', '.join(ARCHITECTURES)}")
         if self.fusion not in FUSIONS:
             raise bad("fusion", f"must be one of {', '.join(FUSIONS)}")
+        if self.translation_vote not in TRANSLATION_VOTES:
+            raise bad("translation_vote", f"must be one of {', '.join(TRANSLATION_VOTES)}")
         if self.norm not in NORMS:
             raise bad("norm", f"must be one of {', '.join(NORMS)}")
         if self.seg_output_stride not in (4, 8, 16):
@@ -194,3 +212,13 @@ class ModelConfig:
             raise ConfigError("model.refine_iters_*: must be ≥ 0")
         if self.crop_margin < 0:
             raise bad("crop_margin", "must be ≥ 0")
+
+
+def resolve_background_bias(cfg: ModelConfig, background_weight: float) -> ModelConfig:
+    """``cfg`` with ``seg_background_logit_bias`` set to −log(``background_weight``) (the training's
+    background weight in the cross-entropy) when it is None; unchanged when it is set."""
+    if cfg.seg_background_logit_bias is not None:
+        return cfg
+    if not background_weight > 0:
+        raise ConfigError(f"train.seg_background_weight must be > 0, got {background_weight}")
+    return dataclasses.replace(cfg, seg_background_logit_bias=0.0 - math.log(background_weight))  # no -0.0

@@ -18,6 +18,7 @@ from torch import Tensor, nn
 from mpf6d.models.config import ModelConfig
 from mpf6d.models.heads import PoseHeads
 from mpf6d.models.mpf6d import MPF6D
+from mpf6d.models.pointnet import center_points
 from mpf6d.models.pyramid_fusion import gather_cells
 from mpf6d.models.pyramid_resnet import upsample_path
 from mpf6d.models.resnet import dilated_resnet
@@ -106,6 +107,7 @@ class DenseFusionPoseNet(nn.Module):
         self.feat = DenseFusionFeat(cfg.rgb_feature_dim, cfg.pointnet_dims, cfg.global_dims)
         self.heads = PoseHeads(self.feat.out_dim, num_classes, cfg.head_dims)
         self.emb_dim = cfg.rgb_feature_dim
+        self.center_points = cfg.center_points
 
     def forward(self, rgb: Tensor, mask: Tensor, points: Tensor, choose: Tensor,
                 inst_class: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -113,8 +115,9 @@ class DenseFusionPoseNet(nn.Module):
 
     # The two halves of ``forward`` (as MPF6DPoseNet), for per-stage timing and export in inference.
     def extract_features(self, rgb: Tensor, mask: Tensor, points: Tensor, choose: Tensor) -> tuple[Tensor, ...]:
-        """Feature extraction: the colour embedding at the points ``(I, E, N)`` and the points themselves."""
-        return gather_cells(self.cnn(rgb), choose), points
+        """Feature extraction: the colour embedding at the points ``(I, E, N)`` and the points themselves
+        (minus their mean point with ``cfg.center_points``)."""
+        return gather_cells(self.cnn(rgb), choose), center_points(points) if self.center_points else points
 
     def fuse_and_heads(self, features: tuple[Tensor, ...], choose: Tensor,
                        inst_class: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:

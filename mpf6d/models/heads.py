@@ -12,8 +12,35 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from mpf6d.geometry import normalize_quaternion
+from mpf6d.geometry import normalize_quaternion, quaternion_to_matrix
 from mpf6d.models.pointnet import pointwise_mlp
+
+
+def select_pose(quat: Tensor, trans: Tensor, conf: Tensor, translation_vote: str = "best") -> tuple[Tensor, Tensor, Tensor]:
+    """The instance's pose from its N per-point hypotheses.
+
+    Args: quat ``(I, N, 4)`` unit (w, x, y, z); trans ``(I, N, 3)`` absolute translations, metres;
+    conf ``(I, N)``; translation_vote: "best" (DenseFusion, the paper: the most confident point's
+    translation), "mean" (the confidence-weighted mean of every point's translation: each point's
+    hypothesis is trained to be the whole translation, so their mean has less variance than one) or
+    "median" (per axis: as "mean", and robust to the points a predicted mask brings in from off the
+    object, whose votes are far off).
+    The rotation is always the most confident point's (their weighted mean, sign-aligned, measured no
+    better: the rotation error is not the hypotheses' spread; docs/benchmarks.md).
+
+    Returns R ``(I, 3, 3)``, t ``(I, 3)`` metres, and the index ``(I,)`` of the most confident point.
+    """
+    best = conf.argmax(dim=1)
+    ar = torch.arange(conf.shape[0], device=conf.device)
+    R = quaternion_to_matrix(quat[ar, best])
+    if translation_vote == "mean":
+        w = conf / conf.sum(dim=1, keepdim=True).clamp_min(1e-12)
+        t = (w.unsqueeze(-1) * trans).sum(dim=1)
+    elif translation_vote == "median":  # per axis; as torch.median (the lower one), via sort for ONNX
+        t = trans.sort(dim=1).values[:, (trans.shape[1] - 1) // 2]
+    else:
+        t = trans[ar, best]
+    return R, t, best
 
 
 def select_class(out: Tensor, inst_class: Tensor, k: int) -> Tensor:

@@ -1,7 +1,7 @@
 """MPF6D: the whole network, from an RGB-D frame to refined 6D poses (paper Fig. 1).
 
 Semantic segmentation (DeepLabV3) → mask post-processing → crops → Pyramid ResNet34 (RGB, mask) +
-PointNet (points) → Pyramid Fusion → rotation / translation / confidence heads → best point →
+PointNet (points) → Pyramid Fusion → rotation / translation / confidence heads → pose (``heads.select_pose``) →
 iterative PoseRefiner. All objects of all frames go through the pose branch as one batch.
 
 Two entry points:
@@ -18,10 +18,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mpf6d.geometry import quaternion_to_matrix
 from mpf6d.models.config import ModelConfig
 from mpf6d.models.crop import crop_objects, densefusion_boxes, square_boxes
-from mpf6d.models.heads import PoseHeads
+from mpf6d.models.heads import PoseHeads, select_pose
 from mpf6d.models.mask_postprocess import MaskPostprocess, ProcessedMasks, mask_boxes
 from mpf6d.models.pointnet import PointNet
 from mpf6d.models.pyramid_fusion import ConcatFusion, PyramidFusion, gather_cells
@@ -44,7 +43,8 @@ class MPF6DOutput:
         trans: ``(I, N, 3)`` absolute camera-frame translations (metres) predicted at each point.
         conf: ``(I, N)`` confidences in (0, 1).
         valid: ``(I,)`` bool; False when the mask was not found / empty or no pixel had depth.
-        R: ``(I, 3, 3)``, t: ``(I, 3)`` the most confident point's pose.
+        R: ``(I, 3, 3)``, t: ``(I, 3)`` the instance's pose from the hypotheses (``heads.select_pose``: the
+            most confident point's rotation, its translation or the confidence-weighted mean).
         refined: one (R ``(I, 3, 3)``, t ``(I, 3)``) per refiner iteration (input pose detached).
         choose: ``(I, N)`` crop cells of the points; pixels: ``(I, N, 2)`` their (u, v).
         windows: ``(I, 4)`` crop windows (x0, y0, x1, y1), pixel-edge coordinates.
@@ -112,7 +112,7 @@ class MPF6DPoseNet(nn.Module):
                       groups=cfg.norm_groups)
         self.rgb_extractor = PyramidResNet34(3, cfg.rgb_feature_dim, cfg.rgb_width, **common)
         self.mask_extractor = PyramidResNet34(1, cfg.mask_feature_dim, cfg.mask_width, **common)
-        self.pointnet = PointNet(cfg.pointnet_dims)
+        self.pointnet = PointNet(cfg.pointnet_dims, cfg.center_points)
         dims = (cfg.rgb_feature_dim, cfg.mask_feature_dim, self.pointnet.out_dim)
         if cfg.fusion == "pyramid":
             self.fusion: nn.Module = PyramidFusion(*dims, cfg.fusion_channels, cfg.fusion_levels, cfg.global_dims,
@@ -162,6 +162,9 @@ class MPF6D(nn.Module):
             zero_init_residual(self)
         self.register_buffer("rgb_mean", torch.tensor(cfg.rgb_mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("rgb_std", torch.tensor(cfg.rgb_std).view(1, 3, 1, 1), persistent=False)
+        bias = torch.zeros(1, num_classes + 1, 1, 1)
+        bias[0, 0] = cfg.seg_background_logit_bias or 0.0
+        self.register_buffer("label_bias", bias, persistent=False)
 
     def build_pose_net(self) -> nn.Module:
         """The pose branch (overridden by the DenseFusion baseline)."""
@@ -179,6 +182,17 @@ class MPF6D(nn.Module):
         """
         x = downsample_frame(rgb, self.cfg.seg_input_downsample)
         return self.segmentation.logits(self.normalize(x))
+
+    def label_logits(self, seg_logits: Tensor) -> Tensor:
+        """Logits ``(B, C + 1, h, w)`` with ``cfg.seg_background_logit_bias`` added to the background's:
+        what labels are taken from (masks, detection, mIoU), never the loss."""
+        if not self.cfg.seg_background_logit_bias:
+            return seg_logits
+        return seg_logits + self.label_bias.to(seg_logits.dtype)
+
+    def labels(self, seg_logits: Tensor) -> Tensor:
+        """Label maps ``(B, h, w)`` int64 of raw logits (the background bias applied)."""
+        return segmentation_labels(self.label_logits(seg_logits))
 
     # ------------------------------------------------------------------ training / evaluation entry point
     def forward(self, rgb: Tensor, depth: Tensor, K: Tensor, inst_frame: Tensor, inst_class: Tensor,
@@ -225,7 +239,7 @@ class MPF6D(nn.Module):
     def predict_masks(self, seg_logits: Tensor, inst_frame: Tensor, inst_class: Tensor) -> ProcessedMasks:
         """Post-processed predicted masks ``(I, h, w)`` of the given (frame, class) pairs."""
         with torch.no_grad():
-            label = segmentation_labels(seg_logits)
+            label = self.labels(seg_logits)
             return self.mask_postprocess(label[inst_frame] == inst_class[:, None, None], self.cfg.seg_input_downsample)
 
     def crop_windows(self, boxes: Tensor, image_size: tuple[int, int]) -> Tensor:
@@ -240,7 +254,7 @@ class MPF6D(nn.Module):
                        cloud_shift: Tensor | None = None) -> MPF6DOutput:
         """Crops, pose branch, best point and refiner for I instances with known masks (see ``forward``)."""
         cfg = self.cfg
-        I, N, dev = inst_frame.shape[0], cfg.num_points, rgb.device
+        I, N = inst_frame.shape[0], cfg.num_points
         windows = self.crop_windows(boxes, (rgb.shape[-2], rgb.shape[-1]))
         crops = crop_objects(rgb, depth, K, masks, mask_stride, inst_frame, windows, cfg.crop_size, N, cfg.mask_rgb,
                              generator)
@@ -254,9 +268,7 @@ class MPF6D(nn.Module):
         quat, offset, conf, emb = self.pose_net(self.normalize(crops.rgb), crops.mask, points, crops.choose,
                                                 inst_class)
         trans = points + offset
-        best = conf.argmax(dim=1)
-        ar = torch.arange(I, device=dev)
-        R, t = quaternion_to_matrix(quat[ar, best]), trans[ar, best]
+        R, t, _ = select_pose(quat, trans, conf, cfg.translation_vote)
         refined = []
         emb = emb.detach()  # DenseFusion feeds the refiner a detached embedding
         Rk, tk = R, t
@@ -298,7 +310,7 @@ class MPF6D(nn.Module):
         B, _, H, W = rgb.shape
         C, s = self.num_classes, self.cfg.seg_input_downsample
         seg_logits = self.segment(rgb)
-        label = segmentation_labels(seg_logits)
+        label = self.labels(seg_logits)
         counts = torch.zeros(B, C + 1, device=rgb.device).scatter_add_(
             1, label.view(B, -1), torch.ones(1, device=rgb.device).expand(B, label[0].numel()))
         frame_class = torch.nonzero(counts[:, 1:] * (s * s) >= self.cfg.mask_min_pixels)
@@ -342,11 +354,3 @@ def upsample_masks(masks: Tensor, stride: int, size: tuple[int, int]) -> Tensor:
     up = F.interpolate(masks[:, None].to(torch.uint8), scale_factor=stride, mode="nearest")[:, 0]
     return up[:, : size[0], : size[1]].bool()
 
-
-def build_model(cfg: ModelConfig, num_classes: int) -> MPF6D:
-    """The network of ``cfg.architecture``: :class:`MPF6D` or the DenseFusion baseline."""
-    if cfg.architecture == "densefusion":
-        from mpf6d.models.densefusion import DenseFusion  # densefusion.py subclasses MPF6D
-
-        return DenseFusion(cfg, num_classes)
-    return MPF6D(cfg, num_classes)

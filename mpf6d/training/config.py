@@ -44,6 +44,9 @@ class TrainConfig:
     p the share of the run done: steps / the run's total steps, or the share of max_minutes elapsed
     when that comes first."""
     lr_poly_power: float = 0.9
+    pose_lr_scale: float = 1.0
+    """The pose branch and refiner train at ``pose_lr_scale`` × the segmentation's learning rate (two
+    Adam parameter groups; 1: one rate for the whole network, as the paper)."""
     lr_warmup_steps: int = 0
     """Linear learning-rate warm-up from lr / warmup_steps over this many first steps (0: none)."""
     grad_clip_norm: float | None = None

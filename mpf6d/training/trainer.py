@@ -44,7 +44,7 @@ from mpf6d.training.distributed import (
     teardown_distributed,
 )
 from mpf6d.models.mask_postprocess import mask_boxes
-from mpf6d.models.mpf6d import segmentation_labels, upsample_masks
+from mpf6d.models.mpf6d import upsample_masks
 from mpf6d.training.losses import (
     ObjectTable,
     add_distance,
@@ -132,6 +132,16 @@ def _describe(ds) -> str:
     return f"{ds.path} (split '{ds.split}')"
 
 
+def _with_defaults(config: dict) -> dict:
+    """A checkpoint's config with the fields added to the configs since it was written at their defaults
+    (which keep the old behaviour), so that resuming an older run does not see them as changes; as
+    written when it no longer parses."""
+    try:
+        return config_to_dict(config_from_dict(config, "the run's config"))
+    except ConfigError:
+        return config
+
+
 def plan_run(config: ExperimentConfig, data: str | Path, out: str | Path, *, split: str | None = "train",
              val_data: str | Path | None = None, val_split: str | None = None, resume: bool = False,
              init: str | Path | None = None) -> RunPlan:
@@ -207,12 +217,13 @@ def plan_run(config: ExperimentConfig, data: str | Path, out: str | Path, *, spl
     resolved = config_from_dict({**config_to_dict(config), "objects": obj_ids}, "resolved config")
 
     if ckpt is not None:
-        diffs = config_mismatch(ckpt.config, config_to_dict(resolved), ignore=RESUME_MUTABLE)
+        diffs = config_mismatch(_with_defaults(ckpt.config), config_to_dict(resolved), ignore=RESUME_MUTABLE)
         if diffs:
             shown = "; ".join(diffs[:4]) + (f"; and {len(diffs) - 4} more" if len(diffs) > 4 else "")
             raise ConfigError(f"--resume with a different config than the run's (run -> now): {shown}", last)
-        if ckpt.train_state is None:
-            raise ConfigError("checkpoint has no training state to resume from", last)
+        if ckpt.train_state is None or "optimizer" not in ckpt.train_state:
+            raise ConfigError("checkpoint has no training state to resume from (a weights-only copy? start a new "
+                              "run from it with --init)", last)
     return RunPlan(resolved, train_ds, train_indices, val_ds, val_indices, val_source, run_dir, ckpt, init_path)
 
 
@@ -306,6 +317,8 @@ class Trainer:
             raise ConfigError(f"train.optimizer must be adam or sgd, got '{t.optimizer}'")
         if t.lr_schedule not in LR_SCHEDULES:
             raise ConfigError(f"train.lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got '{t.lr_schedule}'")
+        if not t.pose_lr_scale > 0:
+            raise ConfigError(f"train.pose_lr_scale must be > 0 (1: one rate for the whole network), got {t.pose_lr_scale}")
         self.obj_ids = list(self.cfg.objects)
         self.device = ctx.device
         self.collate = collate_frames
@@ -362,7 +375,11 @@ class Trainer:
 
     # -- set-up
     def _make_optimizer(self) -> torch.optim.Optimizer:
-        params = [p for p in self.module.parameters() if p.requires_grad]
+        params: list = [p for p in self.module.parameters() if p.requires_grad]
+        if self.tcfg.pose_lr_scale != 1.0:  # segmentation at lr, the rest (pose branch, refiner) scaled
+            seg = {id(p) for p in self.module.segmentation.parameters()}
+            params = [{"params": [p for p in params if id(p) in seg], "lr_scale": 1.0},
+                      {"params": [p for p in params if id(p) not in seg], "lr_scale": self.tcfg.pose_lr_scale}]
         if self.tcfg.optimizer == "sgd":
             return torch.optim.SGD(params, lr=self.tcfg.lr, weight_decay=self.tcfg.weight_decay)
         return torch.optim.Adam(params, lr=self.tcfg.lr, weight_decay=self.tcfg.weight_decay)
@@ -428,7 +445,7 @@ class Trainer:
     def _apply_lr(self) -> None:
         lr = self.lr * self.lr_factor()
         for g in self.optimizer.param_groups:
-            g["lr"] = lr
+            g["lr"] = lr * g.get("lr_scale", 1.0)
 
     def _out_of_time(self) -> bool:
         return self.tcfg.max_minutes is not None and self.elapsed_s() >= 60.0 * self.tcfg.max_minutes
@@ -542,17 +559,22 @@ class Trainer:
 
     # -- validation
     def _pose_stats(self, out, batch, refined: bool) -> torch.Tensor:
-        """Per-class sums ``(C+1, 4)`` (n, n_found, distance sum in m, n_ok) of one validation forward."""
+        """Per-class sums ``(C+1, 6)`` of one validation forward: n, n_found, ADD(-S) sum (m), n_ok, and
+        the two halves of the error: translation error ‖t̂ − t‖ sum (m) and the ADD(-S) of (R̂, t) —
+        the estimated rotation at the true translation — sum (m)."""
         t, cls = self.tcfg, batch.inst_class
         R, tt = out.refined[-1] if (refined and out.refined) else (out.R, out.t)
         x = self.table.sample_points(cls, max(t.num_model_points, VAL_MODEL_POINTS), None)
-        d = add_distance(R.float(), tt.float(), batch.inst_R, batch.inst_t, x, self.table.symmetric[cls],
-                         t.nn_chunk_elements).double()
+        sym = self.table.symmetric[cls]
+        d = add_distance(R.float(), tt.float(), batch.inst_R, batch.inst_t, x, sym, t.nn_chunk_elements).double()
+        d_rot = add_distance(R.float(), batch.inst_t, batch.inst_R, batch.inst_t, x, sym, t.nn_chunk_elements).double()
+        d_t = (tt.float() - batch.inst_t).norm(dim=-1).double()
         found = out.valid & torch.isfinite(d)
         ok = found & (d < t.accuracy_threshold * self.table.diameter[cls].double())
-        upd = torch.stack([torch.ones_like(d), found.double(), torch.where(found, d, 0.0), ok.double()], 1)
+        upd = torch.stack([torch.ones_like(d), found.double(), torch.where(found, d, 0.0), ok.double(),
+                           torch.where(found, d_t, 0.0), torch.where(found, d_rot, 0.0)], 1)
         C1 = len(self.obj_ids) + 1
-        return torch.zeros(C1, 4, dtype=torch.float64, device=self.device).index_add_(0, cls, upd)
+        return torch.zeros(C1, 6, dtype=torch.float64, device=self.device).index_add_(0, cls, upd)
 
     @torch.no_grad()
     def validate(self) -> dict[str, float]:
@@ -566,6 +588,9 @@ class Trainer:
         * ``val/found``: share of instances whose predicted mask (the argmax of its class, before
           post-processing) has IoU ≥ 0.5 with the visible GT mask; ``val/lost_pred``: instances the
           predicted masks lose (no component);
+        * ``val/terr_gt`` / ``val/terr_pred``: mean translation error ‖t̂ − t‖ in m, and ``val/radd_gt`` /
+          ``val/radd_pred``: mean ADD(-S) in m of the estimated rotation at the true translation (which
+          half of the pose the error comes from);
         * ``val/acc``, ``val/add_mean``, ``val/lost``: those of the masks training uses now (GT during the
           warm-up), which drive `best`, the warm-up and the margins;
         * ``val/seg_loss`` (the training cross-entropy), ``val/miou`` (object classes), per object
@@ -575,7 +600,7 @@ class Trainer:
         model.eval()
         C1 = len(self.obj_ids) + 1
         t = self.tcfg
-        stats = {k: torch.zeros(C1, 4, dtype=torch.float64, device=self.device) for k in ("gt", "pred")}
+        stats = {k: torch.zeros(C1, 6, dtype=torch.float64, device=self.device) for k in ("gt", "pred")}
         found_iou = torch.zeros(2, dtype=torch.float64, device=self.device)  # n IoU ≥ 0.5, n
         confusion = torch.zeros(C1, C1, dtype=torch.int64, device=self.device)
         seg = torch.zeros(2, dtype=torch.float64, device=self.device)  # loss sum over frames, frames
@@ -592,7 +617,7 @@ class Trainer:
                 seg[0] += float(segmentation_loss(seg_logits, batch.label, t.seg_loss_full_resolution,
                                                   t.seg_background_weight)) * B
                 seg[1] += B
-                confusion += segmentation_confusion(seg_logits, batch.label)
+                confusion += segmentation_confusion(model.label_logits(seg_logits), batch.label)
                 cls, fr = batch.inst_class, batch.inst_frame
                 if len(cls) == 0:
                     continue
@@ -606,7 +631,7 @@ class Trainer:
                     out = model.estimate_poses(seg_logits, *args, masks, stride, boxes, found, iters, gen)
                     stats[key] += self._pose_stats(out, batch, self.refining)
                 # found: the raw predicted mask of the instance's class vs its visible GT mask
-                raw = segmentation_labels(seg_logits)[fr] == cls[:, None, None]
+                raw = model.labels(seg_logits)[fr] == cls[:, None, None]
                 raw = upsample_masks(raw, self.cfg.model.seg_input_downsample, tuple(gt_masks.shape[-2:]))
                 inter = (raw & gt_masks).flatten(1).sum(1).double()
                 union = (raw | gt_masks).flatten(1).sum(1).double().clamp_min(1)
@@ -631,6 +656,9 @@ class Trainer:
             per_mode[key] = (n, found, dsum, ok)
             m[f"val/acc_{key}"] = float(ok.sum() / n.sum()) if n.sum() > 0 else 0.0
             m[f"val/add_{key}"] = float(dsum.sum() / found.sum()) if found.sum() > 0 else math.inf
+            # where the error is: translation alone (m), and the rotation alone (ADD(-S) at the true t, m)
+            m[f"val/terr_{key}"] = float(s_[:, 4].sum() / found.sum()) if found.sum() > 0 else math.inf
+            m[f"val/radd_{key}"] = float(s_[:, 5].sum() / found.sum()) if found.sum() > 0 else math.inf
             m[f"val/lost_{key}"] = float(n.sum() - found.sum())
         mode = "gt" if self.warmup.use_gt_masks else "pred"
         n, found, dsum, ok = per_mode[mode]
@@ -877,6 +905,8 @@ class Trainer:
         scalars = {f"train/{k}": float(vals[i]) / W for i, k in enumerate(keys)}
         wait, total = float(vals[-2]), float(vals[-1])
         scalars["train/lr"] = float(self.optimizer.param_groups[0]["lr"])  # what the last step used
+        if len(self.optimizer.param_groups) > 1:
+            scalars["train/lr_pose"] = float(self.optimizer.param_groups[1]["lr"])
         scalars["train/w"] = self.w
         scalars["perf/samples_per_s"] = window["samples"] / max(total / W, 1e-9)
         scalars["perf/instances_per_s"] = window["instances"] / max(total / W, 1e-9)
