@@ -44,7 +44,7 @@ class MPF6DOutput:
         conf: ``(I, N)`` confidences in (0, 1).
         valid: ``(I,)`` bool; False when the mask was not found / empty or no pixel had depth.
         R: ``(I, 3, 3)``, t: ``(I, 3)`` the instance's pose from the hypotheses (``heads.select_pose``: the
-            most confident point's rotation, its translation or the confidence-weighted mean).
+            most confident point's rotation; its translation, the confidence-weighted mean or the median).
         refined: one (R ``(I, 3, 3)``, t ``(I, 3)``) per refiner iteration (input pose detached).
         choose: ``(I, N)`` crop cells of the points; pixels: ``(I, N, 2)`` their (u, v).
         windows: ``(I, 4)`` crop windows (x0, y0, x1, y1), pixel-edge coordinates.
@@ -236,10 +236,13 @@ class MPF6D(nn.Module):
         return self.estimate_poses(seg_logits, rgb, depth, K, inst_frame, inst_class, masks, stride, boxes, found,
                                    refine_iters, generator, cloud_shift)
 
-    def predict_masks(self, seg_logits: Tensor, inst_frame: Tensor, inst_class: Tensor) -> ProcessedMasks:
-        """Post-processed predicted masks ``(I, h, w)`` of the given (frame, class) pairs."""
+    def predict_masks(self, seg_logits: Tensor, inst_frame: Tensor, inst_class: Tensor,
+                      label: Tensor | None = None) -> ProcessedMasks:
+        """Post-processed predicted masks ``(I, h, w)`` of the given (frame, class) pairs (``label``: the
+        frames' :meth:`labels` when the caller has them already)."""
         with torch.no_grad():
-            label = self.labels(seg_logits)
+            if label is None:
+                label = self.labels(seg_logits)
             return self.mask_postprocess(label[inst_frame] == inst_class[:, None, None], self.cfg.seg_input_downsample)
 
     def crop_windows(self, boxes: Tensor, image_size: tuple[int, int]) -> Tensor:

@@ -623,7 +623,8 @@ class Trainer:
                     continue
                 gt_masks = batch.inst_mask.bool()
                 gt_boxes, gt_found = mask_boxes(gt_masks)
-                pred = model.predict_masks(seg_logits, fr, cls)
+                label = model.labels(seg_logits)  # once, for the masks and the found rate
+                pred = model.predict_masks(seg_logits, fr, cls, label)
                 args = (batch.rgb, batch.depth, batch.K, fr, cls)
                 for key, (masks, stride, boxes, found) in {
                         "gt": (gt_masks, 1, gt_boxes, gt_found),
@@ -631,7 +632,7 @@ class Trainer:
                     out = model.estimate_poses(seg_logits, *args, masks, stride, boxes, found, iters, gen)
                     stats[key] += self._pose_stats(out, batch, self.refining)
                 # found: the raw predicted mask of the instance's class vs its visible GT mask
-                raw = model.labels(seg_logits)[fr] == cls[:, None, None]
+                raw = label[fr] == cls[:, None, None]
                 raw = upsample_masks(raw, self.cfg.model.seg_input_downsample, tuple(gt_masks.shape[-2:]))
                 inter = (raw & gt_masks).flatten(1).sum(1).double()
                 union = (raw | gt_masks).flatten(1).sum(1).double().clamp_min(1)
