@@ -140,3 +140,46 @@ def test_make_loader_with_workers_matches_in_process(bop):
     got = next(iter(make_loader(tds, 2, False, 2, seed=0, pin_memory=False)))
     torch.testing.assert_close(got.rgb, ref.rgb)
     assert torch.equal(got.inst_mask, ref.inst_mask) and got.index.tolist() == [0, 1]
+
+
+def test_sensor_noise_has_the_documented_strength_and_keeps_missing_depth_missing():
+    from mpf6d.data.augment import SensorNoise
+
+    rng = np.random.default_rng(0)
+    depth = np.full((200, 200), 1.0, np.float32)
+    depth[:50] = 0.0  # missing
+    rgb = np.full((200, 200, 3), 128, np.uint8)
+    noise = SensorNoise(rgb_std_max=10.0, depth_z2_max=0.004, depth_dropout_max=0.2)
+    stds, drops = [], []
+    for _ in range(200):
+        d = noise.depth(depth, rng)
+        assert (d[:50] == 0).all() and (d >= 0).all()
+        valid = d[50:] > 0
+        drops.append(1 - valid.mean())
+        stds.append(float(d[50:][valid].std()))
+        assert noise.rgb(rgb, rng).dtype == np.uint8
+    # std uniform in [0, 0.004 · 1²] m, dropout uniform in [0, 0.2]: means 2 mm and 0.1
+    assert np.mean(stds) == pytest.approx(0.002, rel=0.1) and max(stds) < 0.0042
+    assert np.mean(drops) == pytest.approx(0.1, abs=0.015) and max(drops) < 0.21
+    rgb_stds = [float(noise.rgb(rgb, rng).astype(np.float32).std()) for _ in range(200)]
+    assert np.mean(rgb_stds) == pytest.approx(5.0, rel=0.1)
+    off = SensorNoise()
+    assert not off.enabled
+    state = rng.bit_generator.state
+    assert off.rgb(rgb, rng) is not rgb and (off.depth(depth, rng) == depth).all()
+    assert rng.bit_generator.state == state  # off draws nothing: old runs keep their augmentation stream
+    with pytest.raises(ValueError):
+        SensorNoise(blur_prob=2.0)
+
+
+def test_sensor_noise_in_the_training_frames(bop):
+    from mpf6d.data.augment import SensorNoise
+
+    ds, _ = bop
+    plain = TrainingDataset(ds, [1, 2], augment=True, synthetic=False, jitter=None)[0]
+    noisy = TrainingDataset(ds, [1, 2], augment=True, synthetic=False, jitter=None,
+                            sensor_noise=SensorNoise(rgb_std_max=8.0, depth_z2_max=0.003))[0]
+    valid = plain["depth"] > 0
+    assert (noisy["depth"][~valid] == 0).all()
+    assert 0 < float((noisy["depth"] - plain["depth"])[valid].abs().mean()) < 0.01  # m
+    assert float((noisy["rgb"] - plain["rgb"]).abs().mean()) > 0

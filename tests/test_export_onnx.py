@@ -9,11 +9,13 @@ import pytest
 
 from inference_data import calibrated_model, model_config_dict, one_torch_thread, synth_dataset, tiny_model_config  # noqa: F401
 from inference_data import trained_checkpoint
+from mpf6d.checkpoint import load_checkpoint
 from mpf6d.cli.main import main
 from mpf6d.data import open_dataset
 from mpf6d.errors import Mpf6dError
 from mpf6d.inference import Estimator
 from mpf6d.inference.export import export_onnx, read_manifest
+from mpf6d.inference.network import refiner_trained
 from mpf6d.inference.predict import read_poses_json
 
 
@@ -65,6 +67,18 @@ def test_export_matches_pytorch_and_onnxruntime_predicts_the_same_poses(tmp_path
         Estimator.from_checkpoint(ckpt, backend="onnxruntime", onnx=tmp_path / "other.json")
     with pytest.raises(Mpf6dError, match="ONNX manifest not found"):
         Estimator.from_onnx(tmp_path / "missing.json")
+
+    # the manifest says whether the refiner was trained, and the ONNX path then refines as the checkpoint's
+    assert manifest["refiner_trained"] == refiner_trained(load_checkpoint(ckpt))
+    assert ort_est.refine_iters == torch_est.refine_iters
+    doc = json.loads((tmp_path / "model.json").read_text())
+    doc["refiner_trained"] = False
+    (tmp_path / "untrained.json").write_text(json.dumps(doc))
+    assert Estimator.from_onnx(tmp_path / "untrained.json").refine_iters == 0
+    assert Estimator.from_onnx(tmp_path / "untrained.json", refine_iters=2).refine_iters == 2
+    del doc["refiner_trained"]  # a bundle exported before the field: refined as configured
+    (tmp_path / "older.json").write_text(json.dumps(doc))
+    assert Estimator.from_onnx(tmp_path / "older.json").refine_iters == doc["config"]["model"]["refine_iters_eval"]
 
 
 @pytest.mark.slow

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from mpf6d.cli.main import main
+from mpf6d.errors import DataError
 from mpf6d.render.config import Camera, DepthNoise, SynthConfig
 from mpf6d.render.synth import synthesize
 
@@ -282,3 +283,43 @@ def test_linemod_meshes(tmp_path):
         assert info[k]["symmetries_discrete"] == src[k]["symmetries_discrete"]
     assert abs(info["1"]["diameter"] - src["1"]["diameter"]) < 1e-3  # mm, recomputed
     assert _check_ground_truth(out) >= 4
+
+
+def test_photographs_as_backgrounds(tmp_path):
+    """``--backgrounds skimage``: scikit-image's bundled photographs texture the table and what lies past
+    it; with ``--photo-share 0.5`` some backgrounds stay procedural; a dataset without images keeps the
+    identity it had before the share existed."""
+    from mpf6d.render.backgrounds import SKIMAGE_PHOTOS, BackgroundSource
+
+    photos = BackgroundSource("skimage", seed=0, size=64)
+    assert len(photos.files) == len(SKIMAGE_PHOTOS)  # all bundled, nothing downloaded
+    rng = np.random.default_rng(0)
+    assert all(photos.sample(rng).shape == (64, 64, 3) for _ in range(5))
+    # a 50 % share: the draws split between photographs and the procedural bank
+    mixed = BackgroundSource("skimage", seed=0, size=64, photo_share=0.5)
+    rng = np.random.default_rng(1)
+    for _ in range(40):
+        mixed.sample(rng)
+    assert 0 < len(mixed._photos) and 0 < len(mixed._bank)
+    with pytest.raises(Exception, match="probability"):
+        BackgroundSource("skimage", photo_share=1.5)
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "broken.png").write_bytes(b"not a png")
+    with pytest.raises(DataError, match="cannot read background image"):
+        BackgroundSource(tmp_path / "bad").sample(np.random.default_rng(0))
+    assert "background_photo_share" not in _small_cfg().identity()
+    assert _small_cfg(backgrounds="skimage", background_photo_share=0.5).identity()["background_photo_share"] == 0.5
+
+    # frames rendered with photographs differ from procedural ones only in the pixels the objects leave
+    out_p, out_t = tmp_path / "photo", tmp_path / "tex"
+    synthesize("default", out_p, _small_cfg(train_frames=2, test_frames=0, backgrounds="skimage"), workers=1,
+               progress=False)
+    synthesize("default", out_t, _small_cfg(train_frames=2, test_frames=0), workers=1, progress=False)
+    for im in range(2):
+        a = _read(out_p / "train" / "000000" / "rgb" / f"{im:06d}.png")
+        b = _read(out_t / "train" / "000000" / "rgb" / f"{im:06d}.png")
+        assert (a != b).any(axis=-1).mean() > 0.3  # the background changed
+        gt_p = json.loads((out_p / "train" / "000000" / "scene_gt.json").read_text())
+        gt_t = json.loads((out_t / "train" / "000000" / "scene_gt.json").read_text())
+        assert gt_p == gt_t  # the same scenes: the share draws nothing when it is 1
+    assert "astronaut.png" in (out_p / "mpf6d_synth.json").read_text()  # the photographs are in the identity

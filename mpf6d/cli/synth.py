@@ -29,7 +29,12 @@ def register(subparsers) -> None:
                         "rotations in free space with a backdrop")
     p.add_argument("--units", choices=("auto", "mm", "m"), default="auto",
                    help="mesh units (default auto: from models_info.json or the mesh size, with a warning)")
-    p.add_argument("--backgrounds", default=None, help="folder of background images (default: procedural textures)")
+    p.add_argument("--backgrounds", default=None,
+                   help="folder of background images, or 'skimage' for the photographs bundled with scikit-image "
+                        "(default: procedural textures)")
+    p.add_argument("--photo-share", type=float, default=1.0,
+                   help="with --backgrounds: probability that a background is a photograph rather than a "
+                        "procedural texture (default 1)")
     p.add_argument("--depth-noise", default="kinect",
                    help="none, kinect (default: sigma 0.5 mm + 1.5 mm·z², disparity quantisation, edge dropout) or "
                         "a number: the z² noise coefficient in 1/m")
@@ -58,6 +63,7 @@ def config_from_args(args: argparse.Namespace) -> SynthConfig:
         elevation=parse_range(elevation, float, "--elevation"), layout=args.layout,
         occluder_prob=args.occluders, depth_noise=DepthNoise.parse(args.depth_noise, args.dark_dropout, args.specular_dropout),
         depth_scale=args.depth_scale, frames_per_scene=args.frames_per_scene, backgrounds=args.backgrounds,
+        background_photo_share=args.photo_share,
         png_compression=args.png_compression)
 
 

@@ -14,7 +14,7 @@ model:
   seg_aspp_channels: 32
   seg_aspp_rates: [2, 4, 6]
   mask_median_kernel: 3
-  mask_dilate_kernel: 3
+  mask_dilate_kernel: 1     # on the 2x-pooled grid 3 adds a 2-px rim of background: ADD(-S) from predicted masks 8.9 -> 13.8 % (epoch 2), 60.8 -> 63.8 % (epoch 20) on validation
   mask_min_pixels: 50
   crop_size: 48
   crop_margin: 0.0

@@ -1,4 +1,4 @@
-"""Image augmentations of training frames: colour jitter, procedural backgrounds and occluders.
+"""Image augmentations of training frames: colour jitter, sensor noise, procedural backgrounds and occluders.
 
 All work on numpy ``(H, W, 3)`` uint8 RGB images with an explicit ``numpy.random.Generator`` so a
 worker's stream is reproducible from its seed. Translation noise is not here: training applies it to
@@ -51,6 +51,60 @@ class ColorJitter:
                     hsv[..., 0] = ((np.arange(256) + shift) % 256).astype(np.uint8)[hsv[..., 0]]
                     img = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB_FULL)
         return img.copy() if img is rgb else img
+
+
+@dataclass
+class SensorNoise:
+    """Another camera's noise on top of the renderer's (domain randomisation, every frame): each frame
+    draws its own strength, so the network sees clean and noisy frames alike.
+
+    * RGB: Gaussian pixel noise of std uniform in ``[0, rgb_std_max]`` (0–255 scale), and with
+      probability ``blur_prob`` a Gaussian blur of sigma uniform in [0.5, 1.5] px (focus, motion,
+      another renderer's anti-aliasing);
+    * depth: Gaussian noise of std ``u · depth_z2_max · z²`` (metres, z in metres, u uniform in [0, 1];
+      Kinect-like sensors are ~0.0015–0.003 m⁻¹) on the valid pixels, and a share uniform in
+      ``[0, depth_dropout_max]`` of them dropped to 0 (missing depth).
+
+    With every field 0 it is off and draws nothing from the random stream.
+    """
+
+    rgb_std_max: float = 0.0
+    blur_prob: float = 0.0
+    depth_z2_max: float = 0.0
+    depth_dropout_max: float = 0.0
+
+    def __post_init__(self) -> None:
+        if min(self.rgb_std_max, self.depth_z2_max) < 0 or not (0 <= self.blur_prob <= 1
+                                                                 and 0 <= self.depth_dropout_max <= 1):
+            raise ValueError(f"SensorNoise: stds must be >= 0 and probabilities in [0, 1], got {self}")
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.rgb_std_max or self.blur_prob or self.depth_z2_max or self.depth_dropout_max)
+
+    def rgb(self, rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Noisy copy of ``rgb`` ``(H, W, 3)`` uint8."""
+        img = rgb
+        if self.blur_prob > 0 and rng.random() < self.blur_prob:
+            img = cv2.GaussianBlur(img, (0, 0), float(rng.uniform(0.5, 1.5)))
+        if self.rgb_std_max > 0:
+            std = float(rng.uniform(0.0, self.rgb_std_max))
+            noise = rng.standard_normal(img.shape, dtype=np.float32) * std
+            img = np.clip(img.astype(np.float32) + noise, 0, 255).astype(np.uint8)
+        return img.copy() if img is rgb else img
+
+    def depth(self, depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Noisy copy of ``depth`` ``(H, W)`` float32 metres (0 = missing stays missing)."""
+        out = depth
+        valid = depth > 0
+        if self.depth_z2_max > 0:
+            k = float(rng.uniform(0.0, self.depth_z2_max))
+            noise = rng.standard_normal(depth.shape, dtype=np.float32) * (k * depth * depth)
+            out = np.where(valid, np.maximum(depth + noise, 1e-3), 0.0).astype(np.float32)
+        if self.depth_dropout_max > 0:
+            drop = rng.random(depth.shape, dtype=np.float32) < rng.uniform(0.0, self.depth_dropout_max)
+            out = np.where(drop, 0.0, out).astype(np.float32)
+        return out.copy() if out is depth else out
 
 
 def _to_lut(values: np.ndarray) -> np.ndarray:

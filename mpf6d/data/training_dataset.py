@@ -5,7 +5,9 @@ Each item is a dict of tensors for one frame (see :meth:`TrainingDataset.__getit
 
 Augmentation (``augment=True``):
 
-* every frame: colour jitter (DenseFusion's 0.2, 0.2, 0.2, 0.05);
+* every frame: colour jitter (DenseFusion's 0.2, 0.2, 0.2, 0.05), then, when ``sensor_noise`` is
+  given, another camera's noise (:class:`mpf6d.data.augment.SensorNoise`: RGB noise and blur, depth noise
+  and dropout, each frame its own strength);
 * synthetic frames only (:meth:`PoseDataset.is_synthetic`, or ``synthetic=`` forced):
   *background pasting* — pixels outside every instance mask whose depth is 0 (the renderer's empty
   background) get a random procedural texture (or a random crop of one of ``background_images``);
@@ -31,7 +33,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, get_worker_info
 
-from mpf6d.data.augment import ColorJitter, procedural_texture, random_occluder
+from mpf6d.data.augment import ColorJitter, SensorNoise, procedural_texture, random_occluder
 from mpf6d.data.dataset import PoseDataset, mask_bbox
 from mpf6d.data.io import read_rgb
 from mpf6d.data.types import Frame
@@ -49,6 +51,7 @@ class TrainingDataset(Dataset):
         augment: apply the augmentations described in the module docstring.
         seed: seed of the augmentation stream when loading in the main process (workers: see module doc).
         jitter: the colour jitter (None = none).
+        sensor_noise: noise of another camera added after the jitter (None or all zeros = none).
         synthetic: force synthetic-frame augmentation on (True) or off (False) for every frame;
             None = ask ``pose_dataset.is_synthetic(i)``.
         occluder_prob: probability of pasting an occluder on a synthetic frame.
@@ -73,6 +76,7 @@ class TrainingDataset(Dataset):
         seed: int = 0,
         *,
         jitter: ColorJitter | None = ColorJitter(),
+        sensor_noise: SensorNoise | None = None,
         synthetic: bool | None = None,
         occluder_prob: float = 0.5,
         background_images: Sequence[str | Path] | None = None,
@@ -88,6 +92,7 @@ class TrainingDataset(Dataset):
         self.augment = augment
         self.seed = seed
         self.jitter = jitter
+        self.sensor_noise = sensor_noise if sensor_noise is not None and sensor_noise.enabled else None
         self.synthetic = synthetic
         self.occluder_prob = occluder_prob
         self.background_images = [Path(p) for p in background_images or []]
@@ -162,6 +167,9 @@ class TrainingDataset(Dataset):
                     self._paste_occluder(frame, rng)
             if self.jitter is not None:
                 frame.rgb = self.jitter(frame.rgb, rng)
+            if self.sensor_noise is not None:
+                frame.rgb = self.sensor_noise.rgb(frame.rgb, rng)
+                frame.depth = self.sensor_noise.depth(frame.depth, rng)
         return self._to_tensors(frame, index)
 
     def _frame(self, index: int) -> Frame:

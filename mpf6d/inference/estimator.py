@@ -226,7 +226,8 @@ class Estimator:
             tmp = tempfile.TemporaryDirectory(prefix="mpf6d-onnx-")
             log.info("exporting %s to ONNX for onnxruntime (run `mpf6d export` once to skip this)", ckpt.path)
             onnx = export_onnx(model, Path(tmp.name) / "model.onnx", config=ckpt.config, obj_ids=ckpt.obj_ids,
-                               objects=objects_for_manifest(ckpt.objects)).manifest
+                               objects=objects_for_manifest(ckpt.objects),
+                               refiner_trained=refiner_trained(ckpt)).manifest
         est = cls.from_onnx(onnx, device=device, refine_iters=refine_iters, threads=threads)
         if est.obj_ids != ckpt.obj_ids or est.model_config != mcfg:
             raise ConfigError(f"ONNX bundle {onnx} was not exported from this checkpoint (objects or model config "
@@ -246,6 +247,10 @@ class Estimator:
         objects = {int(o["obj_id"]): ObjectInfoLite(int(o["obj_id"]), str(o["name"]), float(o["diameter"]),
                                                     np.asarray(o["points"], np.float64).reshape(-1, 3),
                                                     bool(o.get("symmetric", False))) for o in doc["objects"]}
+        if refine_iters is None and not doc.get("refiner_trained", True):  # older bundles: as before
+            refine_iters = 0
+            log.info("%s: the refiner was never trained: 0 refiner iterations (pass refine_iters to force them)",
+                     doc["path"])
         dev = str(device or "cpu")
         backend = OnnxBackend(doc["files"], threads=threads, device=dev)
         return cls(backend, mcfg, doc["obj_ids"], objects, doc["config"], "cpu", refine_iters, source=str(doc["path"]))

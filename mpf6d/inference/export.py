@@ -27,7 +27,7 @@ from torch import Tensor, nn
 
 from mpf6d import __version__
 from mpf6d.errors import Mpf6dError
-from mpf6d.inference.network import load_network
+from mpf6d.inference.network import load_network, refiner_trained
 from mpf6d.inference.stages import NETWORK_STAGES, FeatureStage, HeadsStage, RefinerStage
 from mpf6d.models.config import ModelConfig
 
@@ -158,7 +158,7 @@ def _max_abs(a: list[Tensor] | tuple[Tensor, ...]) -> float:
 
 def export_onnx(model: nn.Module, out: str | Path, *, config: dict, obj_ids: list[int], objects: list[dict],
                 image_size: tuple[int, int] | None = None, tolerance: float = DEFAULT_TOLERANCE,
-                exporter: str = "auto") -> ExportResult:
+                exporter: str = "auto", refiner_trained: bool = True) -> ExportResult:
     """Export the four network stages of ``model`` to ONNX, check them against PyTorch, write the manifest.
 
     Args:
@@ -175,6 +175,9 @@ def export_onnx(model: nn.Module, out: str | Path, *, config: dict, obj_ids: lis
             per graph on 2 CPU cores), or ``"auto"``: TorchScript, and dynamo for a graph TorchScript
             cannot export (DenseFusion's pyramid pooling to bins that do not divide the feature map).
             All are checked against PyTorch the same way.
+        refiner_trained: whether the refiner was ever trained (:func:`mpf6d.inference.network.refiner_trained`);
+            stored in the manifest so that ``Estimator.from_onnx`` runs 0 refiner iterations for an
+            untrained one, as the checkpoint path does.
     """
     if exporter not in EXPORTERS:
         raise Mpf6dError(f"unknown exporter '{exporter}' (known: {', '.join(EXPORTERS)})")
@@ -216,6 +219,7 @@ def export_onnx(model: nn.Module, out: str | Path, *, config: dict, obj_ids: lis
         "config": config,
         "obj_ids": [int(o) for o in obj_ids],
         "objects": objects,
+        "refiner_trained": bool(refiner_trained),
         "stages": {s: p.name for s, p in files.items()},
         "feature_outputs": len(features),
         "max_abs_diff": diffs,
@@ -299,4 +303,5 @@ def export_checkpoint(path: str | Path, out: str | Path, *, exporter: str = "aut
     objects and versions, so ``Estimator.from_onnx(manifest)`` needs nothing else."""
     model, ckpt = load_network(path)
     return export_onnx(model, out, config=ckpt.config, obj_ids=ckpt.obj_ids, objects=objects_for_manifest(ckpt.objects),
-                       image_size=image_size, tolerance=tolerance, exporter=exporter)
+                       image_size=image_size, tolerance=tolerance, exporter=exporter,
+                       refiner_trained=refiner_trained(ckpt))

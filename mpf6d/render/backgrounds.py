@@ -1,7 +1,13 @@
-"""Backgrounds: procedural textures (the default) or images from a folder.
+"""Backgrounds: procedural textures (the default), images from a folder, or real photographs.
 
 A background is used twice per frame: as the texture of the table or backdrop plane, and behind it
 where the camera sees past the plane. All images are RGB uint8 ``(size, size, 3)``.
+
+Real photographs as backgrounds are the domain randomisation that lets a network trained on rendered
+frames hold on camera frames. :data:`SKIMAGE_PHOTOS` names the photographs that scikit-image ships inside
+its wheel (``skimage/data``, no download): ``--backgrounds skimage`` uses them. With ``photo_share`` < 1
+each background is a photograph with that probability and a procedural texture otherwise, so that the
+network sees both kinds of surface.
 """
 from __future__ import annotations
 
@@ -13,6 +19,25 @@ import numpy as np
 from mpf6d.errors import DataError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+SKIMAGE = "skimage"  # the --backgrounds value that names scikit-image's photographs
+# Photographs and photographic textures in scikit-image's wheel (colour and grey; no logos, drawings,
+# binary silhouettes or synthetic test patterns, which the procedural textures already cover).
+SKIMAGE_PHOTOS = ("astronaut.png", "brick.png", "camera.png", "chelsea.png", "clock_motion.png", "coffee.png",
+                  "coins.png", "grass.png", "gravel.png", "hubble_deep_field.jpg", "ihc.png", "moon.png",
+                  "motorcycle_left.png", "motorcycle_right.png", "page.png", "retina.jpg", "rocket.jpg", "text.png")
+
+
+def skimage_photos() -> list[Path]:
+    """The files of :data:`SKIMAGE_PHOTOS` in the installed scikit-image (DataError when it is missing)."""
+    try:
+        import skimage.data
+    except ImportError as e:
+        raise DataError("--backgrounds skimage needs scikit-image (pip install scikit-image)") from e
+    root = Path(skimage.data.__file__).parent
+    files = [root / name for name in SKIMAGE_PHOTOS if (root / name).is_file()]
+    if not files:
+        raise DataError("scikit-image's bundled photographs are missing from its data folder", root)
+    return files
 
 
 def _palette(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -85,23 +110,31 @@ def _vary(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 class BackgroundSource:
-    """Backgrounds for frames: procedural, or random crops of the images of a folder.
+    """Backgrounds for frames: procedural, or random crops of images (a folder, or scikit-image's photos).
 
     Procedural textures cost tens of milliseconds each, so a bank of ``bank_size`` textures is built
     lazily (texture k from the seed (seed, k), so any process builds the same one) and each frame draws
     a random variant of one of them.
 
     Args:
-        folder: a folder of images (png/jpg/bmp/tif), or None for procedural textures.
+        folder: a folder of images (png/jpg/bmp/tif), ``"skimage"`` for :data:`SKIMAGE_PHOTOS`, or None
+            for procedural textures.
         seed: seed of the procedural bank.
+        photo_share: with images, the probability that a background is one of them (else procedural).
     """
 
     def __init__(self, folder: str | Path | None = None, seed: int = 0, bank_size: int = 48,
-                 size: int = 512) -> None:
+                 size: int = 512, photo_share: float = 1.0) -> None:
         self.files: list[Path] = []
         self.seed, self.bank_size, self.size = seed, bank_size, size
+        if not 0.0 <= photo_share <= 1.0:
+            raise DataError(f"background photo share {photo_share}: a probability in [0, 1]")
+        self.photo_share = float(photo_share)
         self._bank: dict[int, np.ndarray] = {}
-        if folder is not None:
+        self._photos: dict[int, np.ndarray] = {}
+        if folder is not None and str(folder) == SKIMAGE:
+            self.files = skimage_photos()
+        elif folder is not None:
             folder = Path(folder)
             if not folder.is_dir():
                 raise DataError("background folder does not exist", folder)
@@ -113,25 +146,34 @@ class BackgroundSource:
         """Names and sizes of the images (part of the dataset identity)."""
         return [[str(p.name), p.stat().st_size] for p in self.files]
 
-    def _entry(self, k: int) -> np.ndarray:
+    def _texture(self, k: int) -> np.ndarray:
         if k not in self._bank:
-            if self.files:
-                img = cv2.imread(str(self.files[k]), cv2.IMREAD_COLOR)
-                if img is None:
-                    raise DataError("cannot read background image", self.files[k])
-                if len(self._bank) > 64:  # bound the memory of the image cache
-                    self._bank.pop(next(iter(self._bank)))
-                self._bank[k] = img[:, :, ::-1]
-            else:
-                rng = np.random.default_rng(np.random.SeedSequence([self.seed, 7, k]))
-                self._bank[k] = procedural_texture(rng, self.size)
+            rng = np.random.default_rng(np.random.SeedSequence([self.seed, 7, k]))
+            self._bank[k] = procedural_texture(rng, self.size)
         return self._bank[k]
+
+    def _photo(self, k: int) -> np.ndarray:
+        if k not in self._photos:
+            # Pillow (a dependency of matplotlib and scikit-image), not OpenCV: libpng warns on stderr about
+            # the ICC profiles of some photographs (skimage's page.png) in every render process
+            from PIL import Image
+
+            try:
+                with Image.open(self.files[k]) as im:
+                    img = np.asarray(im.convert("RGB"))  # grey and palette files become RGB
+            except (OSError, ValueError) as e:
+                raise DataError(f"cannot read background image ({e})", self.files[k]) from None
+            if len(self._photos) > 64:  # bound the memory of the image cache
+                self._photos.pop(next(iter(self._photos)))
+            self._photos[k] = np.ascontiguousarray(img)
+        return self._photos[k]
 
     def sample(self, rng: np.random.Generator) -> np.ndarray:
         """One background ``(size, size, 3)`` uint8 RGB."""
-        if not self.files:
-            return _vary(self._entry(int(rng.integers(self.bank_size))), rng)
-        img = self._entry(int(rng.integers(len(self.files))))
+        # photo_share == 1 draws nothing extra, so datasets rendered before the share existed stay the same
+        if not self.files or (self.photo_share < 1.0 and rng.random() >= self.photo_share):
+            return _vary(self._texture(int(rng.integers(self.bank_size))), rng)
+        img = self._photo(int(rng.integers(len(self.files))))
         h, w = img.shape[:2]
         side = max(1, int(min(h, w) * rng.uniform(0.5, 1.0)))
         y0, x0 = int(rng.integers(0, h - side + 1)), int(rng.integers(0, w - side + 1))

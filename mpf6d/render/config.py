@@ -122,7 +122,10 @@ class SynthConfig:
         depth_scale: BOP ``depth_scale`` of the written depth PNGs: mm per stored unit.
         rgb_noise: maximum std of the Gaussian pixel noise added to colours (0–255 scale).
         frames_per_scene: frames per BOP scene folder.
-        backgrounds: folder of background images, or None for procedural textures.
+        backgrounds: folder of background images, ``"skimage"`` (scikit-image's bundled photographs), or
+            None for procedural textures.
+        background_photo_share: with ``backgrounds``, the probability that a background is one of its
+            images rather than a procedural texture.
         png_compression: zlib level of the written PNGs (low is fast; the files are larger).
     """
 
@@ -141,6 +144,7 @@ class SynthConfig:
     rgb_noise: float = 3.0
     frames_per_scene: int = 1000
     backgrounds: str | None = None
+    background_photo_share: float = 1.0
     png_compression: int = 1
 
     def validate(self) -> None:
@@ -170,6 +174,8 @@ class SynthConfig:
             raise ConfigError(f"rgb_noise {self.rgb_noise}: must be >= 0")
         if self.depth_scale <= 0:
             raise ConfigError(f"--depth-scale {self.depth_scale}: must be > 0")
+        if not 0.0 <= self.background_photo_share <= 1.0:
+            raise ConfigError(f"--photo-share {self.background_photo_share}: a probability in [0, 1]")
         if self.frames_per_scene < 1:
             raise ConfigError(f"--frames-per-scene {self.frames_per_scene}: must be >= 1")
         if not 0 <= self.png_compression <= 9:
@@ -181,6 +187,8 @@ class SynthConfig:
         d.pop("train_frames")
         d.pop("test_frames")
         d.pop("png_compression")  # same pixels, other file sizes
+        if self.backgrounds is None:  # no images to share: datasets rendered before the field keep their identity
+            d.pop("background_photo_share")
         return d
 
 

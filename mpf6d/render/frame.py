@@ -130,7 +130,8 @@ class FrameRenderer:
         self.pool_geometry = [Geometry.of(m.vertices) for m in self.pool]
         self.backdrop = self.renderer.add_mesh(_backdrop_quad(), textured=True)
         self.backdrop_tex = self.renderer.add_texture(np.zeros((TEXTURE_SIZE, TEXTURE_SIZE, 3), np.uint8))
-        self.backgrounds = BackgroundSource(cfg.backgrounds, seed=cfg.seed, size=TEXTURE_SIZE)
+        self.backgrounds = BackgroundSource(cfg.backgrounds, seed=cfg.seed, size=TEXTURE_SIZE,
+                                            photo_share=cfg.background_photo_share)
         self.rgb_noise = NoiseField(cam.height, cam.width, 3, cfg.seed, as_bytes=True)
         self.depth_noise = NoiseField(cam.height, cam.width, 1, cfg.seed)
 

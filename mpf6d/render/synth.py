@@ -236,7 +236,7 @@ def synthesize(models: str | Path, out: str | Path, cfg: SynthConfig, units: str
     if units not in ("auto", "mm", "m"):
         raise ConfigError(f"--units {units!r}: expected auto, mm or m")
     model_set = load_models(models, units)
-    backgrounds = BackgroundSource(cfg.backgrounds, seed=cfg.seed)
+    backgrounds = BackgroundSource(cfg.backgrounds, seed=cfg.seed, photo_share=cfg.background_photo_share)
     out = Path(out)
     staged, digests = _stage_models(model_set)
     try:

@@ -130,6 +130,16 @@ class TrainConfig:
     # --- augmentation
     augment: bool = True
     """Dataset augmentation (colour jitter, background/occluder pasting for synthetic frames)."""
+    augment_rgb_noise: float = 0.0
+    """Another camera's RGB noise: each training frame gets Gaussian noise of std uniform in [0, this]
+    (0–255 scale; 0: off). Domain randomisation for models that must hold on real frames."""
+    augment_blur_prob: float = 0.0
+    """Probability of a Gaussian blur (sigma 0.5–1.5 px) of a training frame (0: off)."""
+    augment_depth_noise: float = 0.0
+    """Another sensor's depth noise: std u·this·z² (m, z in m, u uniform in [0, 1] per frame; Kinect-like
+    0.0015–0.003; 0: off), on top of whatever noise the data has."""
+    augment_depth_dropout: float = 0.0
+    """Drop a share uniform in [0, this] of a training frame's valid depth pixels (0: off)."""
     translation_noise: float = 0.03
     """Uniform translation noise ±this (metres, per axis) added to cloud and target (DenseFusion)."""
 

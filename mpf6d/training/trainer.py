@@ -32,6 +32,7 @@ from torch.utils.data import DataLoader
 
 from mpf6d.checkpoint import Checkpoint, ObjectInfo, config_mismatch, load_checkpoint, save_checkpoint
 from mpf6d.config import ExperimentConfig, config_from_dict, config_to_dict, save_config
+from mpf6d.data.augment import SensorNoise
 from mpf6d.data.batch import FrameBatch
 from mpf6d.data.loader import worker_context
 from mpf6d.errors import ConfigError, DataError, Mpf6dError
@@ -323,8 +324,12 @@ class Trainer:
         self.device = ctx.device
         self.collate = collate_frames
         # (plan_run has checked the objects of every frame used)
+        try:
+            noise = SensorNoise(t.augment_rgb_noise, t.augment_blur_prob, t.augment_depth_noise, t.augment_depth_dropout)
+        except ValueError as e:
+            raise ConfigError(f"train.augment_*: {e}") from None
         self.train_set = TrainingDataset(plan.train_ds, self.obj_ids, augment=t.augment, seed=t.seed, validate=False,
-                                         cache_frames=t.cache_frames)
+                                         cache_frames=t.cache_frames, sensor_noise=noise)
         self.val_set = TrainingDataset(plan.val_ds, self.obj_ids, augment=False, seed=t.seed, validate=False,
                                        cache_frames=t.cache_frames)
         models = plan.train_ds.models
