@@ -1,8 +1,10 @@
-"""The shipped checkpoints work out of the box: `mpf6d predict --checkpoint checkpoints/demo_small.pt` on
-frames of the default objects it never saw prints their names and poses and draws them.
+"""The shipped checkpoints work out of the box: `mpf6d predict --checkpoint checkpoints/<model>.pt` on frames
+of its objects that it never saw prints their names and poses and draws them.
 
-The frames are rendered here with a master seed that neither the checkpoint's training data (seed 100,
-docs/models.md) nor the demo uses, at the LineMOD camera and distances the checkpoint was trained for.
+The frames are rendered here with a master seed that no checkpoint's training data (docs/models.md) nor the
+demo uses, at the LineMOD camera and distances the checkpoints were trained for: `demo_small` on the
+embedded default objects, `linemod_synth_small` on the six LineMOD meshes of ../shared/data/linemod_models
+(skipped where that folder is absent).
 """
 from __future__ import annotations
 
@@ -21,28 +23,50 @@ from mpf6d.render.default_objects import default_object_names
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO_SMALL = REPO / "checkpoints" / "demo_small.pt"
-SEED = 7  # not 100 (the checkpoint's training data) nor 1 (the demo)
-#: from demo_small's validation figures (docs/models.md: 90 % of the objects found, mean translation error
-#: 18 mm from predicted masks), set before this test first ran: most objects are placed within 3 cm
+LINEMOD_SYNTH_SMALL = REPO / "checkpoints" / "linemod_synth_small.pt"
+LINEMOD_MODELS = REPO / ".." / "shared" / "data" / "linemod_models"
+SEED = 7  # not 100 / 300 (the checkpoints' training data), 301 (linemod_synth_small's test) nor 1 (the demo)
 MAX_TRANSLATION_ERROR = 0.03  # metres
-MIN_PLACED = 4  # of the 6 objects of the two frames
+#: of the 6 objects of the two frames, placed within MAX_TRANSLATION_ERROR; from each model's validation
+#: figures (docs/models.md), set before the test first ran. demo_small: 90 % found, mean translation error
+#: 18 mm from predicted masks.
+MIN_PLACED_DEMO = 4
+#: linemod_synth_small: 71 % found and 35 % within 0.1 d (10–26 mm for its objects) from predicted masks on its
+#: validation frames: at least 2 of 6 within 3 cm
+MIN_PLACED_LINEMOD = 2
 
 
-@pytest.fixture(scope="module")
-def frames(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("shipped") / "data"
-    assert main(["synth", "--models", "default", "--out", str(out), "--train-frames", "0", "--test-frames", "2",
+def _render(out: Path, models: str | Path) -> Path:
+    assert main(["synth", "--models", str(models), "--out", str(out), "--train-frames", "0", "--test-frames", "2",
                  "--objects-per-frame", "3", "--seed", str(SEED), "--workers", "1", "--no-progress"]) == 0
     return out
 
 
+@pytest.fixture(scope="module")
+def frames(tmp_path_factory) -> Path:
+    return _render(tmp_path_factory.mktemp("shipped") / "data", "default")
+
+
 def test_demo_small_predicts_names_and_poses_of_the_default_objects(frames, tmp_path, capsys):
     assert DEMO_SMALL.is_file(), "checkpoints/demo_small.pt is part of the repository (docs/models.md)"
+    _check_predictions(DEMO_SMALL, frames, default_object_names(), MIN_PLACED_DEMO, tmp_path, capsys)
+
+
+@pytest.mark.skipif(not LINEMOD_MODELS.is_dir(), reason="../shared/data/linemod_models absent")
+def test_linemod_synth_small_predicts_names_and_poses_of_the_linemod_objects(tmp_path, capsys):
+    from mpf6d.data.names import LINEMOD_NAMES
+
+    assert LINEMOD_SYNTH_SMALL.is_file(), "checkpoints/linemod_synth_small.pt is part of the repository"
+    frames = _render(tmp_path / "data", LINEMOD_MODELS)
+    _check_predictions(LINEMOD_SYNTH_SMALL, frames, LINEMOD_NAMES, MIN_PLACED_LINEMOD, tmp_path, capsys)
+
+
+def _check_predictions(ckpt: Path, frames: Path, names: dict[int, str], min_placed: int, tmp_path: Path,
+                       capsys) -> None:
     out = tmp_path / "pred"
-    assert main(["predict", "--checkpoint", str(DEMO_SMALL), "--data", str(frames), "--split", "test",
+    assert main(["predict", "--checkpoint", str(ckpt), "--data", str(frames), "--split", "test",
                  "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    names = default_object_names()
     ds = open_dataset(frames, "test")
     n_gt = n_close = 0
     for i in range(len(ds)):
@@ -62,4 +86,4 @@ def test_demo_small_predicts_names_and_poses_of_the_default_objects(frames, tmp_
         if poses:
             assert (overlay[..., ::-1] != f.rgb).any(axis=-1).sum() > 500  # boxes, axes, labels, model points
     assert n_gt == 6
-    assert n_close >= MIN_PLACED, printed
+    assert n_close >= min_placed, printed

@@ -1,0 +1,82 @@
+"""Inference settings of one trained checkpoint, compared on validation frames (no training).
+
+The settings that do not change what the weights learnt (``mpf6d export --weights-only --set`` accepts
+them: translation vote, background logit bias, mask post-processing, refiner iterations) are chosen on
+held-out frames of the training data, never on a test split. This runs :meth:`Trainer.validate` of the
+checkpoint once per variant on the same frames and prints one row per variant: mIoU, the found rate,
+ADD(-S) < 0.1 d from GT and from predicted masks, and the predicted-mask error split into translation
+alone and rotation alone (metres).
+
+    .venv/bin/python bench/inference_settings.py --checkpoint runs/ship_demo/best.pt --data runs/ship_data \\
+        --val-frames 60 --variant base: --variant no-dilation:model.mask_dilate_kernel=1 \\
+        --variant mean:model.translation_vote=mean
+
+A variant is ``NAME:KEY=VALUE,KEY=VALUE`` (``NAME:`` alone: the checkpoint's own settings). ``--set``
+applies to every variant. The frames are those that a run of the checkpoint's config on ``--data`` with
+``--val-split heldout`` validates on (the same hold-out, the same ``train.val_max_frames`` pick).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+
+import torch
+
+from mpf6d.checkpoint import INFERENCE_KEYS, load_checkpoint
+from mpf6d.config import config_from_dict
+from mpf6d.configtools import merge, parse_overrides
+from mpf6d.errors import ConfigError
+from mpf6d.training.distributed import DistContext
+from mpf6d.training.trainer import Trainer, plan_run
+
+COLUMNS = (("val/miou", "mIoU", 1.0, ".3f"), ("val/found", "found %", 100.0, ".1f"),
+           ("val/acc_gt", "GT masks %", 100.0, ".1f"), ("val/acc_pred", "predicted masks %", 100.0, ".1f"),
+           ("val/terr_pred", "translation error mm", 1000.0, ".1f"), ("val/radd_pred", "rotation alone mm", 1000.0, ".1f"))
+
+
+def parse_variant(text: str) -> tuple[str, list[str]]:
+    """``"name:a=1,b=2"`` → ("name", ["a=1", "b=2"]); only inference settings are accepted."""
+    name, _, sets = text.partition(":")
+    overrides = [s for s in sets.split(",") if s.strip()]
+    for o in overrides:
+        key = o.split("=", 1)[0].strip()
+        if key.removeprefix("model.") not in INFERENCE_KEYS or not key.startswith("model."):
+            raise ConfigError(f"--variant {text!r}: {key} is not an inference setting "
+                              f"(model.{', model.'.join(INFERENCE_KEYS)})")
+    return name or "variant", overrides
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--data", required=True, help="the dataset the checkpoint was trained on")
+    p.add_argument("--split", default="train")
+    p.add_argument("--val-frames", type=int, default=60, help="train.val_max_frames (default 60)")
+    p.add_argument("--variant", action="append", default=[], help="NAME:KEY=VALUE,... (repeatable)")
+    p.add_argument("--set", dest="overrides", nargs="+", default=[], help="inference settings for every variant")
+    p.add_argument("--threads", type=int, default=2)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    ckpt = load_checkpoint(args.checkpoint)
+    variants = [parse_variant(v) for v in (args.variant or ["checkpoint's settings:"])]
+    common = parse_variant("common:" + ",".join(args.overrides))[1]
+    print(f"{args.checkpoint} (epoch {ckpt.epoch}, step {ckpt.step}) on {args.data} held-out frames, "
+          f"at most {args.val_frames}, {args.threads} threads")
+    print("| variant | " + " | ".join(c[1] for c in COLUMNS) + " |")
+    print("|---|" + "---|" * len(COLUMNS))
+    for name, overrides in variants:
+        sets = common + overrides + [f"train.val_max_frames={args.val_frames}", "train.workers=0"]
+        cfg = config_from_dict(merge(ckpt.config, parse_overrides(sets)), f"{args.checkpoint} + {sets}")
+        with tempfile.TemporaryDirectory(prefix="mpf6d-settings-") as tmp:
+            plan = plan_run(cfg, args.data, os.path.join(tmp, "run"), split=args.split, val_split="heldout")
+            trainer = Trainer(plan, DistContext())
+            trainer.module.load_state_dict(ckpt.model_state)
+            m = trainer.validate()
+        cells = " | ".join(f"{m[k] * scale:{fmt}}" for k, _, scale, fmt in COLUMNS)
+        print(f"| {name} | {cells} |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
