@@ -125,6 +125,16 @@ def default_device() -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
+def _refine_iters(refine_iters: int | None, trained: bool, source) -> int | None:
+    """The refiner iterations to run: as asked, else 0 for a refiner that was never trained (an untrained
+    refiner only moves the poses away; DenseFusion's margin had not started it), else None (the config's)."""
+    if refine_iters is None and not trained:
+        log.info("%s: the refiner was never trained (the run stopped before its refine margin): "
+                 "0 refiner iterations (pass refine_iters to force them)", source)
+        return 0
+    return refine_iters
+
+
 class Estimator:
     """6D pose estimation of known objects in RGB-D frames (see the module docstring).
 
@@ -206,11 +216,7 @@ class Estimator:
             raise Mpf6dError(f"unknown backend '{backend}' (known: {', '.join(BACKENDS)})")
         model, ckpt = load_network(path, expect_config)
         mcfg = model.cfg
-        if refine_iters is None and not refiner_trained(ckpt):
-            # an untrained refiner only moves the poses away; DenseFusion's margin had not started it
-            refine_iters = 0
-            log.info("%s: the refiner was never trained (the run stopped before its refine margin): "
-                     "0 refiner iterations (pass refine_iters to force them)", ckpt.path)
+        refine_iters = _refine_iters(refine_iters, refiner_trained(ckpt), ckpt.path)
         objects = {o: ObjectInfoLite(i.obj_id, i.name, i.diameter, np.asarray(i.points, np.float64), i.symmetric)
                    for o, i in ckpt.objects.items()}
         source = f"{ckpt.path} (config '{ckpt.config.get('name', '?')}', epoch {ckpt.epoch}, step {ckpt.step})"
@@ -247,10 +253,8 @@ class Estimator:
         objects = {int(o["obj_id"]): ObjectInfoLite(int(o["obj_id"]), str(o["name"]), float(o["diameter"]),
                                                     np.asarray(o["points"], np.float64).reshape(-1, 3),
                                                     bool(o.get("symmetric", False))) for o in doc["objects"]}
-        if refine_iters is None and not doc.get("refiner_trained", True):  # older bundles: as before
-            refine_iters = 0
-            log.info("%s: the refiner was never trained: 0 refiner iterations (pass refine_iters to force them)",
-                     doc["path"])
+        # bundles exported before the field: refined as configured, as before
+        refine_iters = _refine_iters(refine_iters, bool(doc.get("refiner_trained", True)), doc["path"])
         dev = str(device or "cpu")
         backend = OnnxBackend(doc["files"], threads=threads, device=dev)
         return cls(backend, mcfg, doc["obj_ids"], objects, doc["config"], "cpu", refine_iters, source=str(doc["path"]))
