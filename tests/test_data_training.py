@@ -183,3 +183,47 @@ def test_sensor_noise_in_the_training_frames(bop):
     assert (noisy["depth"][~valid] == 0).all()
     assert 0 < float((noisy["depth"] - plain["depth"])[valid].abs().mean()) < 0.01  # m
     assert float((noisy["rgb"] - plain["rgb"]).abs().mean()) > 0
+
+
+_PRELOAD_SCRIPT = r'''
+import pathlib, sys
+from torch.utils.data import DataLoader
+import probe_dataset
+from mpf6d.data.loader import worker_context
+
+if __name__ == "__main__":
+    ctx = worker_context("forkserver", ["probe_dataset"] if sys.argv[2] == "preload" else [])
+    first = next(iter(DataLoader(probe_dataset.Probe(), num_workers=1, multiprocessing_context=ctx)))
+    src = pathlib.Path(sys.argv[1], "probe_dataset.py")  # "edit the tree" while the run goes on
+    src.write_text(src.read_text().replace("VERSION = 1", "VERSION = 2"))
+    later = next(iter(DataLoader(probe_dataset.Probe(), num_workers=1, multiprocessing_context=ctx)))
+    print(int(first), int(later))
+'''
+
+
+@pytest.mark.parametrize("preload, expected", [("preload", "1 1"), ("none", "1 2")])
+def test_forkserver_workers_started_later_do_not_import_an_edited_tree(tmp_path, preload, expected):
+    """A loader whose workers start after an edit of the source (the trainer's validation loader) must
+    run the code the program started with: the fork server preloads the modules the workers unpickle.
+    The control (no preload) shows the hazard: its late worker imports the edited module from disk."""
+    import os
+    import subprocess
+    import sys
+    (tmp_path / "probe_dataset.py").write_text(
+        "import torch\nVERSION = 1\n\n\nclass Probe(torch.utils.data.Dataset):\n"
+        "    def __len__(self):\n        return 1\n\n    def __getitem__(self, i):\n        return VERSION\n")
+    script = tmp_path / "run.py"
+    script.write_text(_PRELOAD_SCRIPT)
+    out = subprocess.run([sys.executable, "-B", str(script), str(tmp_path), preload], capture_output=True, text=True,
+                         timeout=300, env={**os.environ, "PYTHONDONTWRITEBYTECODE": "1",  # the server's path
+                                           "PYTHONPATH": os.pathsep.join([str(tmp_path), *sys.path])})
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split("\n")[-2] == expected
+
+
+def test_trainer_preloads_the_modules_its_workers_unpickle():
+    from mpf6d.training.trainer import Trainer
+    t = Trainer.__new__(Trainer)  # only the attributes _worker_modules reads
+    t.collate, t.train_set, t.val_set = collate_frames, TrainingDataset.__new__(TrainingDataset), None
+    mods = t._worker_modules()
+    assert {"mpf6d.training.sampler", "mpf6d.data.training_dataset", "mpf6d.data.batch"} <= set(mods)

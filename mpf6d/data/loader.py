@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import multiprocessing
 import random
+from collections.abc import Sequence
 
 import cv2
 import numpy as np
@@ -30,17 +31,23 @@ class ShardSampler(DistributedSampler):
 _PRELOAD = ["torch", "cv2", "numpy", "mpf6d.data"]
 
 
-def _context(name: str) -> multiprocessing.context.BaseContext:
+def _context(name: str, preload: Sequence[str] = ()) -> multiprocessing.context.BaseContext:
     """The multiprocessing context of the workers.
 
     ``fork`` from a process whose OpenCV or OpenMP thread pools have run can deadlock the child (we
     measured it: a worker hung in OpenCV's pool after a fork). ``forkserver`` forks the workers from a
-    clean single-threaded server that imported only :data:`_PRELOAD`: safe, and ~0.3 s a worker once
-    the server runs (the server itself starts in a few seconds, once per program).
+    clean single-threaded server that imported only :data:`_PRELOAD` and ``preload``: safe, and ~0.3 s
+    a worker once the server runs (the server itself starts in a few seconds, once per program).
+
+    ``preload`` names the modules of everything the workers unpickle (dataset classes, wrappers). The
+    server imports them when it starts, so a worker started later (a validation loader's, minutes
+    into a run) imports nothing from disk: an edit of the source tree in the meantime cannot mix
+    two versions of the package in it. The list takes effect only before the server's first start
+    (once per program), so pass every module a later loader will need.
     """
     ctx = multiprocessing.get_context(name)
     if name == "forkserver":
-        ctx.set_forkserver_preload(_PRELOAD)
+        ctx.set_forkserver_preload(list(dict.fromkeys([*_PRELOAD, *preload])))
     return ctx
 
 

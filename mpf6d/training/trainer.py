@@ -546,6 +546,12 @@ class Trainer:
         return torch.Generator(device=self.device).manual_seed(_step_seed(self.tcfg.seed, step, stream))
 
     # -- loaders
+    def _worker_modules(self) -> list[str]:
+        """Modules of everything the loaders' workers unpickle, the validation loader's included (it
+        starts at the first validation, after the fork server): the server imports them once."""
+        objs = [EpochIndexed, self.collate, _worker_init, self.train_set, self.val_set]
+        return [o.__module__ for o in objs if o is not None]  # an instance's is its class's
+
     def _loader(self, dataset, batch_sampler: ShardedBatchSampler) -> DataLoader:
         """A DataLoader whose workers live for the whole run (the sampler's epoch / start batch are
         updated in place between passes; the epoch reaches the workers with each index)."""
@@ -553,7 +559,8 @@ class Trainer:
         return DataLoader(EpochIndexed(dataset), batch_sampler=batch_sampler, collate_fn=self.collate,
                           num_workers=w, worker_init_fn=_worker_init if w > 0 else None,
                           # fork from a process whose OpenCV/OpenMP pools ran can deadlock a worker
-                          multiprocessing_context=worker_context("forkserver") if w > 0 else None,
+                          multiprocessing_context=worker_context("forkserver", self._worker_modules())
+                          if w > 0 else None,
                           persistent_workers=w > 0, pin_memory=self.device.type == "cuda",
                           prefetch_factor=self.tcfg.prefetch_factor if w > 0 else None,
                           generator=torch.Generator().manual_seed(epoch_seed(self.tcfg.seed, 0)))
