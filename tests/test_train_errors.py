@@ -68,3 +68,38 @@ def test_validation_frames_default_heldout_and_a_missing_split(data, tmp_path):
     both = write_bop(tmp_path / "both", num_frames=2, obj_id=3, extra_split="test")
     assert "(split 'test')" in plan_run(load_config("small"), both, tmp_path / "r").val_source
     assert "--val-split heldout" in plan_run(load_config("small"), both, tmp_path / "r", val_split="heldout").val_source
+
+
+def test_resume_takes_the_runs_frames_and_refuses_others(data, tmp_path, capsys):
+    """The checkpoint records the dataset, splits and validation frames: ``--resume`` needs only
+    ``--out``, refuses other frames (another validation split, another dataset) and accepts the same
+    dataset at another path, with a note in the log."""
+    import shutil
+
+    from mpf6d.checkpoint import load_checkpoint, save_checkpoint
+    run = tmp_path / "run"
+    assert main(["train", "--config", "small", "--data", str(data), "--out", str(run), "--set", *FAST,
+                 "train.max_steps=1"]) == 0
+    rec = load_checkpoint(run / "last.pt").train_state["data"]
+    assert rec["val_split"] == "heldout" and rec["val_indices"] == [0] and rec["train_frames"] == 1
+    assert main(["train", "--out", str(run), "--resume", "--set", "train.max_steps=2"]) == 0
+    assert load_checkpoint(run / "last.pt").step == 2
+    capsys.readouterr()
+    rc = main(["train", "--out", str(run), "--resume", "--val-split", "train", "--set", "train.max_steps=3"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "other frames than the run's" in err and "validation split heldout -> train" in err
+    other = write_bop(tmp_path / "other", num_frames=3, obj_id=3)
+    rc = main(["train", "--out", str(run), "--resume", "--data", str(other), "--set", "train.max_steps=3"])
+    assert rc == 2 and "frames in the training split 2 -> 3" in capsys.readouterr().err
+    moved = shutil.copytree(data, tmp_path / "moved")
+    assert main(["train", "--out", str(run), "--resume", "--data", str(moved), "--set", "train.max_steps=3"]) == 0
+    assert "note: the run's dataset was" in (run / "train.log").read_text()
+    # a run written before the record existed needs --data again, and says so
+    ck = load_checkpoint(run / "last.pt")
+    state = {k: v for k, v in ck.train_state.items() if k != "data"}
+    save_checkpoint(run / "last.pt", model_state=ck.model_state, config=ck.config, obj_ids=ck.obj_ids,
+                    objects=list(ck.objects.values()), epoch=ck.epoch, step=ck.step, metrics=ck.metrics,
+                    train_state=state)
+    with pytest.raises(ConfigError, match="does not record its dataset"):
+        plan_run(load_config(str(run / "config.yaml")), None, run, resume=True)
+    assert main(["train", "--out", str(run), "--resume", "--data", str(data), "--set", "train.max_steps=4"]) == 0

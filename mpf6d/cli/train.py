@@ -11,7 +11,7 @@ from mpf6d.errors import ConfigError
 EPILOG = """examples:
   mpf6d train --config small --data runs/synth --out runs/small
   mpf6d train --config paper --data Linemod_preprocessed --out runs/lm --set train.epochs=50 train.batch_size=8
-  mpf6d train --out runs/lm --data Linemod_preprocessed --resume
+  mpf6d train --out runs/lm --resume
   mpf6d train --config small --data my_data --out runs/mine --init checkpoints/demo_small.pt
   torchrun --nproc_per_node=4 -m mpf6d train --config paper --data ycbv --out runs/ycbv
 
@@ -21,6 +21,10 @@ segmentation classifier, pose heads and refiner are copied for the obj_ids CKPT 
 start fresh for new ones; every other tensor of the same name and shape is loaded (a different width
 or architecture loads what fits). train.log and the console say what was loaded, what re-initialised
 and which objects matched. --init and --resume exclude each other.
+
+--resume continues the run in --out exactly: its config (--set may change only run length and
+logistics), its dataset, splits and validation frames, all recorded in its checkpoint. Other frames
+are refused; a dataset moved to another path is accepted when its splits and frame counts match.
 """
 
 
@@ -29,11 +33,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                               description=__doc__, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", help="shipped config name (small, paper, ...) or YAML path; with --resume it "
                    "defaults to RUN_DIR/config.yaml")
-    p.add_argument("--data", required=True, help="training dataset (BOP, LineMOD or YCB-Video layout)")
-    p.add_argument("--split", default="train", help="training split (default: train)")
+    p.add_argument("--data", help="training dataset (BOP, LineMOD or YCB-Video layout); with --resume it defaults "
+                   "to the run's")
+    p.add_argument("--split", help="training split (default: train; with --resume the run's)")
     p.add_argument("--val-data", help="validation dataset (default: --data)")
     p.add_argument("--val-split", help="validation split (default: 'test' when the dataset has one, else "
-                   "train.val_holdout of the training frames are held out; 'heldout' forces the hold-out)")
+                   "train.val_holdout of the training frames are held out; 'heldout' forces the hold-out; with "
+                   "--resume the run's)")
     p.add_argument("--out", required=True, help="run folder (config.yaml, last.pt, best.pt, metrics.csv, tb/)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
     p.add_argument("--init", metavar="CKPT", help="start a new run from the weights of checkpoint CKPT (objects "

@@ -97,6 +97,8 @@ class RunPlan:
     run_dir: Path
     resume: Checkpoint | None = None
     init: Path | None = None  # a new run's starting weights (mpf6d.training.warm_start)
+    sources: dict = field(default_factory=dict)  # the frames trained and validated on (see data_sources)
+    notes: list[str] = field(default_factory=list)  # lines for the run's log (e.g. a moved dataset)
 
 
 @dataclass
@@ -133,6 +135,56 @@ def _describe(ds) -> str:
     return f"{ds.path} (split '{ds.split}')"
 
 
+def data_sources(train_ds, train_indices: list[int], val_ds, val_indices: list[int]) -> dict:
+    """What a run trains and validates on, as its checkpoints record it (``train_state["data"]``): the
+    datasets' paths and splits and the frames used, so that ``--resume`` can take them from the run
+    and refuse other frames. Paths are absolute; frames are indices into the splits."""
+    held_out = val_ds is train_ds
+    return {"data": str(Path(train_ds.path).resolve()), "split": train_ds.split,
+            "num_train_frames": len(train_ds), "train_frames": len(train_indices),
+            "val_data": None if held_out else str(Path(val_ds.path).resolve()),
+            "val_split": HELDOUT if held_out else val_ds.split, "val_indices": [int(i) for i in val_indices]}
+
+
+def _resume_sources(record: dict | None, data, split, val_data, val_split):
+    """Fill the data arguments a ``--resume`` left out from the run's record (older runs have none)."""
+    if record is None:
+        if data is None:
+            raise ConfigError("--resume: this run's checkpoint does not record its dataset (an older run); "
+                              "pass --data (and --split, --val-data, --val-split as when it started)")
+        return data, split or "train", val_data, val_split
+    if data is None:
+        data = record["data"]
+    if split is None:
+        split = record["split"]
+    if val_data is None and val_split is None:
+        val_data, val_split = record["val_data"], record["val_split"]
+    return data, split, val_data, val_split
+
+
+def _check_same_sources(record: dict, now: dict, last: Path) -> list[str]:
+    """Refuse a resume on other frames than the run's; return notes (a dataset found at another path)."""
+    keys = [("split", "training split"), ("num_train_frames", "frames in the training split"),
+            ("train_frames", "training frames"), ("val_split", "validation split"),
+            ("val_indices", "validation frames")]
+    diffs = []
+    for k, what in keys:
+        if record.get(k) != now.get(k):
+            a, b = record.get(k), now.get(k)
+            if k == "val_indices":
+                a, b = f"{len(a or [])} frames", f"{len(b or [])} frames" + (" (others)" if len(a or []) == len(b or []) else "")
+            diffs.append(f"{what} {a} -> {b}")
+    if (record.get("val_data") is None) != (now.get("val_data") is None):
+        diffs.append(f"validation data {record.get('val_data') or 'held out of the training data'} -> "
+                     f"{now.get('val_data') or 'held out of the training data'}")
+    if diffs:
+        raise ConfigError("--resume on other frames than the run's (run -> now): " + "; ".join(diffs)
+                          + "; leave out --data/--split/--val-data/--val-split to take the run's", last)
+    return [f"the run's {what} was {record[k]}, now {now[k]} (same splits and frame counts)"
+            for k, what in (("data", "dataset"), ("val_data", "validation dataset"))
+            if record.get(k) is not None and record.get(k) != now.get(k)]
+
+
 def _with_defaults(config: dict) -> dict:
     """A checkpoint's config with the fields added to the configs since it was written at their defaults
     (which keep the old behaviour), so that resuming an older run does not see them as changes; as
@@ -143,7 +195,7 @@ def _with_defaults(config: dict) -> dict:
         return config
 
 
-def plan_run(config: ExperimentConfig, data: str | Path, out: str | Path, *, split: str | None = "train",
+def plan_run(config: ExperimentConfig, data: str | Path | None, out: str | Path, *, split: str | None = None,
              val_data: str | Path | None = None, val_split: str | None = None, resume: bool = False,
              init: str | Path | None = None) -> RunPlan:
     """Check everything a run needs before any work starts; raise a one-line error otherwise.
@@ -154,7 +206,9 @@ def plan_run(config: ExperimentConfig, data: str | Path, out: str | Path, *, spl
 
     Checks: the run folder (a new run must not overwrite one; ``resume`` needs its `last` checkpoint),
     the datasets open, every annotated object is known to the config (``objects`` empty → the training
-    dataset's objects), every config object has a model, and a resumed run has the same config.
+    dataset's objects), every config object has a model, and a resumed run has the same config and the
+    same frames. A resume takes ``data``, ``split``, ``val_data`` and ``val_split`` left as None from the
+    run's record (:func:`data_sources`); ``split`` None on a new run is ``train``.
     """
     from mpf6d.data import open_dataset
 
@@ -167,6 +221,12 @@ def plan_run(config: ExperimentConfig, data: str | Path, out: str | Path, *, spl
         raise ConfigError("the run folder already holds a run; pass --resume to continue it or choose a new --out",
                           run_dir)
     ckpt = load_checkpoint(last) if resume else None
+    record = (ckpt.train_state or {}).get("data") if ckpt is not None else None
+    if ckpt is not None:
+        data, split, val_data, val_split = _resume_sources(record, data, split, val_data, val_split)
+    elif data is None:
+        raise ConfigError("--data is required (the training dataset: BOP, LineMOD or YCB-Video layout)")
+    split = split or "train"
 
     train_ds = open_dataset(data, split=split)
     if len(train_ds) == 0:
@@ -225,7 +285,10 @@ def plan_run(config: ExperimentConfig, data: str | Path, out: str | Path, *, spl
         if ckpt.train_state is None or "optimizer" not in ckpt.train_state:
             raise ConfigError("checkpoint has no training state to resume from (a weights-only copy? start a new "
                               "run from it with --init)", last)
-    return RunPlan(resolved, train_ds, train_indices, val_ds, val_indices, val_source, run_dir, ckpt, init_path)
+    sources = data_sources(train_ds, train_indices, val_ds, val_indices)
+    notes = _check_same_sources(record, sources, last) if record is not None else []
+    return RunPlan(resolved, train_ds, train_indices, val_ds, val_indices, val_source, run_dir, ckpt, init_path,
+                   sources, notes)
 
 
 # ------------------------------------------------------------------------------------------------ helpers
@@ -696,7 +759,7 @@ class Trainer:
                 "step": self.step, "lr": self.lr, "w": self.w, "decayed": self.decayed, "refining": self.refining,
                 "warmup": self.warmup.state_dict(), "best_distance": self.best_distance, "best_any": self.best_any,
                 "history": self.history, "rng": _rng_state(), "world_size": self.ctx.world_size,
-                "elapsed_s": self.elapsed_s()}
+                "elapsed_s": self.elapsed_s(), "data": self.plan.sources}
 
     def _save(self, name: str, with_state: bool) -> Path | None:
         if name == LAST:
@@ -735,6 +798,8 @@ class Trainer:
             f"{self.obj_ids}, {spe} steps/epoch x {t.epochs} epochs, batch {t.batch_size} x {ctx.world_size} "
             f"process(es) on {self.device}; validation: {self.plan.val_source}, {len(self.plan.val_indices)} frames"
             + (f"; from epoch {self.epoch}, step {self.step}" if self.plan.resume is not None else ""))
+        for note in self.plan.notes:
+            self.logger.info(f"note: {note}")
         self.module.train()
         if t.freeze_batchnorm:
             _freeze_batchnorm(self.module)
@@ -940,7 +1005,7 @@ def _fmt_eta(seconds: float) -> str:
     return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
 
 
-def train(config: ExperimentConfig, data: str | Path, out: str | Path, *, split: str | None = "train",
+def train(config: ExperimentConfig, data: str | Path | None, out: str | Path, *, split: str | None = None,
           val_data: str | Path | None = None, val_split: str | None = None, resume: bool = False,
           init: str | Path | None = None) -> TrainResult:
     """Train MPF6D jointly (segmentation + pose + refiner) and write the run folder.
@@ -952,11 +1017,14 @@ def train(config: ExperimentConfig, data: str | Path, out: str | Path, *, split:
 
     Args:
         config: the experiment (e.g. from :func:`mpf6d.config.load_config`).
-        data: training dataset path (any format :func:`mpf6d.data.open_dataset` reads); split its split.
+        data: training dataset path (any format :func:`mpf6d.data.open_dataset` reads); split its split
+            (default ``train``). With ``resume``, None takes the run's (recorded in its checkpoint).
         out: the run folder.
         val_data, val_split: validation frames (see :func:`plan_run`: by default ``data``'s ``test``
-            split, else a hold-out of the training frames; ``val_split="heldout"`` forces the hold-out).
-        resume: continue the run in ``out`` from its ``last.pt`` exactly where it stopped.
+            split, else a hold-out of the training frames; ``val_split="heldout"`` forces the hold-out;
+            with ``resume``, both None take the run's).
+        resume: continue the run in ``out`` from its ``last.pt`` exactly where it stopped, on the same
+            frames (other frames raise ConfigError).
         init: start a new run from this checkpoint's weights (objects matched by obj_id; new optimiser and
             schedule; see :mod:`mpf6d.training.warm_start`); not with ``resume``.
 
