@@ -226,4 +226,5 @@ def test_trainer_preloads_the_modules_its_workers_unpickle():
     t = Trainer.__new__(Trainer)  # only the attributes _worker_modules reads
     t.collate, t.train_set, t.val_set = collate_frames, TrainingDataset.__new__(TrainingDataset), None
     mods = t._worker_modules()
-    assert {"mpf6d.training.sampler", "mpf6d.data.training_dataset", "mpf6d.data.batch"} <= set(mods)
+    assert {"mpf6d.training.sampler", "mpf6d.data.training_dataset", "mpf6d.data.batch",
+            "mpf6d.training.trainer", "mpf6d.data.augment"} <= set(mods)

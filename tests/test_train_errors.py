@@ -6,6 +6,7 @@ import pytest
 from mpf6d.cli.main import main
 from mpf6d.config import load_config
 from mpf6d.errors import ConfigError, DataError
+from mpf6d.training import trainer as train_mod
 from mpf6d.training.trainer import plan_run
 from train_data import write_bop
 from train_fast import FAST, one_thread  # noqa: F401 (fixture)
@@ -103,3 +104,23 @@ def test_resume_takes_the_runs_frames_and_refuses_others(data, tmp_path, capsys)
     with pytest.raises(ConfigError, match="does not record its dataset"):
         plan_run(load_config(str(run / "config.yaml")), None, run, resume=True)
     assert main(["train", "--out", str(run), "--resume", "--data", str(data), "--set", "train.max_steps=4"]) == 0
+
+
+def test_resume_keeps_a_non_default_validation_and_follows_a_moved_dataset(tmp_path):
+    """A run that chose --val-split heldout on a dataset with a test split resumes on the hold-out
+    without the flag; a run validating on the dataset's own test split follows the dataset when it
+    moves; a missing recorded dataset says how to point at it."""
+    import shutil
+
+    both = write_bop(tmp_path / "both", num_frames=3, obj_id=3, extra_split="test")
+    cfg = load_config("small", FAST + ["train.max_steps=1"])
+    train_mod.train(cfg, both, tmp_path / "held", val_split="heldout")
+    plan = plan_run(load_config(str(tmp_path / "held" / "config.yaml")), None, tmp_path / "held", resume=True)
+    assert "--val-split heldout" in plan.val_source and len(plan.train_indices) == 2
+    train_mod.train(cfg, both, tmp_path / "test")  # validates on both's test split
+    moved = shutil.move(str(both), str(tmp_path / "moved"))
+    with pytest.raises(DataError, match="pass --data if it moved"):
+        plan_run(load_config(str(tmp_path / "test" / "config.yaml")), None, tmp_path / "test", resume=True)
+    plan = plan_run(load_config(str(tmp_path / "test" / "config.yaml")), moved, tmp_path / "test", resume=True)
+    assert "moved" in plan.val_source and "(split 'test')" in plan.val_source
+    assert plan.notes and "dataset was" in plan.notes[0]

@@ -21,6 +21,7 @@ import contextlib
 import dataclasses
 import math
 import random
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -139,15 +140,15 @@ def data_sources(train_ds, train_indices: list[int], val_ds, val_indices: list[i
     """What a run trains and validates on, as its checkpoints record it (``train_state["data"]``): the
     datasets' paths and splits and the frames used, so that ``--resume`` can take them from the run
     and refuse other frames. Paths are absolute; frames are indices into the splits."""
-    held_out = val_ds is train_ds
-    return {"data": str(Path(train_ds.path).resolve()), "split": train_ds.split,
-            "num_train_frames": len(train_ds), "train_frames": len(train_indices),
-            "val_data": None if held_out else str(Path(val_ds.path).resolve()),
-            "val_split": HELDOUT if held_out else val_ds.split, "val_indices": [int(i) for i in val_indices]}
+    data, val = str(Path(train_ds.path).resolve()), str(Path(val_ds.path).resolve())
+    return {"data": data, "split": train_ds.split, "num_train_frames": len(train_ds), "train_frames": len(train_indices),
+            "val_data": None if val == data else val,  # None: a split of (or held out of) the training dataset
+            "val_split": HELDOUT if val_ds is train_ds else val_ds.split, "val_indices": [int(i) for i in val_indices]}
 
 
 def _resume_sources(record: dict | None, data, split, val_data, val_split):
-    """Fill the data arguments a ``--resume`` left out from the run's record (older runs have none)."""
+    """Fill the data arguments a ``--resume`` left out from the run's record (older runs have none), each
+    on its own (a recorded ``val_data`` None is the training dataset, wherever ``data`` now is)."""
     if record is None:
         if data is None:
             raise ConfigError("--resume: this run's checkpoint does not record its dataset (an older run); "
@@ -155,11 +156,15 @@ def _resume_sources(record: dict | None, data, split, val_data, val_split):
         return data, split or "train", val_data, val_split
     if data is None:
         data = record["data"]
-    if split is None:
-        split = record["split"]
-    if val_data is None and val_split is None:
-        val_data, val_split = record["val_data"], record["val_split"]
-    return data, split, val_data, val_split
+        if not Path(data).exists():
+            raise DataError("the run's dataset (recorded in its checkpoint) is not there; pass --data if it moved",
+                            data)
+    if val_data is None and record["val_data"] is not None:
+        val_data = record["val_data"]
+        if not Path(val_data).exists():
+            raise DataError("the run's validation dataset (recorded in its checkpoint) is not there; pass "
+                            "--val-data if it moved", val_data)
+    return data, split or record["split"], val_data, val_split or record["val_split"]
 
 
 def _check_same_sources(record: dict, now: dict, last: Path) -> list[str]:
@@ -175,8 +180,8 @@ def _check_same_sources(record: dict, now: dict, last: Path) -> list[str]:
                 a, b = f"{len(a or [])} frames", f"{len(b or [])} frames" + (" (others)" if len(a or []) == len(b or []) else "")
             diffs.append(f"{what} {a} -> {b}")
     if (record.get("val_data") is None) != (now.get("val_data") is None):
-        diffs.append(f"validation data {record.get('val_data') or 'held out of the training data'} -> "
-                     f"{now.get('val_data') or 'held out of the training data'}")
+        diffs.append(f"validation dataset {record.get('val_data') or 'the training dataset'} -> "
+                     f"{now.get('val_data') or 'the training dataset'}")
     if diffs:
         raise ConfigError("--resume on other frames than the run's (run -> now): " + "; ".join(diffs)
                           + "; leave out --data/--split/--val-data/--val-split to take the run's", last)
@@ -221,6 +226,9 @@ def plan_run(config: ExperimentConfig, data: str | Path | None, out: str | Path,
         raise ConfigError("the run folder already holds a run; pass --resume to continue it or choose a new --out",
                           run_dir)
     ckpt = load_checkpoint(last) if resume else None
+    if ckpt is not None and (ckpt.train_state is None or "optimizer" not in ckpt.train_state):
+        raise ConfigError("checkpoint has no training state to resume from (a weights-only copy? start a new "
+                          "run from it with --init)", last)
     record = (ckpt.train_state or {}).get("data") if ckpt is not None else None
     if ckpt is not None:
         data, split, val_data, val_split = _resume_sources(record, data, split, val_data, val_split)
@@ -282,9 +290,6 @@ def plan_run(config: ExperimentConfig, data: str | Path | None, out: str | Path,
         if diffs:
             shown = "; ".join(diffs[:4]) + (f"; and {len(diffs) - 4} more" if len(diffs) > 4 else "")
             raise ConfigError(f"--resume with a different config than the run's (run -> now): {shown}", last)
-        if ckpt.train_state is None or "optimizer" not in ckpt.train_state:
-            raise ConfigError("checkpoint has no training state to resume from (a weights-only copy? start a new "
-                              "run from it with --init)", last)
     sources = data_sources(train_ds, train_indices, val_ds, val_indices)
     notes = _check_same_sources(record, sources, last) if record is not None else []
     return RunPlan(resolved, train_ds, train_indices, val_ds, val_indices, val_source, run_dir, ckpt, init_path,
@@ -613,7 +618,10 @@ class Trainer:
         """Modules of everything the loaders' workers unpickle, the validation loader's included (it
         starts at the first validation, after the fork server): the server imports them once."""
         objs = [EpochIndexed, self.collate, _worker_init, self.train_set, self.val_set]
-        return [o.__module__ for o in objs if o is not None]  # an instance's is its class's
+        mods = [o.__module__ for o in objs if o is not None]  # an instance's is its class's
+        # and every mpf6d module this process has: a worker started from a console script re-runs the
+        # script (`from mpf6d.cli.main import main`) before it unpickles anything
+        return mods + sorted(m for m in sys.modules if m == "mpf6d" or m.startswith("mpf6d."))
 
     def _loader(self, dataset, batch_sampler: ShardedBatchSampler) -> DataLoader:
         """A DataLoader whose workers live for the whole run (the sampler's epoch / start batch are
