@@ -19,8 +19,10 @@ Contents (``format_version`` 1)::
     model             the network's state_dict (no 'module.' / '_orig_mod.' prefixes)
     epoch, step       epochs completed / optimiser steps done when written
     metrics           {name: float}, the last validation figures
-    train_state       None in `best`; in `last`: optimiser, schedule, warm-up, RNG states, ...; in a
-                      weights-only copy (`save_weights_only`): refining, elapsed_s, history only
+    train_state       None in `best`; in `last`: optimiser, schedule, warm-up, RNG states, ..., and
+                      `data` (the datasets' absolute paths, splits and validation frames, for
+                      `--resume`); in a weights-only copy (`save_weights_only`): refining, elapsed_s,
+                      history only (no paths)
 
 This module sits below training and inference (it imports neither).
 """
