@@ -316,3 +316,32 @@ def test_config_validation() -> None:
         diff = {f.name for f in dataclasses.fields(ModelConfig)
                 if getattr(load_config(name).model, f.name) != getattr(small, f.name)}
         assert len(diff) == 1, (name, diff)
+
+
+def test_frames_segmented_for_predicted_masks_leave_the_training_state_alone() -> None:
+    """While the segmentation trains on crops, the frames it segments for the pose branch's masks go
+    through it in eval mode: its BatchNorm running statistics are those of the crops alone (a train-mode
+    pass blended the frames' in, which the weights never trained with), and the masks are the same as
+    at inference (no dropout); the modules' modes are restored (a frozen BatchNorm stays frozen)."""
+    torch.manual_seed(0)
+    model = build_model(tiny(), C).train()
+    rgb, depth, K = frames()
+    crops = torch.rand(4, 3, 64, 64, generator=torch.Generator().manual_seed(1))
+    bns = [m for m in model.segmentation.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    frozen = bns[0].eval()  # as train.freeze_batchnorm leaves one
+    reference = build_model(tiny(), C)
+    reference.load_state_dict(model.state_dict())
+    reference.train()
+    [m for m in reference.segmentation.modules() if isinstance(m, torch.nn.BatchNorm2d)][0].eval()
+    torch.manual_seed(2)  # the same dropout draws in both
+    reference.segment(crops)  # the crops alone, as a GT-mask step sees them
+    torch.manual_seed(2)
+    out = model(rgb, depth, K, torch.tensor([0, 1]), torch.tensor([1, 2]), None, seg_rgb=crops)
+    assert out.seg_logits.shape[0] == 4  # the crops' logits, for the loss
+    for name, buf in model.segmentation.named_buffers():
+        torch.testing.assert_close(buf, dict(reference.segmentation.named_buffers())[name], msg=name)
+    assert not frozen.training and all(m.training for m in model.segmentation.modules() if m is not frozen)
+    with torch.no_grad():
+        expected = model.eval().segment(rgb)
+    model.train()
+    torch.testing.assert_close(model._segment_frames_for_masks(rgb), expected)

@@ -229,12 +229,25 @@ class MPF6D(nn.Module):
             boxes, found = mask_boxes(masks)
         else:
             if frame_logits is None:
-                with torch.no_grad():
-                    frame_logits = self.segment(rgb)
+                frame_logits = self._segment_frames_for_masks(rgb)
             processed = self.predict_masks(frame_logits.detach(), inst_frame, inst_class)
             masks, stride, boxes, found = processed.masks, processed.stride, processed.boxes, processed.found
         return self.estimate_poses(seg_logits, rgb, depth, K, inst_frame, inst_class, masks, stride, boxes, found,
                                    refine_iters, generator, cloud_shift)
+
+    def _segment_frames_for_masks(self, rgb: Tensor) -> Tensor:
+        """Logits of whole frames for the predicted masks while the segmentation trains on crops: no
+        gradient, and in eval mode, as at inference. In train mode the pass would blend the frames'
+        BatchNorm statistics into running statistics the weights never trained with (they are normalised
+        with the crops' batch statistics), and drop features out of the masks the pose branch learns on."""
+        modes = [(m, m.training) for m in self.segmentation.modules()]  # per module: frozen BN stays frozen
+        self.segmentation.eval()
+        try:
+            with torch.no_grad():
+                return self.segment(rgb)
+        finally:
+            for m, training in modes:
+                m.training = training
 
     def predict_masks(self, seg_logits: Tensor, inst_frame: Tensor, inst_class: Tensor,
                       label: Tensor | None = None) -> ProcessedMasks:
