@@ -153,7 +153,7 @@ def _resume_sources(record: dict | None, data, split, val_data, val_split):
         if data is None:
             raise ConfigError("--resume: this run's checkpoint does not record its dataset (an older run); "
                               "pass --data (and --split, --val-data, --val-split as when it started)")
-        return data, split or "train", val_data, val_split
+        return data, split, val_data, val_split
     if data is None:
         data = record["data"]
         if not Path(data).exists():
@@ -174,9 +174,9 @@ def _check_same_sources(record: dict, now: dict, last: Path) -> list[str]:
             ("val_indices", "validation frames")]
     diffs = []
     for k, what in keys:
-        if record.get(k) != now.get(k):
-            a, b = record.get(k), now.get(k)
-            if k == "val_indices":
+        a, b = record.get(k), now.get(k)
+        if a != b:
+            if k == "val_indices":  # lists: say how many, and whether only which ones changed
                 a, b = f"{len(a or [])} frames", f"{len(b or [])} frames" + (" (others)" if len(a or []) == len(b or []) else "")
             diffs.append(f"{what} {a} -> {b}")
     if (record.get("val_data") is None) != (now.get("val_data") is None):
