@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import pytest
 
+from mpf6d.checkpoint import load_checkpoint
 from mpf6d.cli.main import main
 from mpf6d.config import load_config
 from mpf6d.errors import ConfigError, DataError
@@ -58,6 +59,24 @@ def test_resume_with_another_config_and_overwrite(data, tmp_path, capsys):
         plan_run(load_config("small"), data, tmp_path / "empty", resume=True)
     # the run's own config and a longer budget are fine
     assert main(["train", "--data", str(data), "--out", str(run), "--resume", "--set", "train.max_steps=2"]) == 0
+
+
+def test_resume_may_bring_the_refiners_start_forward_and_says_so(data, tmp_path):
+    """A schedule event (``train.refine_start_epoch``) may be set when resuming: the log names the
+    change, the refiner trains from that epoch on, and config.yaml is the config the run now follows."""
+    run = tmp_path / "run"
+    assert main(["train", "--config", "small", "--data", str(data), "--out", str(run), "--set", *FAST,
+                 "train.max_steps=1"]) == 0
+    before = load_checkpoint(run / "last.pt")
+    assert before.train_state["refining"] is False and before.epoch == 1  # 1 step per epoch (1 training frame)
+    assert main(["train", "--data", str(data), "--out", str(run), "--resume", "--set", "train.max_steps=2",
+                 "train.refine_start_epoch=1"]) == 0
+    log = (run / "train.log").read_text()
+    assert "note: schedule changed on resume: train.refine_start_epoch: None -> 1" in log
+    assert "epoch 1 reached refine_start_epoch=1 -> refiner starts" in log
+    after = load_checkpoint(run / "last.pt")
+    assert after.step == 2 and after.train_state["refining"] is True
+    assert load_config(str(run / "config.yaml")).train.refine_start_epoch == 1
 
 
 def test_validation_frames_default_heldout_and_a_missing_split(data, tmp_path):

@@ -66,6 +66,9 @@ from mpf6d.training.warmup import MaskWarmup
 RESUME_MUTABLE = ("train.epochs", "train.max_steps", "train.workers", "train.prefetch_factor", "train.log_every",
                   "train.ckpt_every", "train.progress", "train.val_every", "train.device", "train.max_minutes",
                   "train.val_every_steps", "train.cache_frames")
+#: schedule events a resumed run may be given (a decision taken on the run's learning curves, e.g. starting
+#: the refiner by epoch when the margin cannot be met from predicted masks); logged when they change
+RESUME_SCHEDULE = ("train.decay_epoch", "train.refine_start_epoch")
 LR_SCHEDULES = ("constant", "poly", "cosine")
 LAST, BEST = "last.pt", "best.pt"
 DEFAULT_VAL_SPLIT = "test"  # validation split when none is named (if the dataset has it)
@@ -286,17 +289,30 @@ def plan_run(config: ExperimentConfig, data: str | Path | None, out: str | Path,
     resolved = config_from_dict({**config_to_dict(config), "objects": obj_ids}, "resolved config")
 
     if ckpt is not None:
-        diffs = config_mismatch(_with_defaults(ckpt.config), config_to_dict(resolved), ignore=RESUME_MUTABLE)
+        before, now = _with_defaults(ckpt.config), config_to_dict(resolved)
+        diffs = config_mismatch(before, now, ignore=RESUME_MUTABLE + RESUME_SCHEDULE)
         if diffs:
             shown = "; ".join(diffs[:4]) + (f"; and {len(diffs) - 4} more" if len(diffs) > 4 else "")
             raise ConfigError(f"--resume with a different config than the run's (run -> now): {shown}", last)
     sources = data_sources(train_ds, train_indices, val_ds, val_indices)
     notes = _check_same_sources(record, sources, last) if record is not None else []
+    if ckpt is not None:
+        skip = tuple(k for k in _dotted_keys(now) if k not in RESUME_SCHEDULE)
+        notes += [f"schedule changed on resume: {d}" for d in config_mismatch(before, now, ignore=skip)]
     return RunPlan(resolved, train_ds, train_indices, val_ds, val_indices, val_source, run_dir, ckpt, init_path,
                    sources, notes)
 
 
 # ------------------------------------------------------------------------------------------------ helpers
+def _dotted_keys(d: dict, prefix: str = "") -> list[str]:
+    """The dotted names of a nested config dict's leaves (``train.lr``, …)."""
+    out: list[str] = []
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        out += _dotted_keys(v, key + ".") if isinstance(v, dict) else [key]
+    return out
+
+
 def _step_seed(seed: int, step: int, stream: int) -> int:
     return (int(seed) * 2_654_435_761 + int(step) * 40_503 + int(stream) * 9_973 + 1) % (2**63 - 1)
 
@@ -793,7 +809,7 @@ class Trainer:
     def run(self) -> TrainResult:
         t = self.tcfg
         ctx = self.ctx
-        if ctx.is_main and self.plan.resume is None:
+        if ctx.is_main:  # a resume rewrites it: the run's config with what the resume may change
             self.plan.run_dir.mkdir(parents=True, exist_ok=True)
             save_config(self.cfg, self.plan.run_dir / "config.yaml")
         spe = self.steps_per_epoch()
