@@ -191,21 +191,30 @@ from torch.utils.data import DataLoader
 import probe_dataset
 from mpf6d.data.loader import worker_context
 
-if __name__ == "__main__":
-    ctx = worker_context("forkserver", ["probe_dataset"] if sys.argv[2] == "preload" else [])
-    first = next(iter(DataLoader(probe_dataset.Probe(), num_workers=1, multiprocessing_context=ctx)))
-    src = pathlib.Path(sys.argv[1], "probe_dataset.py")  # "edit the tree" while the run goes on
+
+def edit():  # "edit the tree" while the run goes on
+    src = pathlib.Path(sys.argv[1], "probe_dataset.py")
     src.write_text(src.read_text().replace("VERSION = 1", "VERSION = 2"))
+
+
+if __name__ == "__main__":
+    ctx = worker_context("forkserver", ["probe_dataset"] if sys.argv[2] != "none" else [])
+    if sys.argv[2] == "edit-before-first-batch":
+        edit()
+    first = next(iter(DataLoader(probe_dataset.Probe(), num_workers=1, multiprocessing_context=ctx)))
+    edit()
     later = next(iter(DataLoader(probe_dataset.Probe(), num_workers=1, multiprocessing_context=ctx)))
     print(int(first), int(later))
 '''
 
 
-@pytest.mark.parametrize("preload, expected", [("preload", "1 1"), ("none", "1 2")])
+@pytest.mark.parametrize("preload, expected", [("preload", "1 1"), ("edit-before-first-batch", "1 1"),
+                                              ("none", "1 2")])
 def test_forkserver_workers_started_later_do_not_import_an_edited_tree(tmp_path, preload, expected):
     """A loader whose workers start after an edit of the source (the trainer's validation loader) must
     run the code the program started with: the fork server preloads the modules the workers unpickle.
-    The control (no preload) shows the hazard: its late worker imports the edited module from disk."""
+    The server starts with the context, so an edit before the first batch is not seen either. The
+    control (no preload) shows the hazard: its late worker imports the edited module from disk."""
     import os
     import subprocess
     import sys

@@ -43,12 +43,22 @@ def _context(name: str, preload: Sequence[str] = ()) -> multiprocessing.context.
     server imports them when it starts, so a worker started later (a validation loader's, minutes
     into a run) imports nothing from disk: an edit of the source tree in the meantime cannot mix
     two versions of the package in it. The list takes effect only before the server's first start
-    (once per program), so pass every module a later loader will need.
+    (once per program), so pass every module a later loader will need. The server is started here
+    (and waited for: ~0.3 s once it runs), not at the first batch, so that it imports the tree as it is
+    when the loader is made.
     """
     ctx = multiprocessing.get_context(name)
     if name == "forkserver":
         ctx.set_forkserver_preload(list(dict.fromkeys([*_PRELOAD, *preload])))
+        # a first (empty) process waits for the server to have imported its preload
+        probe = ctx.Process(target=_nothing, daemon=True)
+        probe.start()
+        probe.join()
     return ctx
+
+
+def _nothing() -> None:
+    """The fork server's start-up probe."""
 
 
 worker_context = _context  # public name: the trainer starts its own loaders' workers the same way
