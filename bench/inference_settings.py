@@ -27,6 +27,7 @@ from mpf6d.checkpoint import INFERENCE_KEYS, load_checkpoint
 from mpf6d.config import config_from_dict
 from mpf6d.configtools import merge, parse_overrides
 from mpf6d.errors import ConfigError
+from mpf6d.inference.network import refiner_trained
 from mpf6d.training.distributed import DistContext
 from mpf6d.training.trainer import Trainer, plan_run
 
@@ -62,7 +63,8 @@ def main(argv: list[str] | None = None) -> int:
     variants = [parse_variant(v) for v in (args.variant or ["checkpoint's settings:"])]
     common = parse_variant("common:" + ",".join(args.overrides))[1]
     print(f"{args.checkpoint} (epoch {ckpt.epoch}, step {ckpt.step}) on {args.data} held-out frames, "
-          f"at most {args.val_frames}, {args.threads} threads")
+          f"at most {args.val_frames}, {args.threads} threads; refiner "
+          + ("trained: model.refine_iters_eval iterations" if refiner_trained(ckpt) else "not trained: none"))
     print("| variant | " + " | ".join(c[1] for c in COLUMNS) + " |")
     print("|---|" + "---|" * len(COLUMNS))
     for name, overrides in variants:
@@ -72,7 +74,8 @@ def main(argv: list[str] | None = None) -> int:
             plan = plan_run(cfg, args.data, os.path.join(tmp, "run"), split=args.split, val_split="heldout")
             trainer = Trainer(plan, DistContext())
             trainer.module.load_state_dict(ckpt.model_state)
-            m = trainer.validate()
+            # the refiner as inference runs it: model.refine_iters_eval iterations once it was trained
+            m = trainer.validate(cfg.model.refine_iters_eval if refiner_trained(ckpt) else 0)
         cells = " | ".join(f"{m[k] * scale:{fmt}}" for k, _, scale, fmt in COLUMNS)
         print(f"| {name} | {cells} |", flush=True)
     return 0

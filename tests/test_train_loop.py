@@ -40,3 +40,34 @@ def test_run_folder_warmup_switch_decay_and_refiner(tmp_path):
     assert ck.config["objects"] == [1] and ck.config["train"]["lr"] == pytest.approx(3e-4)
     assert load_checkpoint(run / "best.pt").train_state is None
     assert len(res.history) == 2
+
+
+def test_validation_runs_the_refiner_as_asked_and_the_settings_bench_as_inference_does(tmp_path, capsys):
+    """``Trainer.validate(refine_iters)`` poses with that many refiner iterations whatever the schedule
+    (``val/refined`` says whether it did), and ``bench/inference_settings.py`` validates a checkpoint whose
+    refiner trained with ``model.refine_iters_eval`` iterations, as inference runs it."""
+    import importlib.util
+    from pathlib import Path
+
+    from mpf6d.training.distributed import DistContext
+    from mpf6d.training.trainer import Trainer, plan_run
+    data = write_bop(tmp_path / "ds", num_frames=3)
+    cfg = load_config("small", FAST + ["train.max_steps=1", "train.refine_start_epoch=0"])
+    train(cfg, data, tmp_path / "run", val_split="heldout")
+    ck = load_checkpoint(tmp_path / "run" / "last.pt")
+    assert ck.train_state["refining"]
+    trainer = Trainer(plan_run(cfg, data, tmp_path / "v", val_split="heldout"), DistContext())
+    trainer.module.load_state_dict(ck.model_state)
+    assert not trainer.refining
+    plain, refined = trainer.validate(), trainer.validate(refine_iters=2)
+    assert plain["val/refined"] == 0.0 and refined["val/refined"] == 1.0
+    assert plain["val/add_gt"] != pytest.approx(refined["val/add_gt"], rel=1e-6)  # the refiner moved the poses
+    spec = importlib.util.spec_from_file_location(
+        "inference_settings", Path(__file__).parents[1] / "bench" / "inference_settings.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    assert bench.main(["--checkpoint", str(tmp_path / "run" / "last.pt"), "--data", str(data), "--threads", "1",
+                       "--variant", "as trained:", "--variant", "unrefined:model.refine_iters_eval=0"]) == 0
+    out = capsys.readouterr().out
+    assert "refiner trained: model.refine_iters_eval iterations" in out
+    assert "| as trained |" in out and "| unrefined |" in out

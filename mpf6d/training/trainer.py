@@ -676,8 +676,9 @@ class Trainer:
         return torch.zeros(C1, 6, dtype=torch.float64, device=self.device).index_add_(0, cls, upd)
 
     @torch.no_grad()
-    def validate(self) -> dict[str, float]:
-        """Validation metrics (all-reduced over ranks).
+    def validate(self, refine_iters: int | None = None) -> dict[str, float]:
+        """Validation metrics (all-reduced over ranks), with ``refine_iters`` refiner iterations (default:
+        ``model.refine_iters_train`` once the refiner trains, else none).
 
         Every instance is posed twice, from its ground-truth visible mask and from the network's own
         post-processed predicted mask, on the same segmentation forward:
@@ -704,7 +705,7 @@ class Trainer:
         confusion = torch.zeros(C1, C1, dtype=torch.int64, device=self.device)
         seg = torch.zeros(2, dtype=torch.float64, device=self.device)  # loss sum over frames, frames
         idx = shard_evenly(self.plan.val_indices, self.ctx.rank, self.ctx.world_size)
-        iters = self.cfg.model.refine_iters_train if self.refining else 0
+        iters = (self.cfg.model.refine_iters_train if self.refining else 0) if refine_iters is None else refine_iters
         if idx:
             if self._val_loader is None:
                 self._val_loader = self._loader(self.val_set, ShardedBatchSampler(idx, t.batch_size, shuffle=False))
@@ -729,7 +730,7 @@ class Trainer:
                         "gt": (gt_masks, 1, gt_boxes, gt_found),
                         "pred": (pred.masks, pred.stride, pred.boxes, pred.found)}.items():
                     out = model.estimate_poses(seg_logits, *args, masks, stride, boxes, found, iters, gen)
-                    stats[key] += self._pose_stats(out, batch, self.refining)
+                    stats[key] += self._pose_stats(out, batch, iters > 0)
                 # found: the raw predicted mask of the instance's class vs its visible GT mask
                 raw = label[fr] == cls[:, None, None]
                 raw = upsample_masks(raw, self.cfg.model.seg_input_downsample, tuple(gt_masks.shape[-2:]))
@@ -768,7 +769,7 @@ class Trainer:
             "val/lost": m[f"val/lost_{mode}"],
             "val/instances": float(n.sum()),
             "val/gt_masks": float(self.warmup.use_gt_masks),
-            "val/refined": float(self.refining),
+            "val/refined": float(iters > 0),
         })
         for k, name in enumerate(self.class_names, start=1):
             if n[k] > 0:
