@@ -71,3 +71,19 @@ def test_validation_runs_the_refiner_as_asked_and_the_settings_bench_as_inferenc
     out = capsys.readouterr().out
     assert "refiner trained: model.refine_iters_eval iterations" in out
     assert "| as trained |" in out and "| unrefined |" in out
+
+
+def test_pose_min_mask_iou_leaves_badly_masked_instances_out_of_the_pose_loss(tmp_path):
+    """On predicted masks, instances whose mask has IoU < ``train.pose_min_mask_iou`` with the visible GT
+    mask do not enter the pose loss (an untrained segmentation's masks: none with IoU 0.99); the GT-mask
+    warm-up keeps every instance."""
+    data = write_bop(tmp_path / "ds", num_frames=3)
+    base = FAST + ["train.max_steps=1", "train.pose_min_mask_iou=0.99"]
+    train(load_config("small", base + ["train.warmup_epochs=0"]), data, tmp_path / "pred", val_split="heldout")
+    by = {r["name"]: r["value"] for r in read_metrics(tmp_path / "pred")}
+    assert by["train/pose_instances_kept"] == 0.0 and by["train/pose_loss"] == 0.0
+    train(load_config("small", base), data, tmp_path / "gt", val_split="heldout")  # GT-mask warm-up
+    by = {r["name"]: r["value"] for r in read_metrics(tmp_path / "gt")}
+    assert by["train/pose_instances_kept"] == 1.0 and by["train/pose_loss"] != 0.0
+    with pytest.raises(Exception, match="pose_min_mask_iou must be in"):
+        train(load_config("small", FAST + ["train.pose_min_mask_iou=2"]), data, tmp_path / "bad")

@@ -182,3 +182,16 @@ def test_discretized_continuous_symmetry_matches_adds_within_the_sampling_bound(
     assert disc.item() == pytest.approx(bound, rel=0.02)
     disc.sum().backward()
     assert R_hat.grad is not None and float(R_hat.grad.abs().sum()) > 0
+
+
+def test_instance_mask_iou_of_a_coarse_mask_with_full_resolution_masks():
+    from mpf6d.models.mpf6d import instance_mask_iou
+    coarse = torch.zeros(3, 3, 4, dtype=torch.bool)  # stride 2: cells of 2 x 2 pixels, frame 5 x 7 px
+    coarse[0, 0, 0] = True          # pixels [0:2, 0:2]
+    coarse[1, 1:3, 1:3] = True      # pixels [2:6, 2:6] clipped to the 5 x 7 frame: 3 x 4 = 12 px
+    gt = torch.zeros(3, 5, 7, dtype=torch.bool)
+    gt[0, 0:2, 0:2] = True          # the same 4 px: IoU 1
+    gt[1, 2:5, 2:4] = True          # 6 px, all inside the 12: IoU 0.5
+    iou = instance_mask_iou(coarse, 2, gt)  # third: both empty -> 0
+    assert iou.tolist() == pytest.approx([1.0, 0.5, 0.0])
+    assert instance_mask_iou(coarse[:0], 2, gt[:0]).shape == (0,)

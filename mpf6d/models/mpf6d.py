@@ -363,6 +363,17 @@ def segmentation_labels(seg_logits: Tensor) -> Tensor:
     return seg_logits.max(dim=1).indices
 
 
+def instance_mask_iou(masks: Tensor, stride: int, gt_masks: Tensor) -> Tensor:
+    """IoU ``(I,)`` of masks ``(I, h, w)`` on a grid of ``stride`` pixels with full-resolution bool masks
+    ``(I, H, W)`` (0 where both are empty)."""
+    if len(masks) == 0:
+        return masks.new_zeros(0, dtype=torch.float32)
+    up = upsample_masks(masks.bool(), stride, tuple(gt_masks.shape[-2:]))
+    inter = (up & gt_masks).flatten(1).sum(1).float()
+    union = (up | gt_masks).flatten(1).sum(1).float()
+    return inter / union.clamp_min(1.0)
+
+
 def upsample_masks(masks: Tensor, stride: int, size: tuple[int, int]) -> Tensor:
     """Masks ``(M, h, w)`` on a grid of ``stride`` pixels → ``(M, H, W)`` bool at full resolution."""
     if stride == 1:

@@ -95,6 +95,11 @@ class TrainConfig:
     and its losses; the segmentation still sees every frame. The segmentation is cheap and needs many
     frames, the pose branch is dear: batch_size 8 with pose_max_instances 12 gives the segmentation 8
     frames a step for the pose cost of ~4. None: all instances; 0: segmentation only (screening runs)."""
+    pose_min_mask_iou: float = 0.0
+    """On predicted masks (after the warm-up), instances whose post-processed mask has an IoU below this
+    with the visible GT mask are left out of the pose and refiner losses, as unfound ones are: a mask
+    that covers mostly another object or the background gives the pose branch a target it cannot
+    see. 0: every found instance (the paper); the GT-mask warm-up is not affected."""
     refine_loss_weight: float = 1.0
     nn_chunk_elements: int = 1 << 24
     """Upper bound on distance-matrix elements per chunk in the no-grad nearest-neighbour search."""

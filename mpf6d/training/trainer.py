@@ -46,7 +46,7 @@ from mpf6d.training.distributed import (
     teardown_distributed,
 )
 from mpf6d.models.mask_postprocess import mask_boxes
-from mpf6d.models.mpf6d import upsample_masks
+from mpf6d.models.mpf6d import instance_mask_iou, upsample_masks
 from mpf6d.training.losses import (
     ObjectTable,
     add_distance,
@@ -404,6 +404,9 @@ class Trainer:
             raise ConfigError(f"train.lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got '{t.lr_schedule}'")
         if not t.pose_lr_scale > 0:
             raise ConfigError(f"train.pose_lr_scale must be > 0 (1: one rate for the whole network), got {t.pose_lr_scale}")
+        if not 0.0 <= t.pose_min_mask_iou <= 1.0:
+            raise ConfigError(f"train.pose_min_mask_iou must be in [0, 1] (0: every found instance), "
+                              f"got {t.pose_min_mask_iou}")
         self.obj_ids = list(self.cfg.objects)
         self.device = ctx.device
         self.collate = collate_frames
@@ -604,16 +607,22 @@ class Trainer:
         mode, syms = self.table.mode[cls], self.table.symmetries[cls]
         seg = segmentation_loss(out.seg_logits.float(), batch.label if seg_label is None else seg_label,
                                 t.seg_loss_full_resolution, t.seg_background_weight)
-        pl = pose_loss(out.quat.float(), out.trans.float(), out.conf.float(), out.valid, batch.inst_R, target_t, x,
+        valid = out.valid
+        if t.pose_min_mask_iou > 0 and not self.warmup.use_gt_masks:
+            iou = instance_mask_iou(out.masks, out.mask_stride, batch.inst_mask.bool())
+            valid = valid & (iou >= t.pose_min_mask_iou)
+        pl = pose_loss(out.quat.float(), out.trans.float(), out.conf.float(), valid, batch.inst_R, target_t, x,
                        mode, syms, self.w, t.nn_chunk_elements)
         total = t.seg_loss_weight * seg + t.pose_loss_weight * pl.loss
         # the same keys on every rank and step (they are all-reduced); distances over found instances
-        found = bool(out.valid.any())
+        found = bool(valid.any())
         res = {"seg_loss": seg.detach(), "pose_loss": pl.loss.detach(),
                "distance": torch.nanmean(pl.distance) if found else seg.new_zeros(())}
+        if t.pose_min_mask_iou > 0:  # share of the step's instances in the pose loss
+            res["pose_instances_kept"] = valid.float().mean() if len(valid) else seg.new_zeros(())
         if self.refining:
             refined = [(R.float(), tt.float()) for R, tt in out.refined]
-            rl, rd = refiner_loss(refined, out.valid, batch.inst_R, target_t, x, mode, syms, t.nn_chunk_elements)
+            rl, rd = refiner_loss(refined, valid, batch.inst_R, target_t, x, mode, syms, t.nn_chunk_elements)
             total = total + t.refine_loss_weight * rl
             res["refine_loss"] = rl.detach()
             res["refine_distance"] = torch.nanmean(rd) if found else seg.new_zeros(())
