@@ -87,3 +87,27 @@ def test_pose_min_mask_iou_leaves_badly_masked_instances_out_of_the_pose_loss(tm
     assert by["train/pose_instances_kept"] == 1.0 and by["train/pose_loss"] != 0.0
     with pytest.raises(Exception, match="pose_min_mask_iou must be in"):
         train(load_config("small", FAST + ["train.pose_min_mask_iou=2"]), data, tmp_path / "bad")
+
+
+@pytest.mark.parametrize("metric, best_at", [("distance", [True, True, False]), ("accuracy", [True, False, True])])
+def test_best_checkpoint_follows_the_chosen_metric(tmp_path, metric, best_at):
+    """``train.best_metric``: `best` keeps the lowest mean distance or the highest accuracy; scripted
+    validations where the two disagree (the mean leaves lost instances out, the accuracy does not)."""
+    from mpf6d.training.distributed import DistContext
+    from mpf6d.training.trainer import Trainer, plan_run
+    data = write_bop(tmp_path / "ds", num_frames=3)
+    cfg = load_config("small", FAST + [f"train.best_metric={metric}"])
+    trainer = Trainer(plan_run(cfg, data, tmp_path / "run", val_split="heldout"), DistContext())
+    (tmp_path / "run").mkdir(exist_ok=True)
+    scripted = [(0.030, 0.40), (0.020, 0.30), (0.025, 0.50)]  # (mean ADD(-S) m, accuracy)
+    marks = []
+    for d, acc in scripted:
+        trainer.validate = lambda d=d, acc=acc: {
+            "val/add_mean": d, "val/acc": acc, "val/lost": 0.0, "val/miou": 0.5, "val/seg_loss": 0.1,
+            "val/acc_gt": acc, "val/acc_pred": acc, "val/found": 1.0}
+        trainer._end_of_epoch_validation(epoch_end=False)
+        marks.append("[best]" in (tmp_path / "run" / "train.log").read_text().splitlines()[-1])
+    assert marks == best_at
+    with pytest.raises(Exception, match="train.best_metric must be one of distance, accuracy"):
+        Trainer(plan_run(load_config("small", FAST + ["train.best_metric=iou"]), data, tmp_path / "bad",
+                         val_split="heldout"), DistContext())

@@ -160,6 +160,11 @@ class TrainConfig:
     """When no validation split exists, hold out this share of the training frames (at least one)."""
     accuracy_threshold: float = 0.1
     """ADD(-S) accuracy threshold as a fraction of the object diameter."""
+    best_metric: str = "distance"
+    """What the `best` checkpoint keeps, among validations in the current mask mode: the lowest mean
+    ADD(-S) over found instances (``distance``, DenseFusion's choice), or the highest ADD(-S) <
+    ``accuracy_threshold``·d, lost instances counted as failures (``accuracy``, what the protocols
+    report; after the warm-up the two can disagree, since the mean leaves the unfound out)."""
 
     # --- data loading
     workers: int = 2

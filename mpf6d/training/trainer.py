@@ -70,6 +70,7 @@ RESUME_MUTABLE = ("train.epochs", "train.max_steps", "train.workers", "train.pre
 #: the refiner by epoch when the margin cannot be met from predicted masks); logged when they change
 RESUME_SCHEDULE = ("train.decay_epoch", "train.refine_start_epoch")
 LR_SCHEDULES = ("constant", "poly", "cosine")
+BEST_METRICS = ("distance", "accuracy")
 LAST, BEST = "last.pt", "best.pt"
 DEFAULT_VAL_SPLIT = "test"  # validation split when none is named (if the dataset has it)
 HELDOUT = "heldout"  # val_split value: hold out train.val_holdout of the training frames
@@ -404,6 +405,8 @@ class Trainer:
             raise ConfigError(f"train.lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got '{t.lr_schedule}'")
         if not t.pose_lr_scale > 0:
             raise ConfigError(f"train.pose_lr_scale must be > 0 (1: one rate for the whole network), got {t.pose_lr_scale}")
+        if t.best_metric not in BEST_METRICS:
+            raise ConfigError(f"train.best_metric must be one of {', '.join(BEST_METRICS)}, got '{t.best_metric}'")
         if not 0.0 <= t.pose_min_mask_iou <= 1.0:
             raise ConfigError(f"train.pose_min_mask_iou must be in [0, 1] (0: every found instance), "
                               f"got {t.pose_min_mask_iou}")
@@ -440,7 +443,7 @@ class Trainer:
         self.decayed = False
         self.refining = False
         self.epoch, self.batch_in_epoch, self.step = 0, 0, 0
-        self.best_distance = math.inf  # in the current mask mode (the `best` checkpoint)
+        self.best_score = math.inf  # `best`'s criterion in the current mask mode, lower is better
         self.best_any = math.inf  # over the run (DenseFusion's margins)
         self.history: list[dict[str, float]] = []
         self.metrics: dict[str, float] = {}
@@ -496,7 +499,9 @@ class Trainer:
         self._set_lr(self.lr)
         self.warmup.load_state_dict(s["warmup"])
         self.epoch, self.batch_in_epoch, self.step = int(s["epoch"]), int(s["batch_in_epoch"]), int(s["step"])
-        self.best_distance, self.best_any = float(s["best_distance"]), float(s["best_any"])
+        # runs written before train.best_metric kept the distance, the only criterion then
+        self.best_score = float(s["best_score"] if "best_score" in s else s["best_distance"])
+        self.best_any = float(s["best_any"])
         self.history = list(s.get("history", []))
         self._elapsed_before = float(s.get("elapsed_s", 0.0))
         self._saved_step = self.step
@@ -570,7 +575,7 @@ class Trainer:
         line = self.warmup.fixed_switch(self.epoch) if t.warmup else None
         if line:
             self.logger.info(line)
-            self.best_distance = math.inf
+            self.best_score = math.inf
         if not self.decayed and t.decay_epoch is not None and self.epoch >= t.decay_epoch:
             self._decay(f"epoch {self.epoch} reached decay_epoch={t.decay_epoch}")
         if t.refine and not self.refining and t.refine_start_epoch is not None and self.epoch >= t.refine_start_epoch:
@@ -791,7 +796,7 @@ class Trainer:
     def _train_state(self) -> dict:
         return {"optimizer": self.optimizer.state_dict(), "epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch,
                 "step": self.step, "lr": self.lr, "w": self.w, "decayed": self.decayed, "refining": self.refining,
-                "warmup": self.warmup.state_dict(), "best_distance": self.best_distance, "best_any": self.best_any,
+                "warmup": self.warmup.state_dict(), "best_score": self.best_score, "best_any": self.best_any,
                 "history": self.history, "rng": _rng_state(), "world_size": self.ctx.world_size,
                 "elapsed_s": self.elapsed_s(), "data": self.plan.sources}
 
@@ -867,9 +872,10 @@ class Trainer:
         self.metrics = m
         d = m["val/add_mean"]
         self.best_any = min(self.best_any, d)
-        improved = d < self.best_distance
+        score = d if self.tcfg.best_metric == "distance" else 1.0 - m["val/acc"]
+        improved = score < self.best_score
         if improved:
-            self.best_distance = d
+            self.best_score = score
             self.best_path = self._save(BEST, with_state=False) or self.plan.run_dir / BEST
         self.logger.scalars(m, self.step, self.epoch)
         per_obj = " ".join(f"{k.split('/')[-1]}={v * 100:.1f}%" for k, v in m.items() if k.startswith("val/acc/"))
@@ -888,7 +894,7 @@ class Trainer:
             line = self.warmup.update(self.epoch, m["val/seg_loss"], m["val/miou"])
             self.logger.info(line)
             if was_gt and not self.warmup.use_gt_masks:
-                self.best_distance = math.inf  # `best` now compares predicted-mask results only
+                self.best_score = math.inf  # `best` now compares predicted-mask results only
         self.logger.scalars({"train/gt_masks": float(self.warmup.use_gt_masks)}, self.step, self.epoch)
         self._margin_events()
 
