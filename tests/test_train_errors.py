@@ -63,7 +63,9 @@ def test_resume_with_another_config_and_overwrite(data, tmp_path, capsys):
 
 def test_resume_may_bring_the_refiners_start_forward_and_says_so(data, tmp_path):
     """A schedule event (``train.refine_start_epoch``) may be set when resuming: the log names the
-    change, the refiner trains from that epoch on, and config.yaml is the config the run now follows."""
+    change, the refiner trains from that epoch on, and config.yaml records it (only it: run length and
+    logistics stay the first sitting's, so a plain resume behaves as before); an event that already
+    happened is not undone, and the note says so."""
     run = tmp_path / "run"
     assert main(["train", "--config", "small", "--data", str(data), "--out", str(run), "--set", *FAST,
                  "train.max_steps=1"]) == 0
@@ -76,7 +78,11 @@ def test_resume_may_bring_the_refiners_start_forward_and_says_so(data, tmp_path)
     assert "epoch 1 reached refine_start_epoch=1 -> refiner starts" in log
     after = load_checkpoint(run / "last.pt")
     assert after.step == 2 and after.train_state["refining"] is True
-    assert load_config(str(run / "config.yaml")).train.refine_start_epoch == 1
+    saved = load_config(str(run / "config.yaml")).train
+    assert saved.refine_start_epoch == 1 and saved.max_steps == 1  # run length stays the first sitting's
+    assert main(["train", "--data", str(data), "--out", str(run), "--resume", "--set", "train.max_steps=3",
+                 "train.refine_start_epoch=0"]) == 0
+    assert "train.refine_start_epoch: 1 -> 0 (no effect: the refiner already trains)" in (run / "train.log").read_text()
 
 
 def test_validation_frames_default_heldout_and_a_missing_split(data, tmp_path):

@@ -81,15 +81,16 @@ def test_pose_min_mask_iou_leaves_badly_masked_instances_out_of_the_pose_loss(tm
     base = FAST + ["train.max_steps=1", "train.pose_min_mask_iou=0.99"]
     train(load_config("small", base + ["train.warmup_epochs=0"]), data, tmp_path / "pred", val_split="heldout")
     by = {r["name"]: r["value"] for r in read_metrics(tmp_path / "pred")}
-    assert by["train/pose_instances_kept"] == 0.0 and by["train/pose_loss"] == 0.0
+    assert by["train/pose_instances"] > 0 and by["train/pose_instances_kept"] == 0.0 and by["train/pose_loss"] == 0.0
     train(load_config("small", base), data, tmp_path / "gt", val_split="heldout")  # GT-mask warm-up
     by = {r["name"]: r["value"] for r in read_metrics(tmp_path / "gt")}
-    assert by["train/pose_instances_kept"] == 1.0 and by["train/pose_loss"] != 0.0
+    assert by["train/pose_instances_kept"] == by["train/pose_instances"] > 0 and by["train/pose_loss"] != 0.0
     with pytest.raises(Exception, match="pose_min_mask_iou must be in"):
         train(load_config("small", FAST + ["train.pose_min_mask_iou=2"]), data, tmp_path / "bad")
 
 
-@pytest.mark.parametrize("metric, best_at", [("distance", [True, True, False]), ("accuracy", [True, False, True])])
+@pytest.mark.parametrize("metric, best_at", [("distance", [True, True, False, False]),
+                                             ("accuracy", [True, False, True, True])])  # a tie: lower distance
 def test_best_checkpoint_follows_the_chosen_metric(tmp_path, metric, best_at):
     """``train.best_metric``: `best` keeps the lowest mean distance or the highest accuracy; scripted
     validations where the two disagree (the mean leaves lost instances out, the accuracy does not)."""
@@ -99,7 +100,7 @@ def test_best_checkpoint_follows_the_chosen_metric(tmp_path, metric, best_at):
     cfg = load_config("small", FAST + [f"train.best_metric={metric}"])
     trainer = Trainer(plan_run(cfg, data, tmp_path / "run", val_split="heldout"), DistContext())
     (tmp_path / "run").mkdir(exist_ok=True)
-    scripted = [(0.030, 0.40), (0.020, 0.30), (0.025, 0.50)]  # (mean ADD(-S) m, accuracy)
+    scripted = [(0.030, 0.40), (0.020, 0.30), (0.025, 0.50), (0.022, 0.50)]  # (mean ADD(-S) m, accuracy)
     marks = []
     for d, acc in scripted:
         trainer.validate = lambda d=d, acc=acc: {

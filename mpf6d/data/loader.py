@@ -53,7 +53,10 @@ def _context(name: str, preload: Sequence[str] = ()) -> multiprocessing.context.
         # a first (empty) process waits for the server to have imported its preload
         probe = ctx.Process(target=_nothing, daemon=True)
         probe.start()
-        probe.join()
+        probe.join(timeout=300)
+        if probe.exitcode != 0:
+            raise RuntimeError(f"the DataLoader workers' fork server did not start (probe exit code "
+                               f"{probe.exitcode}); set train.workers=0 to load in the training process")
     return ctx
 
 

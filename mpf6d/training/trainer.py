@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import os
 import random
 import sys
 import time
@@ -28,11 +29,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import yaml
 from torch import nn
 from torch.utils.data import DataLoader
 
 from mpf6d.checkpoint import Checkpoint, ObjectInfo, config_mismatch, load_checkpoint, save_checkpoint
-from mpf6d.config import ExperimentConfig, config_from_dict, config_to_dict, save_config
+from mpf6d.config import ExperimentConfig, config_differences, config_from_dict, config_to_dict, save_config
 from mpf6d.data.augment import SensorNoise
 from mpf6d.data.batch import FrameBatch
 from mpf6d.data.loader import worker_context
@@ -104,6 +106,7 @@ class RunPlan:
     init: Path | None = None  # a new run's starting weights (mpf6d.training.warm_start)
     sources: dict = field(default_factory=dict)  # the frames trained and validated on (see data_sources)
     notes: list[str] = field(default_factory=list)  # lines for the run's log (e.g. a moved dataset)
+    schedule_changes: list[str] = field(default_factory=list)  # RESUME_SCHEDULE keys a resume set
 
 
 @dataclass
@@ -297,21 +300,36 @@ def plan_run(config: ExperimentConfig, data: str | Path | None, out: str | Path,
             raise ConfigError(f"--resume with a different config than the run's (run -> now): {shown}", last)
     sources = data_sources(train_ds, train_indices, val_ds, val_indices)
     notes = _check_same_sources(record, sources, last) if record is not None else []
+    changes = []
     if ckpt is not None:
-        skip = tuple(k for k in _dotted_keys(now) if k not in RESUME_SCHEDULE)
-        notes += [f"schedule changed on resume: {d}" for d in config_mismatch(before, now, ignore=skip)]
+        changes = [c for c in config_differences(before, now) if c[0] in RESUME_SCHEDULE]
+        notes += [_schedule_note(key, a, b, ckpt.train_state or {}, resolved.train.refine) for key, a, b in changes]
     return RunPlan(resolved, train_ds, train_indices, val_ds, val_indices, val_source, run_dir, ckpt, init_path,
-                   sources, notes)
+                   sources, notes, [key for key, _, _ in changes])
+
+
+def _schedule_note(key: str, before, now, state: dict, refine: bool) -> str:
+    """The log line of a schedule event set on resume; an event that has happened is not undone."""
+    line = f"schedule changed on resume: {key}: {before!r} -> {now!r}"
+    if key == "train.refine_start_epoch" and (state.get("refining") or not refine):
+        line += " (no effect: " + ("the refiner already trains)" if refine else "train.refine is false)")
+    if key == "train.decay_epoch" and state.get("decayed"):
+        line += " (no effect: the lr has already decayed)"
+    return line
 
 
 # ------------------------------------------------------------------------------------------------ helpers
-def _dotted_keys(d: dict, prefix: str = "") -> list[str]:
-    """The dotted names of a nested config dict's leaves (``train.lr``, …)."""
-    out: list[str] = []
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        out += _dotted_keys(v, key + ".") if isinstance(v, dict) else [key]
-    return out
+def _record_schedule(path: Path, cfg: ExperimentConfig, keys: list[str]) -> None:
+    """Write the schedule keys a resume set into the run's config.yaml, leaving its other values (run
+    length and logistics stay the first sitting's, so a later plain ``--resume`` behaves as before)."""
+    doc = yaml.safe_load(path.read_text()) if path.is_file() else config_to_dict(cfg)
+    now = config_to_dict(cfg)
+    for key in keys:
+        section, name = key.split(".")
+        doc.setdefault(section, {})[name] = now[section][name]
+    tmp = path.with_suffix(".yaml.tmp")
+    tmp.write_text(yaml.safe_dump(doc, sort_keys=False))
+    os.replace(tmp, path)
 
 
 def _step_seed(seed: int, step: int, stream: int) -> int:
@@ -443,7 +461,7 @@ class Trainer:
         self.decayed = False
         self.refining = False
         self.epoch, self.batch_in_epoch, self.step = 0, 0, 0
-        self.best_score = math.inf  # `best`'s criterion in the current mask mode, lower is better
+        self.best_score = (math.inf, math.inf)  # `best`'s (criterion, distance) in the current mask mode
         self.best_any = math.inf  # over the run (DenseFusion's margins)
         self.history: list[dict[str, float]] = []
         self.metrics: dict[str, float] = {}
@@ -500,7 +518,8 @@ class Trainer:
         self.warmup.load_state_dict(s["warmup"])
         self.epoch, self.batch_in_epoch, self.step = int(s["epoch"]), int(s["batch_in_epoch"]), int(s["step"])
         # runs written before train.best_metric kept the distance, the only criterion then
-        self.best_score = float(s["best_score"] if "best_score" in s else s["best_distance"])
+        self.best_score = (tuple(float(v) for v in s["best_score"]) if "best_score" in s
+                           else (float(s["best_distance"]),) * 2)
         self.best_any = float(s["best_any"])
         self.history = list(s.get("history", []))
         self._elapsed_before = float(s.get("elapsed_s", 0.0))
@@ -575,7 +594,7 @@ class Trainer:
         line = self.warmup.fixed_switch(self.epoch) if t.warmup else None
         if line:
             self.logger.info(line)
-            self.best_score = math.inf
+            self.best_score = (math.inf, math.inf)
         if not self.decayed and t.decay_epoch is not None and self.epoch >= t.decay_epoch:
             self._decay(f"epoch {self.epoch} reached decay_epoch={t.decay_epoch}")
         if t.refine and not self.refining and t.refine_start_epoch is not None and self.epoch >= t.refine_start_epoch:
@@ -623,8 +642,9 @@ class Trainer:
         found = bool(valid.any())
         res = {"seg_loss": seg.detach(), "pose_loss": pl.loss.detach(),
                "distance": torch.nanmean(pl.distance) if found else seg.new_zeros(())}
-        if t.pose_min_mask_iou > 0:  # share of the step's instances in the pose loss
-            res["pose_instances_kept"] = valid.float().mean() if len(valid) else seg.new_zeros(())
+        if t.pose_min_mask_iou > 0:  # counts (their ratio, averaged over chunks and ranks, is the share kept)
+            res["pose_instances"] = seg.new_tensor(float(len(valid)))
+            res["pose_instances_kept"] = valid.float().sum()
         if self.refining:
             refined = [(R.float(), tt.float()) for R, tt in out.refined]
             rl, rd = refiner_loss(refined, valid, batch.inst_R, target_t, x, mode, syms, t.nn_chunk_elements)
@@ -796,7 +816,7 @@ class Trainer:
     def _train_state(self) -> dict:
         return {"optimizer": self.optimizer.state_dict(), "epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch,
                 "step": self.step, "lr": self.lr, "w": self.w, "decayed": self.decayed, "refining": self.refining,
-                "warmup": self.warmup.state_dict(), "best_score": self.best_score, "best_any": self.best_any,
+                "warmup": self.warmup.state_dict(), "best_score": list(self.best_score), "best_any": self.best_any,
                 "history": self.history, "rng": _rng_state(), "world_size": self.ctx.world_size,
                 "elapsed_s": self.elapsed_s(), "data": self.plan.sources}
 
@@ -824,9 +844,11 @@ class Trainer:
     def run(self) -> TrainResult:
         t = self.tcfg
         ctx = self.ctx
-        if ctx.is_main:  # a resume rewrites it: the run's config with what the resume may change
+        if ctx.is_main and self.plan.resume is None:
             self.plan.run_dir.mkdir(parents=True, exist_ok=True)
             save_config(self.cfg, self.plan.run_dir / "config.yaml")
+        elif ctx.is_main and self.plan.schedule_changes:
+            _record_schedule(self.plan.run_dir / "config.yaml", self.cfg, self.plan.schedule_changes)
         spe = self.steps_per_epoch()
         total_steps = spe * t.epochs if t.max_steps is None else min(t.max_steps, spe * t.epochs)
         self._total_steps = total_steps
@@ -872,7 +894,8 @@ class Trainer:
         self.metrics = m
         d = m["val/add_mean"]
         self.best_any = min(self.best_any, d)
-        score = d if self.tcfg.best_metric == "distance" else 1.0 - m["val/acc"]
+        # lower is better; accuracy ties (common on small validation sets) go to the lower distance
+        score = (d, d) if self.tcfg.best_metric == "distance" else (1.0 - m["val/acc"], d)
         improved = score < self.best_score
         if improved:
             self.best_score = score
@@ -894,7 +917,7 @@ class Trainer:
             line = self.warmup.update(self.epoch, m["val/seg_loss"], m["val/miou"])
             self.logger.info(line)
             if was_gt and not self.warmup.use_gt_masks:
-                self.best_score = math.inf  # `best` now compares predicted-mask results only
+                self.best_score = (math.inf, math.inf)  # `best` now compares predicted-mask results only
         self.logger.scalars({"train/gt_masks": float(self.warmup.use_gt_masks)}, self.step, self.epoch)
         self._margin_events()
 
