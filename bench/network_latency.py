@@ -56,6 +56,8 @@ class FakeSegmentation:
     def __init__(self, model: torch.nn.Module, n: int, H: int, W: int) -> None:
         self.seg, self.n, self.H, self.W = model.segmentation, n, H, W
         self.d = model.cfg.seg_input_downsample
+        # the objects' logit beats the background's after the background bias that labels add to it
+        self.obj_logit = 2.0 + max(0.0, float(model.cfg.seg_background_logit_bias or 0.0))
 
     def __enter__(self) -> None:
         real = self.seg.logits
@@ -64,7 +66,7 @@ class FakeSegmentation:
             fake = torch.zeros_like(real(x))
             fake[:, 0] = 1.0
             for c, (x0, y0, x1, y1) in enumerate(object_boxes(self.n, self.H, self.W), start=1):
-                fake[:, c, y0 // self.d : y1 // self.d, x0 // self.d : x1 // self.d] = 2.0
+                fake[:, c, y0 // self.d : y1 // self.d, x0 // self.d : x1 // self.d] = self.obj_logit
             return fake
 
         self.seg.logits = logits  # instance attribute shadows the method
