@@ -40,6 +40,7 @@ import numpy as np
 import torch
 
 from mpf6d import __version__
+from mpf6d.config import config_differences
 from mpf6d.data.types import ObjectModel
 from mpf6d.errors import ConfigError, Mpf6dError
 
@@ -285,21 +286,10 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
 
 
 def config_mismatch(expected: dict, actual: dict, ignore: tuple[str, ...] = ()) -> list[str]:
-    """Human-readable differences ``key: a → b`` between two resolved config dicts (dotted keys;
+    """Human-readable differences ``key: a -> b`` between two resolved config dicts (dotted keys;
     a key equal to or under an entry of ``ignore`` is skipped)."""
-    out: list[str] = []
-
-    def walk(a: Any, b: Any, key: str) -> None:
-        if any(key == i or key.startswith(i + ".") for i in ignore):
-            return
-        if isinstance(a, dict) and isinstance(b, dict):
-            for k in sorted(set(a) | set(b), key=str):
-                walk(a.get(k, "<absent>"), b.get(k, "<absent>"), f"{key}.{k}" if key else str(k))
-        elif a != b:
-            out.append(f"{key}: {a!r} -> {b!r}")
-
-    walk(expected, actual, "")
-    return out
+    return [f"{key}: {a!r} -> {b!r}" for key, a, b in config_differences(expected, actual)
+            if not any(key == i or key.startswith(i + ".") for i in ignore)]
 
 
 def check_config(ckpt: Checkpoint, config: dict, ignore: tuple[str, ...] = ()) -> None:

@@ -48,7 +48,7 @@ from mpf6d.training.distributed import (
     teardown_distributed,
 )
 from mpf6d.models.mask_postprocess import mask_boxes
-from mpf6d.models.mpf6d import instance_mask_iou, upsample_masks
+from mpf6d.models.mpf6d import instance_mask_iou
 from mpf6d.training.losses import (
     ObjectTable,
     add_distance,
@@ -766,11 +766,10 @@ class Trainer:
                     out = model.estimate_poses(seg_logits, *args, masks, stride, boxes, found, iters, gen)
                     stats[key] += self._pose_stats(out, batch, iters > 0)
                 # found: the raw predicted mask of the instance's class vs its visible GT mask
-                raw = label[fr] == cls[:, None, None]
-                raw = upsample_masks(raw, self.cfg.model.seg_input_downsample, tuple(gt_masks.shape[-2:]))
-                inter = (raw & gt_masks).flatten(1).sum(1).double()
-                union = (raw | gt_masks).flatten(1).sum(1).double().clamp_min(1)
-                found_iou += torch.stack([(inter / union >= 0.5).sum().double(), inter.new_tensor(len(cls))])
+                iou = instance_mask_iou(label[fr] == cls[:, None, None], self.cfg.model.seg_input_downsample,
+                                        gt_masks)
+                found_iou += torch.tensor([float((iou >= 0.5).sum()), float(len(cls))], dtype=torch.float64,
+                                          device=self.device)
         for tensor in (*stats.values(), found_iou, confusion, seg):
             all_reduce_sum(tensor, self.ctx)
         model.train()
