@@ -5,7 +5,8 @@ them: translation vote, background logit bias, mask post-processing, refiner ite
 held-out frames of the training data, never on a test split. This runs :meth:`Trainer.validate` of the
 checkpoint once per variant on the same frames and prints one row per variant: mIoU, the found rate,
 ADD(-S) < 0.1 d from GT and from predicted masks, and the predicted-mask error split into translation
-alone and rotation alone (metres).
+alone and rotation alone (metres); with ``model.icp_iters`` > 0, the same after the depth refinement
+(a dash where a variant has none).
 
     .venv/bin/python bench/inference_settings.py --checkpoint runs/ship_demo/best.pt --data runs/ship_data \\
         --val-frames 60 --variant base: --variant no-dilation:model.mask_dilate_kernel=1 \\
@@ -19,27 +20,29 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import tempfile
 
 import torch
 
-from mpf6d.checkpoint import INFERENCE_KEYS, load_checkpoint
+from mpf6d.checkpoint import INFERENCE_KEYS, load_checkpoint, refiner_trained
 from mpf6d.config import config_from_dict
 from mpf6d.configtools import merge, parse_overrides
 from mpf6d.errors import ConfigError
-from mpf6d.inference.network import refiner_trained
 from mpf6d.training.distributed import DistContext
 from mpf6d.training.trainer import Trainer, plan_run
 
 COLUMNS = (("val/miou", "mIoU", 1.0, ".3f"), ("val/found", "found %", 100.0, ".1f"),
            ("val/acc_gt", "GT masks %", 100.0, ".1f"), ("val/acc_pred", "predicted masks %", 100.0, ".1f"),
-           ("val/terr_pred", "translation error mm", 1000.0, ".1f"), ("val/radd_pred", "rotation alone mm", 1000.0, ".1f"))
+           ("val/terr_pred", "translation error mm", 1000.0, ".1f"), ("val/radd_pred", "rotation alone mm", 1000.0, ".1f"),
+           ("val/acc_gt_icp", "GT masks + ICP %", 100.0, ".1f"), ("val/acc_pred_icp", "predicted masks + ICP %", 100.0, ".1f"),
+           ("val/terr_pred_icp", "translation error + ICP mm", 1000.0, ".1f"))
 
 
 def parse_variant(text: str) -> tuple[str, list[str]]:
     """``"name:a=1,b=2"`` → ("name", ["a=1", "b=2"]); only inference settings are accepted."""
     name, _, sets = text.partition(":")
-    overrides = [s for s in sets.split(",") if s.strip()]
+    overrides = [s for s in re.split(r",(?=\s*[\w.]+=)", sets) if s.strip()]  # a list value keeps its commas
     for o in overrides:
         key = o.split("=", 1)[0].strip()
         if key.removeprefix("model.") not in INFERENCE_KEYS or not key.startswith("model."):
@@ -76,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
             trainer.module.load_state_dict(ckpt.model_state)
             # the refiner as inference runs it: model.refine_iters_eval iterations once it was trained
             m = trainer.validate(cfg.model.refine_iters_eval if refiner_trained(ckpt) else 0)
-        cells = " | ".join(f"{m[k] * scale:{fmt}}" for k, _, scale, fmt in COLUMNS)
+        cells = " | ".join(f"{m[k] * scale:{fmt}}" if k in m else "–" for k, _, scale, fmt in COLUMNS)
         print(f"| {name} | {cells} |", flush=True)
     return 0
 

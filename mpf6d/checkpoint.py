@@ -161,7 +161,7 @@ WEIGHTS_ONLY_STATE = ("refining", "elapsed_s", "history")
 #: model-config keys that only change how the trained weights are used, never what they learnt: a
 #: weights-only copy may set them (`mpf6d export --weights-only --set model.KEY=VALUE`)
 INFERENCE_KEYS = ("translation_vote", "seg_background_logit_bias", "mask_median_kernel", "mask_dilate_kernel",
-                  "mask_min_pixels", "refine_iters_eval")
+                  "mask_min_pixels", "refine_iters_eval", "icp_iters", "icp_max_distance", "icp_trim")
 
 
 def save_weights_only(src: str | Path, dest: str | Path, inference: dict[str, Any] | None = None) -> Path:
@@ -283,6 +283,17 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
                       model_state=strip_prefixes(d["model"]), epoch=int(d["epoch"]), step=int(d["step"]),
                       metrics=dict(d.get("metrics") or {}), train_state=d.get("train_state"),
                       format_version=version, mpf6d_version=str(d.get("mpf6d_version", "?")))
+
+
+def refiner_trained(ckpt: Checkpoint) -> bool:
+    """Whether the run that wrote checkpoint ``ckpt`` had trained its refiner by then: its last validation
+    ran refined (``val/refined``), or its training state says the refiner had started. A checkpoint
+    without either record (not written by ``mpf6d train``) counts as trained."""
+    state = ckpt.train_state or {}
+    if bool(state.get("refining", False)):
+        return True
+    refined = (ckpt.metrics or {}).get("val/refined")
+    return refined is None or float(refined) > 0
 
 
 def config_mismatch(expected: dict, actual: dict, ignore: tuple[str, ...] = ()) -> list[str]:

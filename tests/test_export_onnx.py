@@ -15,7 +15,7 @@ from mpf6d.data import open_dataset
 from mpf6d.errors import Mpf6dError
 from mpf6d.inference import Estimator
 from mpf6d.inference.export import export_onnx, read_manifest
-from mpf6d.inference.network import refiner_trained
+from mpf6d.checkpoint import refiner_trained
 from mpf6d.inference.predict import read_poses_json
 
 

@@ -122,3 +122,66 @@ def test_numpy_wrappers():
     Ri, ti = gnp.invert_pose(R, np.array([1.0, 2.0, 3.0]))
     assert np.allclose(gnp.apply_pose(Ri, ti, gnp.apply_pose(R, np.array([1.0, 2.0, 3.0]), np.zeros((1, 3)))), 0)
     assert np.allclose(gnp.project_points(np.array([[0.0, 0.0, 1.0]]), K.numpy()), [[325.2611, 242.04899]])
+
+
+def _box_surface(n: int, size=(0.10, 0.06, 0.04), seed: int = 0) -> torch.Tensor:
+    """``(n, 3)`` points on the surface of a box centred at the origin (metres): an object without
+    rotational symmetry, so that a registration has one answer."""
+    g = torch.Generator().manual_seed(seed)
+    p = (torch.rand(n, 3, generator=g) - 0.5) * torch.tensor(size)
+    face = torch.randint(0, 3, (n,), generator=g)
+    side = torch.where(torch.rand(n, generator=g) < 0.5, -0.5, 0.5)
+    p[torch.arange(n), face] = side * torch.tensor(size)[face]
+    return p
+
+
+def _angle_deg(A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
+    return torch.rad2deg(rotation_angle_rad(A, B))
+
+
+def test_rigid_fit_recovers_a_known_transform_and_ignores_zero_weights():
+    from mpf6d.geometry.icp import rigid_fit
+
+    src = _box_surface(50).expand(2, -1, -1).clone()
+    R, t = random_rotations(2, generator=torch.Generator().manual_seed(1)), torch.tensor([[0.1, 0, 0.7], [0, -0.2, 1.1]])
+    dst = src @ R.transpose(1, 2) + t[:, None]
+    w = torch.ones(2, 50)
+    dst[:, :10] += 1.0  # ten wild pairs, weight 0
+    w[:, :10] = 0
+    R2, t2 = rigid_fit(src, dst, w)
+    torch.testing.assert_close(R2, R, atol=1e-5, rtol=0)
+    torch.testing.assert_close(t2, t, atol=1e-6, rtol=0)
+    assert torch.allclose(torch.linalg.det(R2), torch.ones(2))  # proper rotations, never reflections
+
+
+def test_icp_pulls_a_perturbed_pose_back_through_outliers_and_leaves_inactive_ones():
+    """Observed: a partial view (the points of three faces) of the model plus 15 % background points
+    8 cm behind it; start 5° and 14 mm off: trimmed ICP ends within 1 mm, ADD < 2 mm."""
+    from mpf6d.geometry.icp import icp_refine
+
+    X = _box_surface(1500)
+    R = random_rotations(3, generator=torch.Generator().manual_seed(2))
+    t = torch.tensor([[0.05, -0.02, 0.8], [0.0, 0.1, 1.0], [-0.1, 0.0, 0.9]])
+    view = _box_surface(300, seed=3)
+    view = view[(view[:, 0] > -0.049) & (view[:, 2] > -0.019)][:170]  # not the back faces: a partial view
+    obs = view @ R.transpose(1, 2) + t[:, None]
+    g = torch.Generator().manual_seed(4)
+    clutter = t[:, None] + torch.tensor([0, 0, 0.08]) + (torch.rand(3, 30, 3, generator=g) - 0.5) * 0.1
+    obs = torch.cat([obs, clutter], 1)
+    axis = torch.nn.functional.normalize(torch.randn(3, 3, generator=g), dim=1)
+    half = math.radians(5) / 2
+    dR = quaternion_to_matrix(torch.cat([torch.full((3, 1), math.cos(half)), axis * math.sin(half)], 1))
+    R0, t0 = dR @ R, t + torch.tensor([0.01, -0.005, 0.008])
+    active = torch.tensor([True, True, False])
+    R1, t1 = icp_refine(obs, X.expand(3, -1, -1), R0, t0, 40, (0.05, 0.005), 0.8, active)
+    def add(Ra, ta):  # ADD to the true pose, metres
+        return ((X @ Ra.transpose(1, 2) + ta[:, None]) - (X @ R.transpose(1, 2) + t[:, None])).norm(dim=-1).mean(1)
+
+    assert add(R0, t0).min() > 0.012  # (the start is off by more than 0.1 d of this 12 cm box)
+    assert add(R1, t1)[:2].max() < 0.002 and (t1[:2] - t[:2]).norm(dim=1).max() < 1e-3
+    assert _angle_deg(R1[:2], R[:2]).max() < 2.5  # of 5: what ~4 mm between model points leaves
+    assert torch.equal(R1[2], R0[2]) and torch.equal(t1[2], t0[2])  # not active: untouched
+    R_, t_ = icp_refine(obs, X.expand(3, -1, -1), R0, t0, 0)
+    assert R_ is R0 and t_ is t0
+    with pytest.raises(ValueError, match="trim"):
+        icp_refine(obs, X.expand(3, -1, -1), R0, t0, 5, trim=0.0)

@@ -188,7 +188,8 @@ def test_detect_finds_the_segmented_object(name: str) -> None:
 
 
 def test_refiner_composes_residual_poses() -> None:
-    """A refiner predicting the identity keeps the pose; the cloud is expressed in the estimate's frame."""
+    """A refiner predicting the identity (as ``model.refiner_identity_init`` starts it) keeps the pose;
+    the cloud is expressed in the estimate's frame."""
     torch.manual_seed(0)
     model = build_model(tiny(), C)
     ref = model.refiner
@@ -196,6 +197,11 @@ def test_refiner_composes_residual_poses() -> None:
         for head, bias in ((ref.rotation, [1.0, 0, 0, 0] * C), (ref.translation, [0.0] * (3 * C))):
             head[-1].weight.zero_()
             head[-1].bias.copy_(torch.tensor(bias))
+    # model.refiner_identity_init builds exactly this refiner head
+    identity = build_model(tiny(refiner_identity_init=True), C).refiner
+    for head in ("rotation", "translation"):
+        for k in ("weight", "bias"):
+            torch.testing.assert_close(getattr(getattr(identity, head)[-1], k), getattr(getattr(ref, head)[-1], k))
     R, t = random_rotations(2), torch.tensor([[0.1, 0.0, 0.8], [0.0, -0.1, 1.0]])
     model_points = torch.randn(2, 30, 3) * 0.05
     cloud = apply_pose(R, t, model_points)
@@ -308,6 +314,12 @@ def test_config_validation() -> None:
         ModelConfig(crop_size=100)
     with pytest.raises(ConfigError, match="architecture"):
         ModelConfig(architecture="pvn3d")
+    with pytest.raises(ConfigError, match="icp_trim"):
+        ModelConfig(icp_trim=0.0)
+    with pytest.raises(ConfigError, match="icp_max_distance"):
+        ModelConfig(icp_max_distance=(0.05,))
+    with pytest.raises(ConfigError, match="icp_iters"):
+        ModelConfig(icp_iters=-1)
     assert load_config("ablation1_no_pyramid_resnet").model.pyramid_resnet is False
     assert load_config("ablation2_two_level_fusion").model.fusion_levels == 2
     assert load_config("ablation3_no_pyramid_fusion").model.fusion == "concat"

@@ -87,3 +87,28 @@ def _check_predictions(ckpt: Path, frames: Path, names: dict[int, str], min_plac
             assert (overlay[..., ::-1] != f.rgb).any(axis=-1).sum() > 500  # boxes, axes, labels, model points
     assert n_gt == 6
     assert n_close >= min_placed, printed
+
+
+def test_depth_refinement_brings_the_shipped_demo_poses_closer(frames):
+    """The depth refinement (``model.icp_iters``, trimmed ICP after the network) on the same frames: the
+    objects posed either way are closer to their true pose after it (mean ADD and translation error)."""
+    from mpf6d.inference import Estimator
+
+    est = Estimator.from_checkpoint(DEMO_SMALL, device="cpu")
+    ds = open_dataset(frames, "test")
+    errors: dict[int, list[tuple[float, float]]] = {0: [], 40: []}
+    for iters in errors:
+        est.icp_iters = iters
+        for i in range(len(ds)):
+            f = ds[i]
+            gt = {inst.obj_id: inst for inst in f.instances}
+            for p in est.predict(f.rgb, f.depth, f.K):
+                if p.obj_id in gt:
+                    x = est.objects[p.obj_id].points
+                    g = gt[p.obj_id]
+                    add = np.linalg.norm(x @ p.R.T + p.t - (x @ g.R.T + g.t), axis=1).mean()
+                    errors[iters].append((float(add), float(np.linalg.norm(p.t - g.t))))
+    before, after = np.array(errors[0]), np.array(errors[40])
+    assert len(before) == len(after) >= 4  # the same objects are posed (ICP moves poses, finds none)
+    assert after[:, 0].mean() < 0.8 * before[:, 0].mean(), (before, after)
+    assert after[:, 1].mean() < before[:, 1].mean(), (before, after)

@@ -112,3 +112,55 @@ def test_best_checkpoint_follows_the_chosen_metric(tmp_path, metric, best_at):
     with pytest.raises(Exception, match="train.best_metric must be one of distance, accuracy"):
         Trainer(plan_run(load_config("small", FAST + ["train.best_metric=iou"]), data, tmp_path / "bad",
                          val_split="heldout"), DistContext())
+
+
+def test_a_refiner_trained_on_a_frozen_estimator_leaves_every_other_tensor_alone(tmp_path):
+    """``train.freeze_estimator_when_refining`` (DenseFusion's second phase): only the refiner learns; the
+    estimator runs in eval mode (its BatchNorm statistics do not move either); validation reports the
+    poses before the refiner beside the refined ones."""
+    import torch
+
+    from mpf6d.training.distributed import DistContext
+    from mpf6d.training.trainer import Trainer, plan_run
+
+    data = write_bop(tmp_path / "ds", num_frames=3)
+    cfg = load_config("small", FAST + ["model.norm=batch", "train.max_steps=2", "train.refine_start_epoch=0",
+                                       "train.freeze_estimator_when_refining=true", "train.warmup=false",
+                                       "model.refiner_identity_init=true"])
+    trainer = Trainer(plan_run(cfg, data, tmp_path / "run", val_split="heldout"), DistContext())
+    before = {k: v.clone() for k, v in trainer.module.state_dict().items()}
+    trainer.run()
+    after = trainer.module.state_dict()
+    changed = {k for k in after if not torch.equal(before[k], after[k])}
+    assert changed and all(k.startswith("refiner.") for k in changed)
+    assert any(k.startswith("segmentation.") and k.endswith("running_mean") for k in before)
+    assert all(not m.training for n, m in trainer.module.named_modules() if not n.startswith("refiner"))
+    assert all(m.training for m in trainer.module.refiner.modules())
+    m = load_checkpoint(tmp_path / "run" / "last.pt").metrics
+    assert m["val/refined"] == 1.0
+    assert {"val/acc_pred_unrefined", "val/add_gt_unrefined", "val/lost_pred_unrefined"} <= set(m)
+    assert m["val/add_gt"] != pytest.approx(m["val/add_gt_unrefined"], rel=1e-9)  # the refiner moved the poses
+    assert "unrefined: GT masks" in (tmp_path / "run" / "train.log").read_text()
+
+
+def test_validation_reports_the_poses_after_the_depth_refinement_beside_the_networks(tmp_path):
+    """``model.icp_iters`` > 0: validation adds the ``_icp`` figures (ICP to the model points the
+    checkpoint carries) and leaves the network's own figures, which drive ``best``, as they were."""
+    from mpf6d.training.distributed import DistContext
+    from mpf6d.training.trainer import Trainer, plan_run
+
+    data = write_bop(tmp_path / "ds", num_frames=3)
+    runs = {}
+    for iters in (0, 10):
+        # thresholds of a metre: an untrained network's poses are far off, pairs must still be kept
+        cfg = load_config("small", FAST + [f"model.icp_iters={iters}", "model.icp_max_distance=[1.0,0.5]"])
+        trainer = Trainer(plan_run(cfg, data, tmp_path / f"v{iters}", val_split="heldout"), DistContext())
+        try:
+            runs[iters] = trainer.validate()
+        finally:
+            trainer.logger.close()
+    plain, icp = runs[0], runs[10]
+    assert not any(k.endswith("_icp") for k in plain)
+    assert {"val/acc_gt_icp", "val/acc_pred_icp", "val/add_gt_icp", "val/terr_gt_icp"} <= set(icp)
+    assert {k: v for k, v in icp.items() if not k.endswith("_icp")} == plain  # same seed, same weights
+    assert icp["val/add_gt_icp"] != pytest.approx(icp["val/add_gt"], rel=1e-6)  # ICP moved the poses

@@ -23,13 +23,15 @@ ROT = "pose_net.heads.rotation.1.weight"  # 4 rows per class
 REF = "refiner.rotation.4.weight"
 
 
-def _checkpoint(path, obj_ids, names, over=(), seed=0):
+def _checkpoint(path, obj_ids, names, over=(), seed=0, refiner_trained=None):
     cfg = load_config("small", FAST + list(over))
     torch.manual_seed(seed)
     model = build_model(cfg.model, len(obj_ids))
     objects = [ObjectInfo(o, n, 0.1, False, np.zeros((10, 3), np.float32)) for o, n in zip(obj_ids, names)]
+    record = {} if refiner_trained is None else {"metrics": {"val/refined": float(refiner_trained)},
+                                                 "train_state": {"refining": refiner_trained}}
     save_checkpoint(path, model_state=model.state_dict(), config=config_to_dict(cfg), obj_ids=obj_ids,
-                    objects=objects, epoch=1, step=10)
+                    objects=objects, epoch=1, step=10, **record)
     return {k: v.clone() for k, v in model.state_dict().items()}
 
 
@@ -63,6 +65,28 @@ def test_class_rows_follow_obj_ids_and_the_rest_loads_by_name_and_shape(tmp_path
     assert "classes matched by obj_id: duck, drill (2 of 3)" in msg
     assert "re-initialised for new objects: cat" in msg and "refiner.rotation" in msg
     assert "checkpoint objects not in this run: mug" in msg
+
+
+@pytest.mark.parametrize("trained", [False, True])
+def test_a_refiner_the_checkpoint_never_trained_keeps_the_runs_own_init(tmp_path, trained):
+    """An untrained refiner's weights are only its random init: the run's (here the identity) is kept."""
+    src = _checkpoint(tmp_path / "ck.pt", [1, 2], ["drill", "mug"], refiner_trained=trained)
+    cfg = load_config("small", FAST + ["model.refiner_identity_init=true"])
+    torch.manual_seed(1)
+    model = build_model(cfg.model, 2)
+    fresh = {k: v.clone() for k, v in model.state_dict().items()}
+    rep = load_init_weights(model, tmp_path / "ck.pt", [1, 2])
+    now = model.state_dict()
+    refiner = {k for k in now if k.startswith("refiner.")}
+    assert refiner and not any(torch.equal(fresh[k], src[k]) for k in refiner)  # (loaded and fresh differ)
+    keep = fresh if not trained else src
+    assert all(torch.equal(now[k], keep[k]) for k in refiner)
+    assert set(rep.untrained) == (set() if trained else refiner)
+    others = [k for k in now if k not in refiner]
+    assert all(torch.equal(now[k], src[k]) for k in others)
+    msg = rep.message()
+    assert ("refiner kept fresh (the checkpoint never trained it): " + f"{len(refiner)} tensors" in msg) != trained
+    assert f"loaded {len(now) - (0 if trained else len(refiner))}/{len(now)} tensors" in msg
 
 
 @pytest.mark.parametrize("name", available_configs())
@@ -135,7 +159,7 @@ def test_weights_only_copy_drops_the_training_state_and_still_warm_starts(tmp_pa
     ship = load_checkpoint(tmp_path / "ship.pt")
     assert ship.train_state == {"refining": True, "elapsed_s": 61.5, "weights_only": True}
     assert (ship.step, ship.epoch, ship.obj_ids) == (120, 3, [1, 2])
-    from mpf6d.inference.network import refiner_trained
+    from mpf6d.checkpoint import refiner_trained
 
     assert refiner_trained(ship)  # started after the last validation (val/refined 0): still known
     assert ship.metrics == {"val/refined": 0.0} and ship.objects[2].name == "mug"

@@ -44,6 +44,8 @@ model:
   refiner_extra_layers: true
   refine_iters_train: 2
   refine_iters_eval: 4
+  refiner_identity_init: false
+  icp_iters: 0  # depth refinement after the network (docs/api.md); the shipped checkpoints set it
 # Training (every knob: mpf6d/training/config.py, TrainConfig; docs/training.md). DenseFusion's schedule
 # (margins 16 mm → lr, w × 0.3; 13 mm → refiner; ±3 cm translation noise) with the CPU recipe of
 # docs/training.md: lr 1e-3, 8 frames a step (the segmentation on 2 object-centred crops of each) and at

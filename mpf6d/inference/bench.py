@@ -77,7 +77,8 @@ class BenchResult:
                  f"{self.refine_iters} refiner iterations; {self.frames} frames after {self.warmup} warm-up",
                  f"{'stage':<28}{'median ms':>10}{'p90 ms':>10}"]
         names = {"segmentation": "segmentation", "mask_crop": "mask post-processing + crop",
-                 "features": "feature extraction", "fusion_heads": "fusion + heads", "refinement": "refinement"}
+                 "features": "feature extraction", "fusion_heads": "fusion + heads", "refinement": "refinement",
+                 "icp": "ICP (depth refinement)"}
         for s in STAGES:
             lines.append(f"{names[s]:<28}{self.stages_ms[s]:>10.1f}{self.stages_ms_p90[s]:>10.1f}")
         lines.append(f"{'total (predict call)':<28}{self.total_ms_median:>10.1f}{self.total_ms_p90:>10.1f}")

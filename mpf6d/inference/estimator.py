@@ -33,12 +33,14 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from mpf6d.checkpoint import refiner_trained
 from mpf6d.data.names import default_name
 from mpf6d.errors import ConfigError, Mpf6dError
+from mpf6d.geometry.icp import class_point_table, icp_refine
 from mpf6d.inference.backends import BACKENDS, OnnxBackend, TorchBackend
 from mpf6d.inference.frames import InputFrame, iter_frames
 from mpf6d.inference.inputs import PreparedFrame, prepare_frame
-from mpf6d.inference.network import load_network, model_config_of, refiner_trained
+from mpf6d.inference.network import load_network, model_config_of
 from mpf6d.inference.stages import STAGES, Glue
 from mpf6d.models.config import ModelConfig
 
@@ -147,6 +149,8 @@ class Estimator:
         config: the resolved experiment config (dict); model_config: its :class:`ModelConfig`.
         device: where tensors live (the torch backend's device; CPU for onnxruntime).
         backend: "torch" or "onnxruntime"; refine_iters: refiner iterations per call.
+        icp_iters: depth-refinement iterations after the network per call (``model.icp_iters`` of the
+            config; 0: the network's poses; :mod:`mpf6d.geometry.icp`); may be set on the instance.
     """
 
     def __init__(self, backend: TorchBackend | OnnxBackend, model_config: ModelConfig, obj_ids: list[int],
@@ -161,10 +165,12 @@ class Estimator:
         self.config = config or {}
         self.device = torch.device(device)
         self.refine_iters = model_config.refine_iters_eval if refine_iters is None else int(refine_iters)
+        self.icp_iters = int(model_config.icp_iters)
         self.source = source
         self._glue = Glue(model_config, len(self.obj_ids))
         self._lock = threading.Lock()
         self._tmp: tempfile.TemporaryDirectory | None = None  # an on-the-fly ONNX export, removed with us
+        self._icp_points: tuple[Tensor, Tensor] | None = None  # model points per class (Estimator._model_points)
 
     # ------------------------------------------------------------------------------------ construction
     @property
@@ -264,6 +270,7 @@ class Estimator:
         for obj_id, m in _object_infos(list(models), models).items():
             if not (only_missing and obj_id in self.objects):
                 self.objects[obj_id] = m
+                self._icp_points = None  # the depth refinement registers to these models' points now
 
     # ------------------------------------------------------------------------------------ inference
     def predict(self, rgb: Any, depth: Any, K: Any, depth_scale: float | None = None) -> list[ObjectPose]:
@@ -361,7 +368,7 @@ class Estimator:
         timer.lap("mask_crop")
         results: list[list[ObjectPose]] = [[] for _ in range(B)]
         if props.inst_frame.shape[0] == 0:
-            for s in ("features", "fusion_heads", "refinement"):
+            for s in ("features", "fusion_heads", "refinement", "icp"):
                 timer.lap(s)
             return results
         feats = be.features(props.rgb, props.mask, props.points, props.choose)
@@ -371,6 +378,8 @@ class Estimator:
         for _ in range(self.refine_iters):
             R, t = be.refine(props.points, emb, props.inst_class, R.to(self.device), t.to(self.device))
         timer.lap("refinement")
+        R, t = self._icp(props, R.to(self.device), t.to(self.device))
+        timer.lap("icp")
         masks = _upsample_masks(props.masks, props.stride, (H, W)).cpu().numpy()
         R_np = R.double().cpu().numpy()
         t_np = t.double().cpu().numpy()
@@ -387,9 +396,30 @@ class Estimator:
             r.sort(key=lambda p: -p.confidence)
         return results
 
+    def _icp(self, props, R: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
+        """``model.icp_iters`` iterations of depth refinement of the network's poses, for the objects
+        whose model points are known (the others keep the network's pose)."""
+        iters = self.icp_iters
+        if iters <= 0:
+            return R, t
+        points, known = self._model_points()
+        cls = props.inst_class
+        return icp_refine(props.points.float(), points[cls], R.float(), t.float(), iters,
+                          tuple(self.model_config.icp_max_distance), self.model_config.icp_trim, known[cls])
+
+    def _model_points(self) -> tuple[Tensor, Tensor]:
+        """Model points per class ``(C+1, P, 3)`` metres and which classes have them ``(C+1,)``
+        (:func:`~mpf6d.geometry.icp.class_point_table` of ``objects``); cached until :meth:`set_models`."""
+        if self._icp_points is None:
+            table, known = class_point_table([self.objects[o].points if o in self.objects else None
+                                              for o in self.obj_ids])
+            self._icp_points = (table.to(self.device), known.to(self.device))
+        return self._icp_points
+
     def __repr__(self) -> str:
         return (f"Estimator({self.model_config.architecture}, {len(self.obj_ids)} objects, backend={self.backend}, "
-                f"device={self.device}, refine_iters={self.refine_iters}, from {self.source})")
+                f"device={self.device}, refine_iters={self.refine_iters}, icp_iters={self.icp_iters}, "
+                f"from {self.source})")
 
 
 def _upsample_masks(masks: Tensor, stride: int, size: tuple[int, int]) -> Tensor:

@@ -26,8 +26,9 @@ import torch
 from torch import Tensor, nn
 
 from mpf6d import __version__
+from mpf6d.checkpoint import refiner_trained
 from mpf6d.errors import Mpf6dError
-from mpf6d.inference.network import load_network, refiner_trained
+from mpf6d.inference.network import load_network
 from mpf6d.inference.stages import NETWORK_STAGES, FeatureStage, HeadsStage, RefinerStage
 from mpf6d.models.config import ModelConfig
 
@@ -175,7 +176,7 @@ def export_onnx(model: nn.Module, out: str | Path, *, config: dict, obj_ids: lis
             per graph on 2 CPU cores), or ``"auto"``: TorchScript, and dynamo for a graph TorchScript
             cannot export (DenseFusion's pyramid pooling to bins that do not divide the feature map).
             All are checked against PyTorch the same way.
-        refiner_trained: whether the refiner was ever trained (:func:`mpf6d.inference.network.refiner_trained`);
+        refiner_trained: whether the refiner was ever trained (:func:`mpf6d.checkpoint.refiner_trained`);
             stored in the manifest so that ``Estimator.from_onnx`` runs 0 refiner iterations for an
             untrained one, as the checkpoint path does.
     """

@@ -67,14 +67,3 @@ def load_network(path: str | Path, expect_config: dict | None = None) -> tuple[n
     check_weights(model, ckpt.model_state, ckpt.path, str(ckpt.config.get("name", "?")), ckpt.mpf6d_version)
     model.load_state_dict(ckpt.model_state)
     return model.eval(), ckpt
-
-
-def refiner_trained(ckpt) -> bool:
-    """Whether the run that wrote checkpoint ``ckpt`` had trained its refiner by then: its last validation
-    ran refined (``val/refined``), or its training state says the refiner had started. A checkpoint
-    without either record (not written by ``mpf6d train``) counts as trained."""
-    state = ckpt.train_state or {}
-    if bool(state.get("refining", False)):
-        return True
-    refined = (ckpt.metrics or {}).get("val/refined")
-    return refined is None or float(refined) > 0

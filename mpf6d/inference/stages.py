@@ -16,6 +16,9 @@ features           :class:`FeatureStage`: Pyramid ResNet34 (RGB, mask) + PointNe
 fusion_heads       :class:`HeadsStage`: Pyramid Fusion / dense fusion, heads, pose of the hypotheses
                    (``select_pose``) → (R, t, confidence) and the refiner's embedding (network)
 refinement         :class:`RefinerStage`, one iteration per call (network, looped in Python)
+icp                depth refinement after the network, ``model.icp_iters`` iterations of trimmed
+                   point-to-point ICP to the objects' model points (:mod:`mpf6d.geometry.icp`;
+                   glue, torch, off by default)
 =================  ===========================================================================
 
 The stage modules are thin wrappers of the network's own modules (no copy of any weight); the torch
@@ -34,7 +37,7 @@ from mpf6d.models.crop import crop_objects, densefusion_boxes, square_boxes
 from mpf6d.models.heads import select_pose
 from mpf6d.models.mask_postprocess import MaskPostprocess, ProcessedMasks, mask_boxes
 
-STAGES = ("segmentation", "mask_crop", "features", "fusion_heads", "refinement")
+STAGES = ("segmentation", "mask_crop", "features", "fusion_heads", "refinement", "icp")
 NETWORK_STAGES = ("segmentation", "features", "fusion_heads", "refinement")
 
 

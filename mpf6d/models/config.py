@@ -91,6 +91,9 @@ class ModelConfig:
         refiner_head_dims: hidden sizes of the refiner's residual-pose heads.
         refiner_extra_layers: MPF6D's two extra pyramid-style layers (False = DenseFusion's refiner).
         refine_iters_train: refiner iterations in training (DenseFusion: 2).
+        refiner_identity_init: the refiner's heads start at the identity residual (zero last layers,
+            :meth:`PoseRefiner.reset_to_identity`), so refining an untrained refiner changes nothing;
+            False (the paper, DenseFusion): default init, a random residual at first.
         zero_init_residual: start every residual block's last BatchNorm at zero, so each block starts
             as the identity (torchvision's ``zero_init_residual``, Goyal et al. 2017); the paper does not
             say, False keeps the plain Kaiming init.
@@ -101,6 +104,13 @@ class ModelConfig:
             ``train.seg_background_weight`` (:func:`resolve_background_bias`; 0 for weight 1).
         refine_iters_eval: refiner iterations of :meth:`MPF6D.detect` by default (DenseFusion: 4 on
             LineMOD, 2 on YCB-Video).
+        icp_iters: iterations of the depth refinement inference runs after the network (trimmed
+            point-to-point ICP of each object's observed cloud to its model points,
+            :func:`mpf6d.geometry.icp.icp_refine`); 0 (the paper): none. :meth:`MPF6D.detect` is the
+            network alone (it has no model points); the :class:`~mpf6d.inference.Estimator` and
+            validation run it.
+        icp_max_distance: (first, last) iteration's pair threshold in metres, linear in between.
+        icp_trim: share of each object's closest pairs an ICP iteration keeps.
     """
 
     architecture: str = "mpf6d"
@@ -155,8 +165,12 @@ class ModelConfig:
     refiner_global_dims: tuple[int, int] = (512, 1024)
     refiner_head_dims: tuple[int, ...] = (512, 128)
     refiner_extra_layers: bool = True
+    refiner_identity_init: bool = False
     refine_iters_train: int = 2
     refine_iters_eval: int = 4
+    icp_iters: int = 0
+    icp_max_distance: tuple[float, float] = (0.05, 0.005)
+    icp_trim: float = 0.9
     zero_init_residual: bool = False
     seg_background_logit_bias: float | None = None
 
@@ -208,6 +222,12 @@ class ModelConfig:
             raise bad("seg_layers", "needs four stages of ≥ 1 block")
         if len(self.resnet_layers) != 4 or min(self.resnet_layers) < 1:
             raise bad("resnet_layers", "needs four stages of ≥ 1 block")
+        if self.icp_iters < 0:
+            raise bad("icp_iters", "must be ≥ 0")
+        if len(self.icp_max_distance) != 2 or min(self.icp_max_distance) <= 0:
+            raise bad("icp_max_distance", "needs two thresholds > 0 in metres (first and last iteration)")
+        if not 0 < self.icp_trim <= 1:
+            raise bad("icp_trim", "must be in (0, 1]")
         if self.refine_iters_train < 0 or self.refine_iters_eval < 0:
             raise ConfigError("model.refine_iters_*: must be ≥ 0")
         if self.crop_margin < 0:

@@ -157,7 +157,8 @@ class MPF6D(nn.Module):
         self.mask_postprocess = MaskPostprocess(cfg.mask_median_kernel, cfg.mask_dilate_kernel, cfg.mask_min_pixels)
         self.pose_net = self.build_pose_net()
         self.refiner = PoseRefiner(self.pose_net.emb_dim, num_classes, cfg.refiner_point_dims,
-                                   cfg.refiner_global_dims, cfg.refiner_head_dims, cfg.refiner_extra_layers)
+                                   cfg.refiner_global_dims, cfg.refiner_head_dims, cfg.refiner_extra_layers,
+                                   cfg.refiner_identity_init)
         if cfg.zero_init_residual:
             zero_init_residual(self)
         self.register_buffer("rgb_mean", torch.tensor(cfg.rgb_mean).view(1, 3, 1, 1), persistent=False)

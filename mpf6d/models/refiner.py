@@ -46,6 +46,10 @@ class PoseRefiner(nn.Module):
         global_dims: the layers before pooling (DenseFusion: 512, 1024).
         head_dims: hidden sizes of the heads (DenseFusion: 512, 128).
         extra_layers: MPF6D's two extra pyramid-style layers (False = DenseFusion's refiner).
+        identity_init: start both heads' last layers at zero weights with the identity as bias (unit
+            quaternion (1, 0, 0, 0), zero translation), so that an untrained refiner returns its input
+            pose instead of a random one (the residual-branch idea of ``zero_init_residual``). False:
+            PyTorch's default init of every layer, as DenseFusion.
     """
 
     # rows per class of each head's last layer (its output is class 1's group, class 2's, ...)
@@ -53,7 +57,7 @@ class PoseRefiner(nn.Module):
 
     def __init__(self, emb_dim: int, num_classes: int, point_dims: Sequence[int] = (64, 128),
                  global_dims: Sequence[int] = (512, 1024), head_dims: Sequence[int] = (512, 128),
-                 extra_layers: bool = True) -> None:
+                 extra_layers: bool = True, identity_init: bool = False) -> None:
         super().__init__()
         p1, p2 = point_dims
         g1, g2 = global_dims
@@ -66,6 +70,18 @@ class PoseRefiner(nn.Module):
         self.rotation = mlp(pooled, head_dims, num_classes * 4)
         self.translation = mlp(pooled, head_dims, num_classes * 3)
         self.relu = nn.ReLU(inplace=True)
+        if identity_init:
+            self.reset_to_identity()
+
+    def reset_to_identity(self) -> None:
+        """Zero both heads' last layers and set their biases to the identity residual (each class's
+        quaternion (1, 0, 0, 0), translation 0): the refiner then returns its input pose."""
+        with torch.no_grad():
+            for head in (self.rotation, self.translation):
+                last = head[-1]
+                last.weight.zero_()
+                last.bias.zero_()
+            self.rotation[-1].bias[0::self.CLASS_GROUPS["rotation"]] = 1.0  # w of each class's group
 
     def forward(self, points: Tensor, emb: Tensor, inst_class: Tensor) -> tuple[Tensor, Tensor]:
         """Residual pose: points ``(I, N, 3)`` (estimate frame, metres), emb ``(I, E, N)`` →

@@ -39,6 +39,7 @@ from mpf6d.data.augment import SensorNoise
 from mpf6d.data.batch import FrameBatch
 from mpf6d.data.loader import worker_context
 from mpf6d.errors import ConfigError, DataError, Mpf6dError
+from mpf6d.geometry.icp import class_point_table, icp_refine
 from mpf6d.training.distributed import (
     DistContext,
     all_reduce_sum,
@@ -485,6 +486,7 @@ class Trainer:
         self._train_loader: DataLoader | None = None
         self._train_sampler: ShardedBatchSampler | None = None
         self._val_loader: DataLoader | None = None
+        self._icp_points: torch.Tensor | None = None  # (C+1, P, 3) m: the checkpoint's model points per class
 
     # -- set-up
     def _make_optimizer(self) -> torch.optim.Optimizer:
@@ -566,6 +568,20 @@ class Trainer:
     def _out_of_time(self) -> bool:
         return self.tcfg.max_minutes is not None and self.elapsed_s() >= 60.0 * self.tcfg.max_minutes
 
+    def _estimator_frozen(self) -> bool:
+        return self.refining and self.tcfg.freeze_estimator_when_refining
+
+    def _set_train_modes(self) -> None:
+        """Train mode, except BatchNorm under ``train.freeze_batchnorm``, and every layer but the refiner's
+        once the refiner trains on a frozen estimator (DenseFusion's ``estimator.eval()``: the poses it
+        learns to correct are then those inference gives, and BatchNorm statistics stay as trained)."""
+        self.module.train()
+        if self.tcfg.freeze_batchnorm:
+            _freeze_batchnorm(self.module)
+        if self._estimator_frozen():
+            self.module.eval()
+            self.module.refiner.train()
+
     def _freeze_estimator(self) -> None:
         refiner = getattr(self.module, "refiner", None)
         if refiner is None:
@@ -586,6 +602,7 @@ class Trainer:
         if self.tcfg.freeze_estimator_when_refining:
             self._freeze_estimator()
             self.model = self._wrap()
+            self._set_train_modes()
         self.logger.info(f"schedule: {why} -> refiner starts (model.refine_iters_train = "
                          f"{self.cfg.model.refine_iters_train} iterations)")
 
@@ -691,12 +708,27 @@ class Trainer:
                                                      self.ctx.world_size)
 
     # -- validation
-    def _pose_stats(self, out, batch, refined: bool) -> torch.Tensor:
+    def _final_pose(self, out, refined: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        return out.refined[-1] if (refined and out.refined) else (out.R, out.t)
+
+    def _icp_pose(self, out, refined: bool, cls: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The poses of instances of classes ``cls`` ``(I,)`` after ``model.icp_iters`` iterations of depth
+        refinement, to the model points the checkpoint carries (as inference runs it)."""
+        m = self.cfg.model
+        if self._icp_points is None:
+            self._icp_points = class_point_table([i.points for i in self.object_infos])[0].to(self.device)
+        R, tt = self._final_pose(out, refined)
+        return icp_refine(out.points.float(), self._icp_points[cls], R.float(), tt.float(), m.icp_iters,
+                          tuple(m.icp_max_distance), m.icp_trim, out.valid)
+
+    def _pose_stats(self, out, batch, refined: bool, pose: tuple[torch.Tensor, torch.Tensor] | None = None
+                    ) -> torch.Tensor:
         """Per-class sums ``(C+1, 6)`` of one validation forward: n, n_found, ADD(-S) sum (m), n_ok, and
         the two halves of the error: translation error ‖t̂ − t‖ sum (m) and the ADD(-S) of (R̂, t) —
-        the estimated rotation at the true translation — sum (m)."""
+        the estimated rotation at the true translation — sum (m). ``pose``: (R, t) instead of the
+        network's (refined or not)."""
         t, cls = self.tcfg, batch.inst_class
-        R, tt = out.refined[-1] if (refined and out.refined) else (out.R, out.t)
+        R, tt = pose if pose is not None else self._final_pose(out, refined)
         x = self.table.sample_points(cls, max(t.num_model_points, VAL_MODEL_POINTS), None)
         sym = self.table.symmetric[cls]
         d = add_distance(R.float(), tt.float(), batch.inst_R, batch.inst_t, x, sym, t.nn_chunk_elements).double()
@@ -719,6 +751,12 @@ class Trainer:
 
         * ``val/acc_gt`` / ``val/acc_pred``: ADD(-S) < threshold·d with GT / predicted masks (a lost
           instance is a failure); ``val/add_gt`` / ``val/add_pred`` mean ADD(-S) in m over found instances;
+        * with the refiner (``refine_iters`` > 0), each of the keys above (``acc``, ``add``, ``terr``,
+          ``radd``, ``lost``) again with the suffix ``_unrefined`` (``val/acc_pred_unrefined``, ...): the
+          same poses before the refiner, so that what it buys is read off one validation;
+        * with ``model.icp_iters`` > 0, the same keys suffixed ``_icp``: the final poses after the depth
+          refinement (:func:`~mpf6d.geometry.icp.icp_refine`) as inference runs it; the unsuffixed keys,
+          which drive ``best`` and the margins, stay the network's;
         * ``val/found``: share of instances whose predicted mask (the argmax of its class, before
           post-processing) has IoU ≥ 0.5 with the visible GT mask; ``val/lost_pred``: instances the
           predicted masks lose (no component);
@@ -734,12 +772,15 @@ class Trainer:
         model.eval()
         C1 = len(self.obj_ids) + 1
         t = self.tcfg
-        stats = {k: torch.zeros(C1, 6, dtype=torch.float64, device=self.device) for k in ("gt", "pred")}
+        iters = (self.cfg.model.refine_iters_train if self.refining else 0) if refine_iters is None else refine_iters
+        icp = self.cfg.model.icp_iters > 0
+        modes = (("gt", "pred") + (("gt_unrefined", "pred_unrefined") if iters > 0 else ())
+                 + (("gt_icp", "pred_icp") if icp else ()))
+        stats = {k: torch.zeros(C1, 6, dtype=torch.float64, device=self.device) for k in modes}
         found_iou = torch.zeros(2, dtype=torch.float64, device=self.device)  # n IoU ≥ 0.5, n
         confusion = torch.zeros(C1, C1, dtype=torch.int64, device=self.device)
         seg = torch.zeros(2, dtype=torch.float64, device=self.device)  # loss sum over frames, frames
         idx = shard_evenly(self.plan.val_indices, self.ctx.rank, self.ctx.world_size)
-        iters = (self.cfg.model.refine_iters_train if self.refining else 0) if refine_iters is None else refine_iters
         if idx:
             if self._val_loader is None:
                 self._val_loader = self._loader(self.val_set, ShardedBatchSampler(idx, t.batch_size, shuffle=False))
@@ -765,6 +806,11 @@ class Trainer:
                         "pred": (pred.masks, pred.stride, pred.boxes, pred.found)}.items():
                     out = model.estimate_poses(seg_logits, *args, masks, stride, boxes, found, iters, gen)
                     stats[key] += self._pose_stats(out, batch, iters > 0)
+                    if iters > 0:  # the same poses before the refiner: what it buys
+                        stats[f"{key}_unrefined"] += self._pose_stats(out, batch, False)
+                    if icp:  # and after the depth refinement inference runs
+                        stats[f"{key}_icp"] += self._pose_stats(out, batch, iters > 0,
+                                                                self._icp_pose(out, iters > 0, cls))
                 # found: the raw predicted mask of the instance's class vs its visible GT mask
                 iou = instance_mask_iou(label[fr] == cls[:, None, None], self.cfg.model.seg_input_downsample,
                                         gt_masks)
@@ -772,9 +818,7 @@ class Trainer:
                                           device=self.device)
         for tensor in (*stats.values(), found_iou, confusion, seg):
             all_reduce_sum(tensor, self.ctx)
-        model.train()
-        if t.freeze_batchnorm:
-            _freeze_batchnorm(model)
+        self._set_train_modes()
         iou = iou_from_confusion(confusion.cpu())
         obj_iou = iou[1:]
         m: dict[str, float] = {
@@ -860,9 +904,7 @@ class Trainer:
             + (f"; from epoch {self.epoch}, step {self.step}" if self.plan.resume is not None else ""))
         for note in self.plan.notes:
             self.logger.info(f"note: {note}")
-        self.module.train()
-        if t.freeze_batchnorm:
-            _freeze_batchnorm(self.module)
+        self._set_train_modes()
         stopped = False
         try:
             while self.epoch < t.epochs and not stopped:
@@ -908,7 +950,11 @@ class Trainer:
             f"seg loss {m['val/seg_loss']:.4f}, {'GT' if was_gt else 'predicted'} masks"
             + (", refined" if self.refining else "") + (" [best]" if improved else "")
             + f"; GT masks {m['val/acc_gt'] * 100:.1f}%, predicted masks {m['val/acc_pred'] * 100:.1f}%, "
-              f"found {m['val/found'] * 100:.1f}%")
+              f"found {m['val/found'] * 100:.1f}%"
+            + (f"; unrefined: GT masks {m['val/acc_gt_unrefined'] * 100:.1f}%, predicted masks "
+               f"{m['val/acc_pred_unrefined'] * 100:.1f}%" if "val/acc_pred_unrefined" in m else "")
+            + (f"; after ICP: GT masks {m['val/acc_gt_icp'] * 100:.1f}%, predicted masks "
+               f"{m['val/acc_pred_icp'] * 100:.1f}%" if "val/acc_pred_icp" in m else ""))
         self.history.append({"epoch": float(self.epoch), "step": float(self.step), **m})
         if not epoch_end:
             return
@@ -1012,7 +1058,9 @@ class Trainer:
             gen = self._generator(self.step, self.ctx.rank * k + c)
             noise = self._noise(chunk.num_instances, gen)
             seg_rgb = seg_label = None
-            if t.seg_crop_size:  # the crops come from every frame of the chunk (before the pose budget)
+            # the crops come from every frame of the chunk (before the pose budget); a frozen
+            # segmentation is not trained, its loss is the frames' (one forward for loss and masks)
+            if t.seg_crop_size and not self._estimator_frozen():
                 full = full_chunks[c]
                 seg_rgb, seg_label = segmentation_crops(full.rgb, full.label, full.inst_frame, full.inst_mask,
                                                         t.seg_crop_size, t.seg_crops_per_frame,

@@ -6,7 +6,9 @@ classifier, the pose heads' and the refiner's last layers, see :func:`class_inde
 copied row group by row group for the obj_ids the checkpoint and the run share, wherever each sits in
 either list; the groups of new obj_ids keep their fresh initialisation, and the segmentation's
 background row is copied. Every other tensor is loaded when the checkpoint has one of the same name and
-shape, and keeps its fresh initialisation otherwise (a different architecture or width).
+shape, and keeps its fresh initialisation otherwise (a different architecture or width). A refiner
+the checkpoint never trained (:func:`~mpf6d.checkpoint.refiner_trained`) is not loaded: its weights are
+its own random init, and the run's (``model.refiner_identity_init``, for one) is kept instead.
 """
 from __future__ import annotations
 
@@ -17,7 +19,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from mpf6d.checkpoint import Checkpoint, load_checkpoint, strip_prefixes
+from mpf6d.checkpoint import Checkpoint, load_checkpoint, refiner_trained, strip_prefixes
 from mpf6d.errors import ConfigError
 from mpf6d.models.heads import PoseHeads
 from mpf6d.models.refiner import PoseRefiner
@@ -45,6 +47,7 @@ class WarmStartReport:
     Attributes:
         loaded: tensors copied whole; by_class: class-indexed tensors copied row group by row group;
         reinitialised: tensors of the network the checkpoint has no fitting tensor for (kept fresh);
+        untrained: the refiner's tensors, kept fresh because the checkpoint never trained its refiner;
         unused: checkpoint tensors the network has no place for.
         matched: obj_ids of both the checkpoint and the run (their class rows were copied);
         new: obj_ids of the run only (fresh class rows); dropped: obj_ids of the checkpoint only.
@@ -57,6 +60,7 @@ class WarmStartReport:
     loaded: list[str] = field(default_factory=list)
     by_class: list[str] = field(default_factory=list)
     reinitialised: list[str] = field(default_factory=list)
+    untrained: list[str] = field(default_factory=list)
     unused: list[str] = field(default_factory=list)
     matched: list[int] = field(default_factory=list)
     new: list[int] = field(default_factory=list)
@@ -75,6 +79,8 @@ class WarmStartReport:
         if self.reinitialised:
             parts.append(f"re-initialised (no tensor of that name and shape in the checkpoint): "
                          f"{_listing(self.reinitialised)}")
+        if self.untrained:
+            parts.append(f"refiner kept fresh (the checkpoint never trained it): {len(self.untrained)} tensors")
         if self.dropped:
             parts.append(f"checkpoint objects not in this run: {self._names(self.dropped)}")
         if self.unused:
@@ -109,6 +115,13 @@ def class_indexed_tensors(module: nn.Module) -> dict[str, ClassRows]:
             if k.rsplit(".", 1)[0] in layers}
 
 
+def refiner_tensors(module: nn.Module) -> set[str]:
+    """Names (without DDP / torch.compile prefixes) of the state-dict tensors of ``module``'s refiners."""
+    prefixes = tuple(f"{name}." for name, m in strip_prefixes(dict(module.named_modules())).items()
+                     if isinstance(m, PoseRefiner))
+    return {k for k in strip_prefixes(module.state_dict()) if k.startswith(prefixes)}
+
+
 def load_init_weights(module: nn.Module, checkpoint: str | Path | Checkpoint, obj_ids: Sequence[int],
                       names: Mapping[int, str] | None = None) -> WarmStartReport:
     """Copy a checkpoint's weights into ``module`` (built for ``obj_ids``: class k+1 is ``obj_ids[k]``),
@@ -126,6 +139,7 @@ def load_init_weights(module: nn.Module, checkpoint: str | Path | Checkpoint, ob
     own = module.state_dict()  # shares storage with the parameters and buffers
     keys = dict(zip(strip_prefixes(own), own))  # stripped name → module's own name
     layouts = class_indexed_tensors(module)
+    untrained = set() if refiner_trained(ckpt) else refiner_tensors(module)
     src_class = {o: i for i, o in enumerate(ckpt.obj_ids)}
     pairs = [(j, src_class[o]) for j, o in enumerate(obj_ids) if o in src_class]  # (run class, ckpt class)
     run_names = dict(names or {})
@@ -139,7 +153,9 @@ def load_init_weights(module: nn.Module, checkpoint: str | Path | Checkpoint, ob
     with torch.no_grad():
         for name, own_name in keys.items():
             dst, src, layout = own[own_name], ckpt.model_state.get(name), layouts.get(name)
-            if src is None:
+            if name in untrained and src is not None:
+                report.untrained.append(name)
+            elif src is None:
                 report.reinitialised.append(name)
             elif layout is not None and (src.shape[1:] == dst.shape[1:]
                                          and src.shape[0] == layout.rows(len(ckpt.obj_ids))

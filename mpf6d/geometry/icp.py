@@ -1,0 +1,104 @@
+"""Depth refinement of estimated poses: trimmed point-to-point ICP, batched in torch.
+
+Not part of MPF6D (the paper refines with its learnt :class:`~mpf6d.models.refiner.PoseRefiner`): the
+classic post-refinement of RGB-D pipelines (PoseCNN + ICP, DenseFusion's comparison), off by default
+(``model.icp_iters = 0``) and run by inference after the network when asked.
+
+Each instance's observed cloud (the depth points under its mask, camera frame) is registered to its
+object's model points: every observed point is matched to its nearest model point (observed → model,
+so that a partial view of the surface still finds its correspondences), pairs farther apart than a
+threshold — shrinking linearly over the iterations, so the first ones can pull a pose from a few
+centimetres — or beyond the ``trim`` quantile of the instance's distances (background under a dilated
+mask, occluders) are dropped, and the pose becomes the least-squares rigid fit of the kept pairs
+(Kabsch / Umeyama without scale).
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+MIN_PAIRS = 3  # a rigid fit needs three non-collinear pairs; fewer kept: the pose stays
+
+
+def class_point_table(points: Sequence[np.ndarray | None]) -> tuple[Tensor, Tensor]:
+    """Model points per class for :func:`icp_refine`, indexed by class (0 = background).
+
+    Args:
+        points: C arrays ``(P_k, 3)`` metres, class k+1's model points (None or empty: unknown).
+    Returns:
+        ``(C+1, P, 3)`` float32 (each list repeated cyclically to the longest P; row 0 and unknown classes
+        zero) and ``(C+1,)`` bool, the classes whose points are known.
+    """
+    rows = [np.zeros((0, 3))] + [np.zeros((0, 3)) if p is None else np.asarray(p, np.float64).reshape(-1, 3)
+                                 for p in points]
+    P = max(1, max(len(r) for r in rows))
+    table = np.stack([np.resize(r, (P, 3)) if len(r) else np.zeros((P, 3)) for r in rows])
+    return torch.from_numpy(table).float(), torch.tensor([len(r) > 0 for r in rows])
+
+
+def rigid_fit(src: Tensor, dst: Tensor, weight: Tensor) -> tuple[Tensor, Tensor]:
+    """Weighted least-squares rigid transform (R, t) with R·src + t ≈ dst (Kabsch, no scale).
+
+    Args:
+        src, dst: ``(I, N, 3)`` paired points; weight ``(I, N)`` ≥ 0 (0 leaves a pair out).
+    Returns:
+        R ``(I, 3, 3)`` proper rotations, t ``(I, 3)`` in the points' unit.
+    """
+    w = weight.to(src.dtype).unsqueeze(-1)
+    total = w.sum(dim=1).clamp_min(1e-12)
+    cs, cd = (w * src).sum(dim=1) / total, (w * dst).sum(dim=1) / total
+    H = ((src - cs[:, None]) * w).transpose(1, 2) @ (dst - cd[:, None])  # (I, 3, 3)
+    U, _, Vh = torch.linalg.svd(H)
+    V = Vh.transpose(1, 2)
+    d = torch.sign(torch.linalg.det(V @ U.transpose(1, 2)))
+    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), torch.where(d == 0, 1.0, d)], -1))
+    R = V @ D @ U.transpose(1, 2)
+    return R, cd - (R @ cs.unsqueeze(-1)).squeeze(-1)
+
+
+def icp_refine(points: Tensor, model_points: Tensor, R: Tensor, t: Tensor, iters: int,
+               max_distance: tuple[float, float] = (0.05, 0.005), trim: float = 0.9,
+               active: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """Refine poses (object → camera) by trimmed point-to-point ICP of observed clouds to model points.
+
+    Args:
+        points: ``(I, N, 3)`` observed points, camera frame, metres (e.g. the crops' sampled cloud;
+            repeated points only weigh more).
+        model_points: ``(I, M, 3)`` each instance's object points, object frame, metres.
+        R, t: ``(I, 3, 3)``, ``(I, 3)`` metres: the starting poses.
+        iters: ICP iterations (0: the poses are returned as given).
+        max_distance: (first, last) iteration's pair threshold in metres, linear in between.
+        trim: share of each instance's pairs kept, the closest (1: all under the threshold).
+        active: ``(I,)`` bool, the instances to refine (default all); the others keep their pose.
+
+    Returns:
+        refined R ``(I, 3, 3)``, t ``(I, 3)`` (same dtype as ``R`` / ``t``). An iteration that keeps fewer
+        than three pairs of an instance leaves its pose as it was.
+    """
+    if iters < 0:
+        raise ValueError(f"iters must be ≥ 0, got {iters}")
+    if not 0 < trim <= 1:
+        raise ValueError(f"trim must be in (0, 1], got {trim}")
+    if iters == 0 or points.shape[0] == 0:
+        return R, t
+    dtype = R.dtype
+    P, X = points.double(), model_points.double()
+    Rk, tk = R.double().clone(), t.double().clone()
+    on = torch.ones(P.shape[0], dtype=torch.bool, device=P.device) if active is None else active.bool()
+    first, last = max_distance
+    for k in range(iters):
+        local = (P - tk[:, None, :]) @ Rk  # Rᵀ (x − t): the cloud in the object frame
+        dist, idx = torch.cdist(local, X).min(dim=2)  # (I, N): nearest model point of each observed one
+        threshold = first + (last - first) * (k / (iters - 1) if iters > 1 else 1.0)
+        keep = dist < threshold
+        if trim < 1:
+            keep &= dist <= torch.quantile(dist, trim, dim=1, keepdim=True)
+        matched = X.gather(1, idx.unsqueeze(-1).expand(-1, -1, 3))
+        Rn, tn = rigid_fit(matched, P, keep)
+        ok = on & (keep.sum(dim=1) >= MIN_PAIRS)
+        Rk = torch.where(ok[:, None, None], Rn, Rk)
+        tk = torch.where(ok[:, None], tn, tk)
+    return Rk.to(dtype), tk.to(t.dtype)
