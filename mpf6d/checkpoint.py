@@ -40,7 +40,6 @@ import numpy as np
 import torch
 
 from mpf6d import __version__
-from mpf6d.config import config_differences
 from mpf6d.data.types import ObjectModel
 from mpf6d.errors import ConfigError, Mpf6dError
 
@@ -287,11 +286,13 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
 
 def refiner_trained(ckpt: Checkpoint) -> bool:
     """Whether the run that wrote checkpoint ``ckpt`` had trained its refiner by then: its last validation
-    ran refined (``val/refined``), or its training state says the refiner had started. A checkpoint
-    without either record (not written by ``mpf6d train``) counts as trained."""
+    ran refined (``val/refined``), or its training state says the refiner had started. The training
+    state decides when it has the flag (it only ever turns on; a ``last.pt`` written before the first
+    validation has no ``val/refined`` yet); a checkpoint without either record (not written by ``mpf6d
+    train``) counts as trained."""
     state = ckpt.train_state or {}
-    if bool(state.get("refining", False)):
-        return True
+    if "refining" in state:
+        return bool(state["refining"])
     refined = (ckpt.metrics or {}).get("val/refined")
     return refined is None or float(refined) > 0
 
@@ -299,6 +300,9 @@ def refiner_trained(ckpt: Checkpoint) -> bool:
 def config_mismatch(expected: dict, actual: dict, ignore: tuple[str, ...] = ()) -> list[str]:
     """Human-readable differences ``key: a -> b`` between two resolved config dicts (dotted keys;
     a key equal to or under an entry of ``ignore`` is skipped)."""
+    # lazily: the experiment config pulls in the training package, which inference does not need
+    from mpf6d.config import config_differences
+
     return [f"{key}: {a!r} -> {b!r}" for key, a, b in config_differences(expected, actual)
             if not any(key == i or key.startswith(i + ".") for i in ignore)]
 

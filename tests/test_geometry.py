@@ -148,7 +148,8 @@ def test_rigid_fit_recovers_a_known_transform_and_ignores_zero_weights():
     w = torch.ones(2, 50)
     dst[:, :10] += 1.0  # ten wild pairs, weight 0
     w[:, :10] = 0
-    R2, t2 = rigid_fit(src, dst, w)
+    R2, t2, determined = rigid_fit(src, dst, w)
+    assert determined.all()
     torch.testing.assert_close(R2, R, atol=1e-5, rtol=0)
     torch.testing.assert_close(t2, t, atol=1e-6, rtol=0)
     assert torch.allclose(torch.linalg.det(R2), torch.ones(2))  # proper rotations, never reflections
@@ -185,3 +186,29 @@ def test_icp_pulls_a_perturbed_pose_back_through_outliers_and_leaves_inactive_on
     assert R_ is R0 and t_ is t0
     with pytest.raises(ValueError, match="trim"):
         icp_refine(obs, X.expand(3, -1, -1), R0, t0, 5, trim=0.0)
+
+
+def test_icp_leaves_a_pose_whose_cloud_cannot_determine_it():
+    """A mask with one or two depth pixels gives a cloud of one point repeated, or of two: the rotation
+    about them is free, so ICP keeps the pose instead of taking an arbitrary one."""
+    from mpf6d.geometry.icp import icp_refine, rigid_fit
+
+    X = _box_surface(500).expand(2, -1, -1)
+    R, t = random_rotations(2, generator=torch.Generator().manual_seed(5)), torch.tensor([[0.0, 0, 0.8], [0, 0, 0.9]])
+    one = (X[0, 7] @ R[0].T + t[0]).expand(64, 3)
+    two = torch.stack([X[1, 3] @ R[1].T + t[1], X[1, 9] @ R[1].T + t[1]]).repeat(32, 1)
+    obs = torch.stack([one, two])
+    R1, t1 = icp_refine(obs, X, R, t + 0.003, 10)
+    assert torch.equal(R1, R) and torch.equal(t1, t + 0.003)
+    assert not rigid_fit(obs, obs, torch.ones(2, 64))[2].any()
+
+
+def test_class_point_table_pads_subsamples_and_marks_unknown_classes():
+    from mpf6d.geometry.icp import class_point_table
+
+    a, b = np.arange(9.0).reshape(3, 3), np.arange(3000 * 3.0).reshape(3000, 3)
+    table, known = class_point_table([a, None, b], max_points=100)
+    assert table.shape == (4, 100, 3) and known.tolist() == [False, True, False, True]
+    torch.testing.assert_close(table[1, :6].double(), torch.from_numpy(np.concatenate([a, a])))  # cyclic
+    assert table[3, 0].tolist() == [0, 1, 2] and table[3, -1].tolist() == b[-1].tolist()  # evenly, both ends
+    assert not table[0].any() and not table[2].any()

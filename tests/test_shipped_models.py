@@ -96,7 +96,7 @@ def test_depth_refinement_brings_the_shipped_demo_poses_closer(frames):
 
     est = Estimator.from_checkpoint(DEMO_SMALL, device="cpu")
     ds = open_dataset(frames, "test")
-    errors: dict[int, list[tuple[float, float]]] = {0: [], 40: []}
+    errors: dict[int, list[tuple[int, int, float, float]]] = {0: [], 40: []}
     for iters in errors:
         est.icp_iters = iters
         for i in range(len(ds)):
@@ -107,8 +107,8 @@ def test_depth_refinement_brings_the_shipped_demo_poses_closer(frames):
                     x = est.objects[p.obj_id].points
                     g = gt[p.obj_id]
                     add = np.linalg.norm(x @ p.R.T + p.t - (x @ g.R.T + g.t), axis=1).mean()
-                    errors[iters].append((float(add), float(np.linalg.norm(p.t - g.t))))
-    before, after = np.array(errors[0]), np.array(errors[40])
-    assert len(before) == len(after) >= 4  # the same objects are posed (ICP moves poses, finds none)
+                    errors[iters].append((i, p.obj_id, float(add), float(np.linalg.norm(p.t - g.t))))
+    assert [e[:2] for e in errors[0]] == [e[:2] for e in errors[40]] and len(errors[0]) >= 4  # same objects
+    before, after = np.array(errors[0])[:, 2:], np.array(errors[40])[:, 2:]
     assert after[:, 0].mean() < 0.8 * before[:, 0].mean(), (before, after)
     assert after[:, 1].mean() < before[:, 1].mean(), (before, after)

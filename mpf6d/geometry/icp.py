@@ -21,42 +21,54 @@ import torch
 from torch import Tensor
 
 MIN_PAIRS = 3  # a rigid fit needs three non-collinear pairs; fewer kept: the pose stays
+#: a fit whose cross-covariance has a second singular value below this share of the first is degenerate
+#: (the kept points are one point, repeated, or on a line: the rotation about it is free); the pose stays
+DEGENERATE = 1e-6
+#: model points per class at most (evenly strided): bounds the (I, N, M) distance matrix of each iteration
+MAX_MODEL_POINTS = 2000
 
 
-def class_point_table(points: Sequence[np.ndarray | None]) -> tuple[Tensor, Tensor]:
+def class_point_table(points: Sequence[np.ndarray | None], max_points: int = MAX_MODEL_POINTS
+                      ) -> tuple[Tensor, Tensor]:
     """Model points per class for :func:`icp_refine`, indexed by class (0 = background).
 
     Args:
         points: C arrays ``(P_k, 3)`` metres, class k+1's model points (None or empty: unknown).
+        max_points: a longer list is subsampled evenly to this many (a mesh's every vertex).
     Returns:
         ``(C+1, P, 3)`` float32 (each list repeated cyclically to the longest P; row 0 and unknown classes
         zero) and ``(C+1,)`` bool, the classes whose points are known.
     """
     rows = [np.zeros((0, 3))] + [np.zeros((0, 3)) if p is None else np.asarray(p, np.float64).reshape(-1, 3)
                                  for p in points]
+    rows = [r[np.linspace(0, len(r) - 1, max_points).round().astype(int)] if len(r) > max_points else r
+            for r in rows]
     P = max(1, max(len(r) for r in rows))
     table = np.stack([np.resize(r, (P, 3)) if len(r) else np.zeros((P, 3)) for r in rows])
     return torch.from_numpy(table).float(), torch.tensor([len(r) > 0 for r in rows])
 
 
-def rigid_fit(src: Tensor, dst: Tensor, weight: Tensor) -> tuple[Tensor, Tensor]:
+def rigid_fit(src: Tensor, dst: Tensor, weight: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Weighted least-squares rigid transform (R, t) with R·src + t ≈ dst (Kabsch, no scale).
 
     Args:
         src, dst: ``(I, N, 3)`` paired points; weight ``(I, N)`` ≥ 0 (0 leaves a pair out).
     Returns:
-        R ``(I, 3, 3)`` proper rotations, t ``(I, 3)`` in the points' unit.
+        R ``(I, 3, 3)`` proper rotations, t ``(I, 3)`` in the points' unit, and ``(I,)`` bool: whether
+        the fit is determined (the weighted source points are not one point or a line, see
+        :data:`DEGENERATE`; otherwise R is arbitrary about the free axis).
     """
     w = weight.to(src.dtype).unsqueeze(-1)
     total = w.sum(dim=1).clamp_min(1e-12)
     cs, cd = (w * src).sum(dim=1) / total, (w * dst).sum(dim=1) / total
     H = ((src - cs[:, None]) * w).transpose(1, 2) @ (dst - cd[:, None])  # (I, 3, 3)
-    U, _, Vh = torch.linalg.svd(H)
+    U, S, Vh = torch.linalg.svd(H)
+    determined = S[:, 1] > DEGENERATE * S[:, 0].clamp_min(1e-30)
     V = Vh.transpose(1, 2)
     d = torch.sign(torch.linalg.det(V @ U.transpose(1, 2)))
     D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), torch.where(d == 0, 1.0, d)], -1))
     R = V @ D @ U.transpose(1, 2)
-    return R, cd - (R @ cs.unsqueeze(-1)).squeeze(-1)
+    return R, cd - (R @ cs.unsqueeze(-1)).squeeze(-1), determined
 
 
 def icp_refine(points: Tensor, model_points: Tensor, R: Tensor, t: Tensor, iters: int,
@@ -69,14 +81,15 @@ def icp_refine(points: Tensor, model_points: Tensor, R: Tensor, t: Tensor, iters
             repeated points only weigh more).
         model_points: ``(I, M, 3)`` each instance's object points, object frame, metres.
         R, t: ``(I, 3, 3)``, ``(I, 3)`` metres: the starting poses.
-        iters: ICP iterations (0: the poses are returned as given).
+        iters: ICP iterations (0: the poses are returned as given; with 1, its threshold is the first).
         max_distance: (first, last) iteration's pair threshold in metres, linear in between.
         trim: share of each instance's pairs kept, the closest (1: all under the threshold).
         active: ``(I,)`` bool, the instances to refine (default all); the others keep their pose.
 
     Returns:
         refined R ``(I, 3, 3)``, t ``(I, 3)`` (same dtype as ``R`` / ``t``). An iteration that keeps fewer
-        than three pairs of an instance leaves its pose as it was.
+        than three pairs of an instance, or pairs whose fit is degenerate (one point repeated, points on
+        a line: a mask with one or two depth pixels), leaves its pose as it was.
     """
     if iters < 0:
         raise ValueError(f"iters must be ≥ 0, got {iters}")
@@ -92,13 +105,13 @@ def icp_refine(points: Tensor, model_points: Tensor, R: Tensor, t: Tensor, iters
     for k in range(iters):
         local = (P - tk[:, None, :]) @ Rk  # Rᵀ (x − t): the cloud in the object frame
         dist, idx = torch.cdist(local, X).min(dim=2)  # (I, N): nearest model point of each observed one
-        threshold = first + (last - first) * (k / (iters - 1) if iters > 1 else 1.0)
+        threshold = first + (last - first) * (k / (iters - 1) if iters > 1 else 0.0)
         keep = dist < threshold
         if trim < 1:
             keep &= dist <= torch.quantile(dist, trim, dim=1, keepdim=True)
         matched = X.gather(1, idx.unsqueeze(-1).expand(-1, -1, 3))
-        Rn, tn = rigid_fit(matched, P, keep)
-        ok = on & (keep.sum(dim=1) >= MIN_PAIRS)
+        Rn, tn, determined = rigid_fit(matched, P, keep)
+        ok = on & (keep.sum(dim=1) >= MIN_PAIRS) & determined
         Rk = torch.where(ok[:, None, None], Rn, Rk)
         tk = torch.where(ok[:, None], tn, tk)
     return Rk.to(dtype), tk.to(t.dtype)

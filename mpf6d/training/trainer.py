@@ -68,7 +68,9 @@ from mpf6d.training.warmup import MaskWarmup
 #: config keys that may change when resuming (run length and logistics, not the experiment itself)
 RESUME_MUTABLE = ("train.epochs", "train.max_steps", "train.workers", "train.prefetch_factor", "train.log_every",
                   "train.ckpt_every", "train.progress", "train.val_every", "train.device", "train.max_minutes",
-                  "train.val_every_steps", "train.cache_frames")
+                  "train.val_every_steps", "train.cache_frames",
+                  # only the validation's depth-refinement figures depend on these
+                  "model.icp_iters", "model.icp_max_distance", "model.icp_trim")
 #: schedule events a resumed run may be given (a decision taken on the run's learning curves, e.g. starting
 #: the refiner by epoch when the margin cannot be met from predicted masks); logged when they change
 RESUME_SCHEDULE = ("train.decay_epoch", "train.refine_start_epoch")
@@ -713,7 +715,8 @@ class Trainer:
 
     def _icp_pose(self, out, refined: bool, cls: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The poses of instances of classes ``cls`` ``(I,)`` after ``model.icp_iters`` iterations of depth
-        refinement, to the model points the checkpoint carries (as inference runs it)."""
+        refinement of this validation's final poses (refined with its own refiner iterations), to the
+        model points the checkpoint carries, as inference registers them."""
         m = self.cfg.model
         if self._icp_points is None:
             self._icp_points = class_point_table([i.points for i in self.object_infos])[0].to(self.device)
@@ -754,8 +757,8 @@ class Trainer:
         * with the refiner (``refine_iters`` > 0), each of the keys above (``acc``, ``add``, ``terr``,
           ``radd``, ``lost``) again with the suffix ``_unrefined`` (``val/acc_pred_unrefined``, ...): the
           same poses before the refiner, so that what it buys is read off one validation;
-        * with ``model.icp_iters`` > 0, the same keys suffixed ``_icp``: the final poses after the depth
-          refinement (:func:`~mpf6d.geometry.icp.icp_refine`) as inference runs it; the unsuffixed keys,
+        * with ``model.icp_iters`` > 0, the same keys suffixed ``_icp``: this validation's final poses after
+          the depth refinement (:func:`~mpf6d.geometry.icp.icp_refine`); the unsuffixed keys,
           which drive ``best`` and the margins, stay the network's;
         * ``val/found``: share of instances whose predicted mask (the argmax of its class, before
           post-processing) has IoU ≥ 0.5 with the visible GT mask; ``val/lost_pred``: instances the
