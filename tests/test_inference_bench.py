@@ -32,7 +32,7 @@ def test_bench_json(backend, capsys):
     res = json.loads(capsys.readouterr().out)
     assert KEYS <= set(res)
     assert res["config"] == "small" and res["backend"] == backend and res["threads"] == 1
-    assert set(res["stages_ms"]) == {"segmentation", "mask_crop", "features", "fusion_heads", "refinement"}
+    assert set(res["stages_ms"]) == {"segmentation", "mask_crop", "features", "fusion_heads", "refinement", "icp"}
     assert all(v >= 0 for v in res["stages_ms"].values())
     assert res["total_ms_median"] >= 0.9 * sum(res["stages_ms"].values()) - 1.0
     assert res["total_ms_p90"] >= res["total_ms_median"] and res["fps"] == pytest.approx(1000 / res["total_ms_median"])

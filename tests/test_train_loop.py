@@ -146,6 +146,8 @@ def test_a_refiner_trained_on_a_frozen_estimator_leaves_every_other_tensor_alone
 def test_validation_reports_the_poses_after_the_depth_refinement_beside_the_networks(tmp_path):
     """``model.icp_iters`` > 0: validation adds the ``_icp`` figures (ICP to the model points the
     checkpoint carries) and leaves the network's own figures, which drive ``best``, as they were."""
+    import torch
+
     from mpf6d.training.distributed import DistContext
     from mpf6d.training.trainer import Trainer, plan_run
 
@@ -155,6 +157,11 @@ def test_validation_reports_the_poses_after_the_depth_refinement_beside_the_netw
         # thresholds of a metre: an untrained network's poses are far off, pairs must still be kept
         cfg = load_config("small", FAST + [f"model.icp_iters={iters}", "model.icp_max_distance=[1.0,0.5]"])
         trainer = Trainer(plan_run(cfg, data, tmp_path / f"v{iters}", val_split="heldout"), DistContext())
+        heads = trainer.module.pose_net.heads
+        with torch.no_grad():  # poses ICP can start from: the cloud's median, no rotation (random ones are
+            for head, bias in ((heads.rotation, (1.0, 0.0, 0.0, 0.0)), (heads.translation, (0.0, 0.0, 0.0))):
+                head[-1].weight.zero_()  # so far off that every point meets the same model point)
+                head[-1].bias.copy_(torch.tensor(bias).repeat(head[-1].bias.numel() // len(bias)))
         try:
             runs[iters] = trainer.validate()
         finally:
