@@ -14,15 +14,26 @@ alone and rotation alone (metres); with ``model.icp_iters`` > 0, the same after 
 
 A variant is ``NAME:KEY=VALUE,KEY=VALUE`` (``NAME:`` alone: the checkpoint's own settings). ``--set``
 applies to every variant. The frames are those that a run of the checkpoint's config on ``--data`` with
-``--val-split heldout`` validates on (the same hold-out, the same ``train.val_max_frames`` pick).
+``--val-split heldout`` validates on (the same hold-out, the same ``train.val_max_frames`` pick), or
+with ``--val-data DIR --val-split SPLIT`` those of another dataset (as ``mpf6d train --val-data``).
+
+``--training-frames`` validates instead on that many training frames, evenly spaced over the frames the
+run trains on: beside the held-out row, the generalization gap (a model far better on the frames it
+trained on than on held-out ones wants more or more varied data, not more passes over the same):
+
+    .venv/bin/python bench/inference_settings.py --checkpoint checkpoints/demo_small.pt --data runs/ship_data
+    .venv/bin/python bench/inference_settings.py --checkpoint checkpoints/demo_small.pt --data runs/ship_data \
+        --training-frames 60
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import re
 import tempfile
 
+import numpy as np
 import torch
 
 from mpf6d.checkpoint import INFERENCE_KEYS, load_checkpoint, refiner_trained
@@ -57,16 +68,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", required=True, help="the dataset the checkpoint was trained on")
     p.add_argument("--split", default="train")
     p.add_argument("--val-frames", type=int, default=60, help="train.val_max_frames (default 60)")
+    p.add_argument("--val-data", help="validate on this dataset's --val-split instead of --data's hold-out")
+    p.add_argument("--val-split", help="with --val-data: its split (default: test)")
+    p.add_argument("--training-frames", type=int, metavar="N",
+                   help="validate on N training frames (evenly spaced) instead: the generalization gap")
     p.add_argument("--variant", action="append", default=[], help="NAME:KEY=VALUE,... (repeatable)")
     p.add_argument("--set", dest="overrides", nargs="+", default=[], help="inference settings for every variant")
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args(argv)
+    if args.val_split and not args.val_data:
+        p.error("--val-split needs --val-data (without it the frames are --data's hold-out)")
+    if args.training_frames is not None and args.training_frames < 1:
+        p.error(f"--training-frames must be ≥ 1, got {args.training_frames}")
     torch.set_num_threads(args.threads)
     ckpt = load_checkpoint(args.checkpoint)
     variants = [parse_variant(v) for v in (args.variant or ["checkpoint's settings:"])]
     common = parse_variant("common:" + ",".join(args.overrides))[1]
-    print(f"{args.checkpoint} (epoch {ckpt.epoch}, step {ckpt.step}) on {args.data} held-out frames, "
-          f"at most {args.val_frames}, {args.threads} threads; refiner "
+    frames = (f"{args.data} training frames, {args.training_frames} evenly spaced" if args.training_frames
+              else f"{args.val_data} '{args.val_split or 'test'}' frames, at most {args.val_frames}" if args.val_data
+              else f"{args.data} held-out frames, at most {args.val_frames}")
+    print(f"{args.checkpoint} (epoch {ckpt.epoch}, step {ckpt.step}) on {frames}, {args.threads} threads; refiner "
           + ("trained: model.refine_iters_eval iterations" if refiner_trained(ckpt) else "not trained: none"))
     print("| variant | " + " | ".join(c[1] for c in COLUMNS) + " |")
     print("|---|" + "---|" * len(COLUMNS))
@@ -74,7 +95,15 @@ def main(argv: list[str] | None = None) -> int:
         sets = common + overrides + [f"train.val_max_frames={args.val_frames}", "train.workers=0"]
         cfg = config_from_dict(merge(ckpt.config, parse_overrides(sets)), f"{args.checkpoint} + {sets}")
         with tempfile.TemporaryDirectory(prefix="mpf6d-settings-") as tmp:
-            plan = plan_run(cfg, args.data, os.path.join(tmp, "run"), split=args.split, val_split="heldout")
+            if args.val_data:
+                plan = plan_run(cfg, args.data, os.path.join(tmp, "run"), split=args.split, val_data=args.val_data,
+                                val_split=args.val_split or "test")
+            else:
+                plan = plan_run(cfg, args.data, os.path.join(tmp, "run"), split=args.split, val_split="heldout")
+            if args.training_frames:
+                pick = np.linspace(0, len(plan.train_indices) - 1, args.training_frames).round().astype(int)
+                plan = dataclasses.replace(plan, val_ds=plan.train_ds,
+                                           val_indices=sorted({plan.train_indices[i] for i in pick}))
             trainer = Trainer(plan, DistContext())
             trainer.module.load_state_dict(ckpt.model_state)
             # the refiner as inference runs it: model.refine_iters_eval iterations once it was trained

@@ -320,6 +320,8 @@ def test_config_validation() -> None:
         ModelConfig(icp_max_distance=(0.05,))
     with pytest.raises(ConfigError, match="icp_iters"):
         ModelConfig(icp_iters=-1)
+    with pytest.raises(ConfigError, match="icp_num_points"):
+        ModelConfig(icp_num_points=-1)
     assert load_config("ablation1_no_pyramid_resnet").model.pyramid_resnet is False
     assert load_config("ablation2_two_level_fusion").model.fusion_levels == 2
     assert load_config("ablation3_no_pyramid_fusion").model.fusion == "concat"

@@ -91,14 +91,16 @@ def _check_predictions(ckpt: Path, frames: Path, names: dict[int, str], min_plac
 
 def test_depth_refinement_brings_the_shipped_demo_poses_closer(frames):
     """The depth refinement (``model.icp_iters``, trimmed ICP after the network) on the same frames: the
-    objects posed either way are closer to their true pose after it (mean ADD and translation error)."""
+    objects posed either way are closer to their true pose after it (mean ADD and translation error),
+    from the network's own points and from ``model.icp_num_points`` of their own."""
     from mpf6d.inference import Estimator
 
     est = Estimator.from_checkpoint(DEMO_SMALL, device="cpu")
     ds = open_dataset(frames, "test")
-    errors: dict[int, list[tuple[int, int, float, float]]] = {0: [], 40: []}
-    for iters in errors:
+    errors: dict[tuple[int, int], list[tuple[int, int, float, float]]] = {(0, 0): [], (40, 0): [], (40, 512): []}
+    for iters, points in errors:
         est.icp_iters = iters
+        est.icp_num_points = points
         for i in range(len(ds)):
             f = ds[i]
             gt = {inst.obj_id: inst for inst in f.instances}
@@ -107,8 +109,11 @@ def test_depth_refinement_brings_the_shipped_demo_poses_closer(frames):
                     x = est.objects[p.obj_id].points
                     g = gt[p.obj_id]
                     add = np.linalg.norm(x @ p.R.T + p.t - (x @ g.R.T + g.t), axis=1).mean()
-                    errors[iters].append((i, p.obj_id, float(add), float(np.linalg.norm(p.t - g.t))))
-    assert [e[:2] for e in errors[0]] == [e[:2] for e in errors[40]] and len(errors[0]) >= 4  # same objects
-    before, after = np.array(errors[0])[:, 2:], np.array(errors[40])[:, 2:]
-    assert after[:, 0].mean() < 0.8 * before[:, 0].mean(), (before, after)
-    assert after[:, 1].mean() < before[:, 1].mean(), (before, after)
+                    errors[iters, points].append((i, p.obj_id, float(add), float(np.linalg.norm(p.t - g.t))))
+    before = np.array(errors[0, 0])[:, 2:]
+    assert len(before) >= 4
+    for key in ((40, 0), (40, 512)):
+        assert [e[:2] for e in errors[0, 0]] == [e[:2] for e in errors[key]]  # the same objects
+        after = np.array(errors[key])[:, 2:]
+        assert after[:, 0].mean() < 0.8 * before[:, 0].mean(), (key, before, after)
+        assert after[:, 1].mean() < before[:, 1].mean(), (key, before, after)

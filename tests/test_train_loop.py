@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import pytest
+import torch
 
 from mpf6d.checkpoint import load_checkpoint
 from mpf6d.config import load_config
@@ -71,6 +72,46 @@ def test_validation_runs_the_refiner_as_asked_and_the_settings_bench_as_inferenc
     out = capsys.readouterr().out
     assert "refiner trained: model.refine_iters_eval iterations" in out
     assert "| as trained |" in out and "| unrefined |" in out
+    # the generalization gap: training frames instead of the hold-out; another dataset's split
+    assert bench.main(["--checkpoint", str(tmp_path / "run" / "last.pt"), "--data", str(data), "--threads", "1",
+                       "--training-frames", "2"]) == 0
+    assert "training frames, 2 evenly spaced" in capsys.readouterr().out
+    assert bench.main(["--checkpoint", str(tmp_path / "run" / "last.pt"), "--data", str(data), "--threads", "1",
+                       "--val-data", str(data), "--val-split", "train"]) == 0
+    assert "'train' frames, at most 60" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        bench.main(["--checkpoint", str(tmp_path / "run" / "last.pt"), "--data", str(data), "--val-split", "test"])
+
+
+def test_icp_start_bench_rotations_and_table(tmp_path, capsys):
+    """``bench/icp_hypotheses.py``: its start sets are proper rotations (the cube's 24 distinct, the
+    identity first everywhere), the oracle is never below the network's start, and it prints one row per
+    (masks, start set) for a trained checkpoint."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "icp_hypotheses", Path(__file__).parents[1] / "bench" / "icp_hypotheses.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    for name, G in bench.start_sets().items():
+        assert torch.allclose(G[0], torch.eye(3)), name
+        assert torch.allclose(G @ G.transpose(1, 2), torch.eye(3).expand_as(G), atol=1e-6), name
+        assert torch.allclose(torch.linalg.det(G), torch.ones(len(G)), atol=1e-6), name
+    cube = bench.cube_rotations()
+    assert len(cube) == 24 and len({tuple(g.flatten().tolist()) for g in cube}) == 24
+    assert torch.allclose(bench.axis_rotation(2, 90.0) @ torch.tensor([1.0, 0.0, 0.0]),
+                          torch.tensor([0.0, 1.0, 0.0]), atol=1e-6)
+    data = write_bop(tmp_path / "ds", num_frames=3)
+    train(load_config("small", FAST + ["train.max_steps=1", "model.icp_iters=2"]), data, tmp_path / "run",
+          val_split="heldout")
+    assert bench.main(["--checkpoint", str(tmp_path / "run" / "last.pt"), "--data", str(data), "--threads", "1"]) == 0
+    rows = [r.split("|") for r in capsys.readouterr().out.splitlines() if r.startswith("| GT masks") or
+            r.startswith("| predicted masks")]
+    assert len(rows) == 6
+    for r in rows:
+        first, oracle = float(r[3]), float(r[4])
+        assert 0.0 <= first <= oracle <= 100.0
 
 
 def test_pose_min_mask_iou_leaves_badly_masked_instances_out_of_the_pose_loss(tmp_path):
@@ -145,7 +186,8 @@ def test_a_refiner_trained_on_a_frozen_estimator_leaves_every_other_tensor_alone
 
 def test_validation_reports_the_poses_after_the_depth_refinement_beside_the_networks(tmp_path):
     """``model.icp_iters`` > 0: validation adds the ``_icp`` figures (ICP to the model points the
-    checkpoint carries) and leaves the network's own figures, which drive ``best``, as they were."""
+    checkpoint carries) and leaves the network's own figures, which drive ``best``, as they were; with
+    ``model.icp_num_points`` the refinement registers its own draw of observed points (other figures)."""
     import torch
 
     from mpf6d.training.distributed import DistContext
@@ -153,21 +195,24 @@ def test_validation_reports_the_poses_after_the_depth_refinement_beside_the_netw
 
     data = write_bop(tmp_path / "ds", num_frames=3)
     runs = {}
-    for iters in (0, 10):
+    for iters, points in ((0, 0), (10, 0), (10, 300)):
         # thresholds of a metre: an untrained network's poses are far off, pairs must still be kept
-        cfg = load_config("small", FAST + [f"model.icp_iters={iters}", "model.icp_max_distance=[1.0,0.5]"])
-        trainer = Trainer(plan_run(cfg, data, tmp_path / f"v{iters}", val_split="heldout"), DistContext())
+        cfg = load_config("small", FAST + [f"model.icp_iters={iters}", "model.icp_max_distance=[1.0,0.5]",
+                                           f"model.icp_num_points={points}"])
+        trainer = Trainer(plan_run(cfg, data, tmp_path / f"v{iters}_{points}", val_split="heldout"), DistContext())
         heads = trainer.module.pose_net.heads
         with torch.no_grad():  # poses ICP can start from: the cloud's median, no rotation (random ones are
             for head, bias in ((heads.rotation, (1.0, 0.0, 0.0, 0.0)), (heads.translation, (0.0, 0.0, 0.0))):
                 head[-1].weight.zero_()  # so far off that every point meets the same model point)
                 head[-1].bias.copy_(torch.tensor(bias).repeat(head[-1].bias.numel() // len(bias)))
         try:
-            runs[iters] = trainer.validate()
+            runs[iters, points] = trainer.validate()
         finally:
             trainer.logger.close()
-    plain, icp = runs[0], runs[10]
+    plain, icp, icp_more = runs[0, 0], runs[10, 0], runs[10, 300]
     assert not any(k.endswith("_icp") for k in plain)
     assert {"val/acc_gt_icp", "val/acc_pred_icp", "val/add_gt_icp", "val/terr_gt_icp"} <= set(icp)
     assert {k: v for k, v in icp.items() if not k.endswith("_icp")} == plain  # same seed, same weights
     assert icp["val/add_gt_icp"] != pytest.approx(icp["val/add_gt"], rel=1e-6)  # ICP moved the poses
+    assert {k: v for k, v in icp_more.items() if not k.endswith("_icp")} == plain  # its own draws
+    assert icp_more["val/add_gt_icp"] != pytest.approx(icp["val/add_gt_icp"], rel=1e-6)  # other points

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import argparse
 
+from mpf6d.cli.depth_refinement_args import add_depth_refinement_args, apply_depth_refinement_args
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -25,9 +27,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--onnx", default=None, help="exported bundle (model.json) for --backend onnxruntime")
     p.add_argument("--refine-iters", type=int, default=None,
                    help="refiner iterations (default: the config's; DenseFusion: 4 on LineMOD, 2 on YCB-Video)")
-    p.add_argument("--icp-iters", type=int, default=None, metavar="N",
-                   help="depth-refinement (ICP) iterations after the network (default: the config's "
-                        "model.icp_iters; 0: the network's own poses)")
+    add_depth_refinement_args(p)
     p.add_argument("--threads", type=int, default=None, help="CPU threads")
     p.add_argument("--model-points", type=int, default=None, metavar="N", help="subsample model points for scoring")
     p.add_argument("--faithful-densefusion", action="store_true",
@@ -41,7 +41,6 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from mpf6d.data import open_dataset
-    from mpf6d.errors import Mpf6dError
     from mpf6d.evaluation.report import format_table, metrics_to_json
     from mpf6d.inference import Estimator
     from mpf6d.inference.evaluate import evaluate
@@ -53,10 +52,7 @@ def run(args: argparse.Namespace) -> int:
     ds = open_dataset(args.data, args.split)
     est = Estimator.from_checkpoint(args.checkpoint, device=args.device, backend=args.backend,
                                     refine_iters=args.refine_iters, onnx=args.onnx, threads=args.threads)
-    if args.icp_iters is not None:
-        if args.icp_iters < 0:
-            raise Mpf6dError(f"--icp-iters must be ≥ 0, got {args.icp_iters}")
-        est.icp_iters = args.icp_iters
+    apply_depth_refinement_args(est, args)
     run_ = evaluate(est, ds, args.protocol, args.out, max_frames=args.max_frames, overlays=args.overlays,
                     model_points=args.model_points, faithful_densefusion=args.faithful_densefusion,
                     adds_reverse=args.adds_reverse, checkpoint=str(args.checkpoint))

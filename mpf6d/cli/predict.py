@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import argparse
 
+from mpf6d.cli.depth_refinement_args import add_depth_refinement_args, apply_depth_refinement_args
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -31,9 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--backend", default="torch", choices=("torch", "onnxruntime"), help="execution backend")
     p.add_argument("--onnx", default=None, help="exported ONNX bundle (model.json from `mpf6d export`) for --backend onnxruntime")
     p.add_argument("--refine-iters", type=int, default=None, help="refiner iterations (default: the checkpoint's)")
-    p.add_argument("--icp-iters", type=int, default=None, metavar="N",
-                   help="depth-refinement (ICP) iterations after the network (default: the checkpoint's "
-                        "model.icp_iters; 0: the network's own poses)")
+    add_depth_refinement_args(p)
     p.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's)")
     p.add_argument("--no-overlay", action="store_true", help="do not write overlay PNGs")
     p.add_argument("--quiet", action="store_true", help="do not print each pose (name, confidence, t, R)")
@@ -59,10 +59,7 @@ def run(args: argparse.Namespace) -> int:
         raise Mpf6dError(f"--max-frames must be ≥ 1, got {args.max_frames}")
     est = Estimator.from_checkpoint(args.checkpoint, device=args.device, backend=args.backend,
                                     refine_iters=args.refine_iters, onnx=args.onnx, threads=args.threads)
-    if args.icp_iters is not None:
-        if args.icp_iters < 0:
-            raise Mpf6dError(f"--icp-iters must be ≥ 0, got {args.icp_iters}")
-        est.icp_iters = args.icp_iters
+    apply_depth_refinement_args(est, args)
     if dataset is not None:
         est.set_models(dataset.models, only_missing=True)
     from tqdm import tqdm

@@ -49,6 +49,7 @@ model:
   refine_iters_eval: 4
   refiner_identity_init: false  # DenseFusion's default init
   icp_iters: 0  # no depth refinement after the network (not part of the paper)
+  icp_num_points: 0
 # Training (TrainConfig, docs/training.md): DenseFusion's schedule as the paper's starting point — Adam
 # lr 1e-4; best val ADD(-S) < 16 mm → lr and w × 0.3; < 13 mm → refiner starts; w = 0.015; M = 500
 # model points; ±3 cm translation noise; 50 epochs (the paper's ablation budget). GT-mask warm-up until

@@ -151,6 +151,8 @@ class Estimator:
         backend: "torch" or "onnxruntime"; refine_iters: refiner iterations per call.
         icp_iters: depth-refinement iterations after the network per call (``model.icp_iters`` of the
             config; 0: the network's poses; :mod:`mpf6d.geometry.icp`); may be set on the instance.
+        icp_num_points: observed points per object the depth refinement registers (``model.icp_num_points``;
+            0: the network's ``num_points``); may be set on the instance.
     """
 
     def __init__(self, backend: TorchBackend | OnnxBackend, model_config: ModelConfig, obj_ids: list[int],
@@ -166,6 +168,7 @@ class Estimator:
         self.device = torch.device(device)
         self.refine_iters = model_config.refine_iters_eval if refine_iters is None else int(refine_iters)
         self.icp_iters = int(model_config.icp_iters)
+        self.icp_num_points = int(model_config.icp_num_points)
         self.source = source
         self._glue = Glue(model_config, len(self.obj_ids))
         self._lock = threading.Lock()
@@ -378,7 +381,7 @@ class Estimator:
         for _ in range(self.refine_iters):
             R, t = be.refine(props.points, emb, props.inst_class, R.to(self.device), t.to(self.device))
         timer.lap("refinement")
-        R, t = self._icp(props, R.to(self.device), t.to(self.device))
+        R, t = self._icp(props, R.to(self.device), t.to(self.device), (rgb, depth, K), generator)
         timer.lap("icp")
         masks = _upsample_masks(props.masks, props.stride, (H, W)).cpu().numpy()
         R_np = R.double().cpu().numpy()
@@ -396,15 +399,19 @@ class Estimator:
             r.sort(key=lambda p: -p.confidence)
         return results
 
-    def _icp(self, props, R: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
+    def _icp(self, props, R: Tensor, t: Tensor, frames: tuple[Tensor, Tensor, Tensor],
+             generator: torch.Generator) -> tuple[Tensor, Tensor]:
         """``model.icp_iters`` iterations of depth refinement of the network's poses, for the objects
-        whose model points are known (the others keep the network's pose)."""
+        whose model points are known (the others keep the network's pose); ``frames``: the batch's
+        (rgb, depth, K), from which ``model.icp_num_points`` observed points are drawn when set."""
         iters = self.icp_iters
         if iters <= 0:
             return R, t
         points, known = self._model_points()
         cls = props.inst_class
-        return icp_refine(props.points.float(), points[cls], R.float(), t.float(), iters,
+        n = self.icp_num_points
+        observed = self._glue.depth_points(props, *frames, n, generator) if n > 0 else props.points
+        return icp_refine(observed.float(), points[cls], R.float(), t.float(), iters,
                           tuple(self.model_config.icp_max_distance), self.model_config.icp_trim, known[cls])
 
     def _model_points(self) -> tuple[Tensor, Tensor]:
@@ -419,6 +426,7 @@ class Estimator:
     def __repr__(self) -> str:
         return (f"Estimator({self.model_config.architecture}, {len(self.obj_ids)} objects, backend={self.backend}, "
                 f"device={self.device}, refine_iters={self.refine_iters}, icp_iters={self.icp_iters}, "
+                f"icp_num_points={self.icp_num_points}, "
                 f"from {self.source})")
 
 

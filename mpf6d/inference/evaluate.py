@@ -108,6 +108,7 @@ def evaluate(est: Any, dataset: Any, protocol: str, out: str | Path, *, max_fram
     metrics["results"] = str(csv_path)
     metrics["estimator"] = {"checkpoint": checkpoint, "backend": est.backend, "device": str(est.device),
                             "refine_iters": est.refine_iters, "icp_iters": est.icp_iters,
+                            "icp_num_points": est.icp_num_points,
                             "config": est.config.get("name")}
     metrics["timing"] = {"seconds_per_frame_mean": total / len(times), "seconds_per_frame_median":
                          statistics.median(times), "frames_per_s": len(times) / total if total > 0 else None}

@@ -198,3 +198,12 @@ class Glue:
                              cfg.mask_rgb, generator)
         return Proposals(inst_frame, inst_class, masks, boxes, s, crops.rgb, crops.mask, crops.points, crops.choose,
                          crops.num_valid > 0)
+
+    def depth_points(self, props: Proposals, rgb: Tensor, depth: Tensor, K: Tensor, num_points: int,
+                     generator: torch.Generator) -> Tensor:
+        """``(I, num_points, 3)`` observed points (camera frame, metres) of the proposals' objects, drawn
+        from the same crop windows and masks as their network points (:func:`crop_objects`), for the
+        depth refinement (``model.icp_num_points``)."""
+        windows = self.windows(props.boxes, (rgb.shape[-2], rgb.shape[-1]))
+        return crop_objects(rgb, depth, K, props.masks, props.stride, props.inst_frame, windows, self.cfg.crop_size,
+                            num_points, self.cfg.mask_rgb, generator).points

@@ -111,6 +111,10 @@ class ModelConfig:
             validation run it.
         icp_max_distance: (first, last) iteration's pair threshold in metres, linear in between.
         icp_trim: share of each object's closest pairs an ICP iteration keeps.
+        icp_num_points: observed points per object the depth refinement registers, drawn from the object's
+            crop as the network's ``num_points`` are (:func:`~mpf6d.models.crop.crop_objects`, the same
+            window and mask); 0: the network's own ``num_points`` points. More points fit the visible
+            surface better and vary less with the draw (docs/benchmarks.md, "Depth refinement").
     """
 
     architecture: str = "mpf6d"
@@ -171,6 +175,7 @@ class ModelConfig:
     icp_iters: int = 0
     icp_max_distance: tuple[float, float] = (0.05, 0.005)
     icp_trim: float = 0.9
+    icp_num_points: int = 0
     zero_init_residual: bool = False
     seg_background_logit_bias: float | None = None
 
@@ -228,6 +233,8 @@ class ModelConfig:
             raise bad("icp_max_distance", "needs two thresholds > 0 in metres (first and last iteration)")
         if not 0 < self.icp_trim <= 1:
             raise bad("icp_trim", "must be in (0, 1]")
+        if self.icp_num_points < 0:
+            raise bad("icp_num_points", "must be ≥ 0 (0: the network's num_points)")
         if self.refine_iters_train < 0 or self.refine_iters_eval < 0:
             raise ConfigError("model.refine_iters_*: must be ≥ 0")
         if self.crop_margin < 0:

@@ -48,6 +48,7 @@ from mpf6d.training.distributed import (
     setup_distributed,
     teardown_distributed,
 )
+from mpf6d.models.crop import crop_objects
 from mpf6d.models.mask_postprocess import mask_boxes
 from mpf6d.models.mpf6d import instance_mask_iou
 from mpf6d.training.losses import (
@@ -70,7 +71,8 @@ RESUME_MUTABLE = ("train.epochs", "train.max_steps", "train.workers", "train.pre
                   "train.ckpt_every", "train.progress", "train.val_every", "train.device", "train.max_minutes",
                   "train.val_every_steps", "train.cache_frames",
                   # only the validation's depth-refinement figures depend on these
-                  "model.icp_iters", "model.icp_max_distance", "model.icp_trim")
+                  "model.icp_iters", "model.icp_max_distance", "model.icp_trim",
+                  "model.icp_num_points")
 #: schedule events a resumed run may be given (a decision taken on the run's learning curves, e.g. starting
 #: the refiner by epoch when the margin cannot be met from predicted masks); logged when they change
 RESUME_SCHEDULE = ("train.decay_epoch", "train.refine_start_epoch")
@@ -713,15 +715,21 @@ class Trainer:
     def _final_pose(self, out, refined: bool) -> tuple[torch.Tensor, torch.Tensor]:
         return out.refined[-1] if (refined and out.refined) else (out.R, out.t)
 
-    def _icp_pose(self, out, refined: bool, cls: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The poses of instances of classes ``cls`` ``(I,)`` after ``model.icp_iters`` iterations of depth
-        refinement of this validation's final poses (refined with its own refiner iterations), to the
-        model points the checkpoint carries, as inference registers them."""
+    def _icp_pose(self, out, refined: bool, batch: FrameBatch, generator: torch.Generator
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The poses of the batch's instances after ``model.icp_iters`` iterations of depth refinement of
+        this validation's final poses (refined with its own refiner iterations), to the model points the
+        checkpoint carries, from ``model.icp_num_points`` observed points drawn with ``generator`` (0: the
+        network's), as inference registers them."""
         m = self.cfg.model
         if self._icp_points is None:
             self._icp_points = class_point_table([i.points for i in self.object_infos])[0].to(self.device)
         R, tt = self._final_pose(out, refined)
-        return icp_refine(out.points.float(), self._icp_points[cls], R.float(), tt.float(), m.icp_iters,
+        observed = out.points
+        if m.icp_num_points > 0:
+            observed = crop_objects(batch.rgb, batch.depth, batch.K, out.masks, out.mask_stride, batch.inst_frame,
+                                    out.windows, m.crop_size, m.icp_num_points, m.mask_rgb, generator).points
+        return icp_refine(observed.float(), self._icp_points[batch.inst_class], R.float(), tt.float(), m.icp_iters,
                           tuple(m.icp_max_distance), m.icp_trim, out.valid)
 
     def _pose_stats(self, out, batch, refined: bool, pose: tuple[torch.Tensor, torch.Tensor] | None = None
@@ -788,6 +796,8 @@ class Trainer:
             if self._val_loader is None:
                 self._val_loader = self._loader(self.val_set, ShardedBatchSampler(idx, t.batch_size, shuffle=False))
             gen = torch.Generator(device=self.device).manual_seed(_step_seed(t.seed, 0, 0) + 7)
+            # the depth refinement's own draws, so that its settings leave the network's figures alone
+            icp_gen = torch.Generator(device=self.device).manual_seed(_step_seed(t.seed, 0, 0) + 11)
             for batch in self._val_loader:
                 batch = batch.to(self.device)
                 seg_logits = model.segment(batch.rgb).float()
@@ -813,7 +823,7 @@ class Trainer:
                         stats[f"{key}_unrefined"] += self._pose_stats(out, batch, False)
                     if icp:  # and after the depth refinement inference runs
                         stats[f"{key}_icp"] += self._pose_stats(out, batch, iters > 0,
-                                                                self._icp_pose(out, iters > 0, cls))
+                                                                self._icp_pose(out, iters > 0, batch, icp_gen))
                 # found: the raw predicted mask of the instance's class vs its visible GT mask
                 iou = instance_mask_iou(label[fr] == cls[:, None, None], self.cfg.model.seg_input_downsample,
                                         gt_masks)

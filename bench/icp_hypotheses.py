@@ -1,0 +1,158 @@
+"""Multi-start depth refinement: can ICP from several rotations fix the network's large rotation errors?
+
+After the depth refinement (``model.icp_iters``) most failures of the shipped demo model are rotations
+more than 30° off, which ICP's local minimum keeps. This runs, on the validation frames of a checkpoint
+(the frames ``bench/inference_settings.py`` uses), ICP from K starting rotations per instance — the
+network's rotation R composed in the object frame with each rotation G of a set, R·G, at the network's
+translation — and reports ADD(-S) < 0.1 d:
+
+* ``first``: the network's start alone (the shipped depth refinement);
+* ``oracle``: any start ends within the threshold (the best a selection of these starts can reach);
+* ``inlier X mm`` / ``truncated X mm``: the start whose refined pose puts the most observed points
+  within X mm of the model, or has the lowest mean distance truncated at X mm (the usual depth
+  verification of RGB-D pose hypotheses).
+
+Sets: ``flips`` (identity and 180° about each object axis, 4), ``turns`` (identity and ±45°, ±90° about
+each object axis, 13), ``cube`` (the 24 rotations of the cube, axis permutations and sign changes).
+For the poses from GT masks and from the predicted masks of the same segmentation forward.
+
+    .venv/bin/python bench/icp_hypotheses.py --checkpoint checkpoints/demo_small.pt --data runs/ship_data
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import math
+import os
+import tempfile
+
+import torch
+from torch import Tensor
+
+from mpf6d.checkpoint import load_checkpoint
+from mpf6d.config import config_from_dict
+from mpf6d.configtools import merge, parse_overrides
+from mpf6d.geometry.icp import class_point_table, icp_refine
+from mpf6d.models.mask_postprocess import mask_boxes
+from mpf6d.training.distributed import DistContext
+from mpf6d.training.losses import add_distance
+from mpf6d.training.sampler import ShardedBatchSampler
+from mpf6d.training.trainer import VAL_MODEL_POINTS, Trainer, plan_run
+
+TAUS_M = (0.005, 0.01, 0.02)
+
+
+def axis_rotation(axis: int, degrees: float) -> Tensor:
+    """``(3, 3)`` rotation by ``degrees`` about object axis 0 / 1 / 2 (x / y / z)."""
+    a = math.radians(degrees)
+    c, s = math.cos(a), math.sin(a)
+    i, j = [k for k in range(3) if k != axis]
+    R = torch.eye(3)
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+    return R
+
+
+def cube_rotations() -> Tensor:
+    """The 24 proper rotations of the cube ``(24, 3, 3)``, the identity first."""
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            M = torch.zeros(3, 3)
+            for r, c in enumerate(perm):
+                M[r, c] = signs[r]
+            if torch.det(M) > 0:
+                out.append(M)
+    out.sort(key=lambda M: not bool(torch.equal(M, torch.eye(3))))
+    return torch.stack(out)
+
+
+def start_sets() -> dict[str, Tensor]:
+    """Name → ``(K, 3, 3)`` object-frame rotations composed with the network's rotation (identity first)."""
+    eye = torch.eye(3)[None]
+    return {"flips": torch.cat([eye, torch.stack([axis_rotation(a, 180.0) for a in range(3)])]),
+            "turns": torch.cat([eye, torch.stack([axis_rotation(a, s * d) for a in range(3) for d in (45.0, 90.0)
+                                                  for s in (1, -1)])]),
+            "cube": cube_rotations()}
+
+
+def fit_scores(points: Tensor, model_points: Tensor, R: Tensor, t: Tensor, tau: float) -> tuple[Tensor, Tensor]:
+    """Depth fit of poses: share of the observed points ``(I, N, 3)`` within ``tau`` metres of the model
+    points ``(I, M, 3)`` placed at (R, t), and their mean distance truncated at ``tau`` (metres)."""
+    d = torch.cdist((points - t[:, None, :]) @ R, model_points).min(dim=2).values
+    return (d < tau).double().mean(1), d.clamp(max=tau).double().mean(1)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--data", required=True, help="the dataset the checkpoint was trained on (its hold-out)")
+    p.add_argument("--val-frames", type=int, default=60)
+    p.add_argument("--threads", type=int, default=2)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    ckpt = load_checkpoint(args.checkpoint)
+    cfg = config_from_dict(merge(ckpt.config, parse_overrides([f"train.val_max_frames={args.val_frames}",
+                                                                "train.workers=0"])), args.checkpoint)
+    m = cfg.model
+    iters = max(1, m.icp_iters)
+    sets = start_sets()
+    hits: dict[tuple[str, str, str], float] = {}
+    n_total = 0
+    with tempfile.TemporaryDirectory(prefix="mpf6d-icp-starts-") as tmp:
+        trainer = Trainer(plan_run(cfg, args.data, os.path.join(tmp, "run"), val_split="heldout"), DistContext())
+        trainer.module.load_state_dict(ckpt.model_state)
+        model = trainer.module.eval()
+        table = class_point_table([i.points for i in trainer.object_infos])[0]
+        loader = trainer._loader(trainer.val_set, ShardedBatchSampler(trainer.plan.val_indices, 8, shuffle=False))
+        gen = torch.Generator().manual_seed(0)
+        with torch.inference_mode():
+            for batch in loader:
+                batch = batch.to(trainer.device)
+                cls, fr = batch.inst_class, batch.inst_frame
+                if len(cls) == 0:
+                    continue
+                n_total += len(cls)
+                seg_logits = model.segment(batch.rgb).float()
+                gt_masks = batch.inst_mask.bool()
+                gt_boxes, gt_found = mask_boxes(gt_masks)
+                pred = model.predict_masks(seg_logits, fr, cls, model.labels(seg_logits))
+                x = trainer.table.sample_points(cls, VAL_MODEL_POINTS, None)
+                sym, diam = trainer.table.symmetric[cls], trainer.table.diameter[cls]
+                for masks_name, (masks, stride, boxes, found) in {
+                        "GT masks": (gt_masks, 1, gt_boxes, gt_found),
+                        "predicted masks": (pred.masks, pred.stride, pred.boxes, pred.found)}.items():
+                    out = model.estimate_poses(seg_logits, batch.rgb, batch.depth, batch.K, fr, cls, masks, stride,
+                                               boxes, found, 0, gen)
+                    I = len(cls)
+                    for set_name, G in sets.items():
+                        K = G.shape[0]
+                        rep = lambda a: a.repeat_interleave(K, 0)  # noqa: E731  (I, ...) → (I·K, ...)
+                        R0 = (out.R.float()[:, None] @ G[None]).reshape(-1, 3, 3)
+                        P, X = rep(out.points.float()), rep(table[cls])
+                        R, t = icp_refine(P, X, R0, rep(out.t.float()), iters, tuple(m.icp_max_distance),
+                                          m.icp_trim, rep(out.valid))
+                        d = add_distance(R, t, rep(batch.inst_R), rep(batch.inst_t), rep(x), rep(sym)).view(I, K)
+                        ok = (d < 0.1 * diam[:, None]) & out.valid[:, None]
+                        rows = {"first": ok[:, 0], "oracle": ok.any(1)}
+                        for tau in TAUS_M:
+                            inl, trunc = (s.view(I, K) for s in fit_scores(P, X, R, t, tau))
+                            ar = torch.arange(I)
+                            rows[f"inlier {tau * 1000:.0f} mm"] = ok[ar, inl.argmax(1)]
+                            rows[f"truncated {tau * 1000:.0f} mm"] = ok[ar, trunc.argmin(1)]
+                        for rule, v in rows.items():
+                            key = (masks_name, set_name, rule)
+                            hits[key] = hits.get(key, 0.0) + float(v.sum())
+    rules = ["first", "oracle"] + [f"{r} {tau * 1000:.0f} mm" for tau in TAUS_M for r in ("inlier", "truncated")]
+    print(f"{args.checkpoint} on {args.data} held-out frames (at most {args.val_frames}, {n_total} instances), "
+          f"{iters} ICP iterations per start; ADD(-S) < 0.1 d, %")
+    print("| masks | starts | " + " | ".join(rules) + " |")
+    print("|---|---|" + "---|" * len(rules))
+    for masks_name in ("GT masks", "predicted masks"):
+        for set_name, G in sets.items():
+            cells = " | ".join(f"{100 * hits[(masks_name, set_name, r)] / max(1, n_total):.1f}" for r in rules)
+            print(f"| {masks_name} | {set_name} ({G.shape[0]}) | {cells} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

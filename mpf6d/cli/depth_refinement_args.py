@@ -1,0 +1,27 @@
+"""The depth-refinement options that ``mpf6d eval`` and ``mpf6d predict`` share (``--icp-iters``,
+``--icp-points``): defaults from the checkpoint's ``model.icp_iters`` / ``model.icp_num_points``."""
+from __future__ import annotations
+
+import argparse
+
+from mpf6d.errors import Mpf6dError
+
+
+def add_depth_refinement_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--icp-iters", type=int, default=None, metavar="N",
+                   help="depth-refinement (ICP) iterations after the network (default: the checkpoint's "
+                        "model.icp_iters; 0: the network's own poses)")
+    p.add_argument("--icp-points", type=int, default=None, metavar="N",
+                   help="observed points per object the depth refinement registers (default: the checkpoint's "
+                        "model.icp_num_points; 0: the network's own num_points)")
+
+
+def apply_depth_refinement_args(est, args: argparse.Namespace) -> None:
+    """Set ``est.icp_iters`` / ``est.icp_num_points`` from the options given (a one-line error if < 0)."""
+    for flag, value, attr in (("--icp-iters", args.icp_iters, "icp_iters"),
+                              ("--icp-points", args.icp_points, "icp_num_points")):
+        if value is None:
+            continue
+        if value < 0:
+            raise Mpf6dError(f"{flag} must be ≥ 0, got {value}")
+        setattr(est, attr, value)
