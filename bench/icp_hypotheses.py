@@ -6,7 +6,8 @@ more than 30° off, which ICP's local minimum keeps. This runs, on the validatio
 network's rotation R composed in the object frame with each rotation G of a set, R·G, at the network's
 translation — and reports ADD(-S) < 0.1 d:
 
-* ``first``: the network's start alone (the shipped depth refinement);
+* ``first``: the network's start alone (the checkpoint's own depth refinement: its ``model.icp_iters``
+  and ``model.icp_num_points``, drawn with this script's seed);
 * ``oracle``: any start ends within the threshold (the best a selection of these starts can reach);
 * ``inlier X mm`` / ``truncated X mm``: the start whose refined pose puts the most observed points
   within X mm of the model, or has the lowest mean distance truncated at X mm (the usual depth
@@ -29,10 +30,11 @@ import tempfile
 import torch
 from torch import Tensor
 
-from mpf6d.checkpoint import load_checkpoint
+from mpf6d.checkpoint import load_checkpoint, refiner_trained
 from mpf6d.config import config_from_dict
 from mpf6d.configtools import merge, parse_overrides
 from mpf6d.geometry.icp import class_point_table, icp_refine
+from mpf6d.models.crop import crop_objects
 from mpf6d.models.mask_postprocess import mask_boxes
 from mpf6d.training.distributed import DistContext
 from mpf6d.training.losses import add_distance
@@ -102,9 +104,11 @@ def main(argv: list[str] | None = None) -> int:
         trainer = Trainer(plan_run(cfg, args.data, os.path.join(tmp, "run"), val_split="heldout"), DistContext())
         trainer.module.load_state_dict(ckpt.model_state)
         model = trainer.module.eval()
-        table = class_point_table([i.points for i in trainer.object_infos])[0]
+        table = class_point_table([i.points for i in trainer.object_infos])[0].to(trainer.device)
+        refine = m.refine_iters_eval if refiner_trained(ckpt) else 0  # as inference runs it
         loader = trainer._loader(trainer.val_set, ShardedBatchSampler(trainer.plan.val_indices, 8, shuffle=False))
-        gen = torch.Generator().manual_seed(0)
+        gen = torch.Generator(device=trainer.device).manual_seed(0)
+        icp_gen = torch.Generator(device=trainer.device).manual_seed(1)
         with torch.inference_mode():
             for batch in loader:
                 batch = batch.to(trainer.device)
@@ -122,14 +126,19 @@ def main(argv: list[str] | None = None) -> int:
                         "GT masks": (gt_masks, 1, gt_boxes, gt_found),
                         "predicted masks": (pred.masks, pred.stride, pred.boxes, pred.found)}.items():
                     out = model.estimate_poses(seg_logits, batch.rgb, batch.depth, batch.K, fr, cls, masks, stride,
-                                               boxes, found, 0, gen)
+                                               boxes, found, refine, gen)
+                    R_net, t_net = out.refined[-1] if refine > 0 else (out.R, out.t)
+                    observed = out.points  # ICP's observed cloud, as the checkpoint's model.icp_num_points asks
+                    if m.icp_num_points > 0:
+                        observed = crop_objects(batch.rgb, batch.depth, batch.K, out.masks, out.mask_stride, fr,
+                                                out.windows, m.crop_size, m.icp_num_points, m.mask_rgb, icp_gen).points
                     I = len(cls)
                     for set_name, G in sets.items():
                         K = G.shape[0]
                         rep = lambda a: a.repeat_interleave(K, 0)  # noqa: E731  (I, ...) → (I·K, ...)
-                        R0 = (out.R.float()[:, None] @ G[None]).reshape(-1, 3, 3)
-                        P, X = rep(out.points.float()), rep(table[cls])
-                        R, t = icp_refine(P, X, R0, rep(out.t.float()), iters, tuple(m.icp_max_distance),
+                        R0 = (R_net.float()[:, None] @ G.to(trainer.device)[None]).reshape(-1, 3, 3)
+                        P, X = rep(observed.float()), rep(table[cls])
+                        R, t = icp_refine(P, X, R0, rep(t_net.float()), iters, tuple(m.icp_max_distance),
                                           m.icp_trim, rep(out.valid))
                         d = add_distance(R, t, rep(batch.inst_R), rep(batch.inst_t), rep(x), rep(sym)).view(I, K)
                         ok = (d < 0.1 * diam[:, None]) & out.valid[:, None]
@@ -144,7 +153,8 @@ def main(argv: list[str] | None = None) -> int:
                             hits[key] = hits.get(key, 0.0) + float(v.sum())
     rules = ["first", "oracle"] + [f"{r} {tau * 1000:.0f} mm" for tau in TAUS_M for r in ("inlier", "truncated")]
     print(f"{args.checkpoint} on {args.data} held-out frames (at most {args.val_frames}, {n_total} instances), "
-          f"{iters} ICP iterations per start; ADD(-S) < 0.1 d, %")
+          f"{iters} ICP iterations per start from {m.icp_num_points or m.num_points} observed points; "
+          f"ADD(-S) < 0.1 d, %")
     print("| masks | starts | " + " | ".join(rules) + " |")
     print("|---|---|" + "---|" * len(rules))
     for masks_name in ("GT masks", "predicted masks"):

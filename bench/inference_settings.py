@@ -78,6 +78,11 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.val_split and not args.val_data:
         p.error("--val-split needs --val-data (without it the frames are --data's hold-out)")
+    if args.val_data and args.val_split == "heldout":
+        p.error("--val-split heldout takes --data's hold-out: leave --val-data out")
+    if args.training_frames is not None and args.val_data:
+        p.error("--training-frames takes the frames a --val-split heldout run of --data trains on: "
+                "leave --val-data out")
     if args.training_frames is not None and args.training_frames < 1:
         p.error(f"--training-frames must be ≥ 1, got {args.training_frames}")
     torch.set_num_threads(args.threads)
@@ -102,8 +107,10 @@ def main(argv: list[str] | None = None) -> int:
                 plan = plan_run(cfg, args.data, os.path.join(tmp, "run"), split=args.split, val_split="heldout")
             if args.training_frames:
                 pick = np.linspace(0, len(plan.train_indices) - 1, args.training_frames).round().astype(int)
-                plan = dataclasses.replace(plan, val_ds=plan.train_ds,
-                                           val_indices=sorted({plan.train_indices[i] for i in pick}))
+                chosen = sorted({plan.train_indices[i] for i in pick})
+                plan = dataclasses.replace(plan, val_ds=plan.train_ds, val_indices=chosen,
+                                           val_source=f"{len(chosen)} training frames, evenly spaced",
+                                           sources={**plan.sources, "val_indices": chosen})
             trainer = Trainer(plan, DistContext())
             trainer.module.load_state_dict(ckpt.model_state)
             # the refiner as inference runs it: model.refine_iters_eval iterations once it was trained

@@ -117,3 +117,4 @@ def test_depth_refinement_brings_the_shipped_demo_poses_closer(frames):
         after = np.array(errors[key])[:, 2:]
         assert after[:, 0].mean() < 0.8 * before[:, 0].mean(), (key, before, after)
         assert after[:, 1].mean() < before[:, 1].mean(), (key, before, after)
+    assert not np.allclose(np.array(errors[40, 0])[:, 2:], np.array(errors[40, 512])[:, 2:])  # its own points

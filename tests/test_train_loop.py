@@ -79,8 +79,10 @@ def test_validation_runs_the_refiner_as_asked_and_the_settings_bench_as_inferenc
     assert bench.main(["--checkpoint", str(tmp_path / "run" / "last.pt"), "--data", str(data), "--threads", "1",
                        "--val-data", str(data), "--val-split", "train"]) == 0
     assert "'train' frames, at most 60" in capsys.readouterr().out
-    with pytest.raises(SystemExit):
-        bench.main(["--checkpoint", str(tmp_path / "run" / "last.pt"), "--data", str(data), "--val-split", "test"])
+    for bad in (["--val-split", "test"], ["--val-data", str(data), "--training-frames", "2"],
+                ["--val-data", str(data), "--val-split", "heldout"]):
+        with pytest.raises(SystemExit):
+            bench.main(["--checkpoint", str(tmp_path / "run" / "last.pt"), "--data", str(data)] + bad)
 
 
 def test_icp_start_bench_rotations_and_table(tmp_path, capsys):
@@ -109,9 +111,7 @@ def test_icp_start_bench_rotations_and_table(tmp_path, capsys):
     rows = [r.split("|") for r in capsys.readouterr().out.splitlines() if r.startswith("| GT masks") or
             r.startswith("| predicted masks")]
     assert len(rows) == 6
-    for r in rows:
-        first, oracle = float(r[3]), float(r[4])
-        assert 0.0 <= first <= oracle <= 100.0
+    assert all(0.0 <= float(c) <= 100.0 for r in rows for c in r[3:-1])
 
 
 def test_pose_min_mask_iou_leaves_badly_masked_instances_out_of_the_pose_loss(tmp_path):
