@@ -34,7 +34,7 @@ from mpf6d.checkpoint import load_checkpoint, refiner_trained
 from mpf6d.config import config_from_dict
 from mpf6d.configtools import merge, parse_overrides
 from mpf6d.geometry.icp import class_point_table, icp_refine
-from mpf6d.models.crop import crop_objects
+from mpf6d.models.mpf6d import icp_observed_points
 from mpf6d.models.mask_postprocess import mask_boxes
 from mpf6d.training.distributed import DistContext
 from mpf6d.training.losses import add_distance
@@ -128,10 +128,8 @@ def main(argv: list[str] | None = None) -> int:
                     out = model.estimate_poses(seg_logits, batch.rgb, batch.depth, batch.K, fr, cls, masks, stride,
                                                boxes, found, refine, gen)
                     R_net, t_net = out.refined[-1] if refine > 0 else (out.R, out.t)
-                    observed = out.points  # ICP's observed cloud, as the checkpoint's model.icp_num_points asks
-                    if m.icp_num_points > 0:
-                        observed = crop_objects(batch.rgb, batch.depth, batch.K, out.masks, out.mask_stride, fr,
-                                                out.windows, m.crop_size, m.icp_num_points, m.mask_rgb, icp_gen).points
+                    # ICP's observed cloud, as the checkpoint's model.icp_num_points asks
+                    observed = icp_observed_points(out, batch.rgb, batch.depth, batch.K, fr, m, icp_gen)
                     I = len(cls)
                     for set_name, G in sets.items():
                         K = G.shape[0]

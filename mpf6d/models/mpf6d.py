@@ -364,6 +364,17 @@ def segmentation_labels(seg_logits: Tensor) -> Tensor:
     return seg_logits.max(dim=1).indices
 
 
+def icp_observed_points(out: MPF6DOutput, rgb: Tensor, depth: Tensor, K: Tensor, inst_frame: Tensor,
+                        cfg: ModelConfig, generator: torch.Generator | None) -> Tensor:
+    """The observed cloud ``(I, N', 3)`` (camera frame, metres) the depth refinement registers for the
+    instances of ``out``: ``cfg.icp_num_points`` points drawn from the same crop windows and masks as the
+    network's (:func:`crop_objects`), or the network's own ``out.points`` when it is 0."""
+    if cfg.icp_num_points <= 0:
+        return out.points
+    return crop_objects(rgb, depth, K, out.masks, out.mask_stride, inst_frame, out.windows, cfg.crop_size,
+                        cfg.icp_num_points, cfg.mask_rgb, generator).points
+
+
 def instance_mask_iou(masks: Tensor, stride: int, gt_masks: Tensor) -> Tensor:
     """IoU ``(I,)`` of masks ``(I, h, w)`` on a grid of ``stride`` pixels with full-resolution bool masks
     ``(I, H, W)`` (0 where both are empty)."""

@@ -48,9 +48,8 @@ from mpf6d.training.distributed import (
     setup_distributed,
     teardown_distributed,
 )
-from mpf6d.models.crop import crop_objects
 from mpf6d.models.mask_postprocess import mask_boxes
-from mpf6d.models.mpf6d import instance_mask_iou
+from mpf6d.models.mpf6d import icp_observed_points, instance_mask_iou
 from mpf6d.training.losses import (
     ObjectTable,
     add_distance,
@@ -725,10 +724,7 @@ class Trainer:
         if self._icp_points is None:
             self._icp_points = class_point_table([i.points for i in self.object_infos])[0].to(self.device)
         R, tt = self._final_pose(out, refined)
-        observed = out.points
-        if m.icp_num_points > 0:
-            observed = crop_objects(batch.rgb, batch.depth, batch.K, out.masks, out.mask_stride, batch.inst_frame,
-                                    out.windows, m.crop_size, m.icp_num_points, m.mask_rgb, generator).points
+        observed = icp_observed_points(out, batch.rgb, batch.depth, batch.K, batch.inst_frame, m, generator)
         return icp_refine(observed.float(), self._icp_points[batch.inst_class], R.float(), tt.float(), m.icp_iters,
                           tuple(m.icp_max_distance), m.icp_trim, out.valid)
 
