@@ -72,6 +72,9 @@ def test_validation_runs_the_refiner_as_asked_and_the_settings_bench_as_inferenc
     out = capsys.readouterr().out
     assert "refiner trained: model.refine_iters_eval iterations" in out
     assert "| as trained |" in out and "| unrefined |" in out
+    header = next(r for r in out.splitlines() if r.startswith("| variant |")).split("|")
+    row = next(r for r in out.splitlines() if r.startswith("| as trained |")).split("|")
+    assert 0.0 <= float(row[header.index(" not found % ")]) <= 100.0
     # the generalization gap: training frames instead of the hold-out; another dataset's split
     assert bench.main(["--checkpoint", str(tmp_path / "run" / "last.pt"), "--data", str(data), "--threads", "1",
                        "--training-frames", "2"]) == 0

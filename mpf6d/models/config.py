@@ -39,7 +39,9 @@ class ModelConfig:
 
         seg_input_downsample: the segmentation runs on the frame average-pooled by this integer factor
             (1 = full resolution); its logits, masks and post-processing live on that grid.
-        seg_output_stride: DeepLabV3 backbone output stride w.r.t. the segmentation input (8 or 16).
+        seg_output_stride: DeepLabV3 backbone output stride w.r.t. the segmentation input (4, 8 or 16;
+            the stages past it are dilated, not strided, so the tensors are the same for every stride: the
+            shipped checkpoints were fine-tuned from 8 to 4 with the ASPP rates doubled, docs/models.md).
         seg_width: base width of the segmentation ResNet34 (stages = width × 1, 2, 4, 8; 64 = ResNet34).
         seg_aspp_channels: channels of the ASPP branches and of the head.
         seg_aspp_rates: the three atrous rates of ASPP (on the backbone's output grid).

@@ -63,7 +63,8 @@ class SemanticSegmentation(nn.Module):
     Args:
         num_classes: objects + 1 (background is class 0).
         width: ResNet34 base width (64 = the original).
-        output_stride: backbone stride (8 or 16; ≤ 16 keeps LineMOD-size objects several cells wide).
+        output_stride: backbone stride (4, 8 or 16; ≤ 16 keeps LineMOD-size objects several cells wide;
+            the same tensors for every stride).
         aspp_channels, aspp_rates, dropout: DeepLabV3 head.
         input_downsample: the frame is average-pooled by this integer factor first.
         layers: blocks per stage ((3, 4, 6, 3) = ResNet34).
