@@ -359,3 +359,20 @@ def test_frames_segmented_for_predicted_masks_leave_the_training_state_alone() -
         expected = model.eval().segment(rgb)
     model.train()
     torch.testing.assert_close(model._segment_frames_for_masks(rgb), expected)
+
+
+def test_segmentation_output_stride_keeps_the_tensors_and_doubles_the_grid() -> None:
+    """``seg_output_stride`` 8 → 4 dilates a stage instead of striding it: the same parameter names and
+    shapes (a checkpoint trained at 8 loads at 4, as the shipped ones were fine-tuned, docs/models.md),
+    and the backbone's grid is twice as fine (64 × 96 input: 8 × 12 cells → 16 × 24)."""
+    from mpf6d.models.segmentation import SemanticSegmentation
+    kw = dict(width=8, aspp_channels=16, layers=(1, 1, 1, 1))
+    at8 = SemanticSegmentation(3, output_stride=8, aspp_rates=(2, 4, 6), **kw).eval()
+    at4 = SemanticSegmentation(3, output_stride=4, aspp_rates=(4, 8, 12), **kw).eval()
+    assert {k: v.shape for k, v in at8.state_dict().items()} == {k: v.shape for k, v in at4.state_dict().items()}
+    at4.load_state_dict(at8.state_dict())
+    x = torch.randn(1, 3, 64, 96)
+    with torch.no_grad():
+        assert at8.backbone(x).shape[-2:] == (8, 12) and at4.backbone(x).shape[-2:] == (16, 24)
+        assert at8(x).shape == at4(x).shape == (1, 3, 64, 96)
+        assert not torch.allclose(at8(x), at4(x))  # the same weights, a denser (other) function
