@@ -176,3 +176,74 @@ def test_weights_only_copy_drops_the_training_state_and_still_warm_starts(tmp_pa
     assert rep.matched == [1, 2] and not rep.reinitialised
     for k, v in model.state_dict().items():
         assert torch.equal(fresh.state_dict()[k], v), k
+
+
+def _seg_logits(seg, x):
+    with torch.no_grad():
+        return seg(x)
+
+
+@pytest.mark.parametrize("norm", ["batch", "group"])
+def test_a_widened_segmentation_computes_the_trained_ones_masks(norm):
+    """Net2WiderNet: width 8 → 16 and ASPP 16 → 32 channels give the same logits (no noise), in eval and
+    in training mode (batch statistics), with BatchNorm and with GroupNorm."""
+    from mpf6d.models.segmentation import SemanticSegmentation
+    from mpf6d.models.widen import widen_state
+
+    torch.manual_seed(0)
+    kw = dict(output_stride=8, aspp_rates=(2, 4, 6), dropout=0.0, layers=(1, 1, 1, 1), norm=norm, groups=4)
+    old = SemanticSegmentation(4, width=8, aspp_channels=16, **kw)
+    for m in old.modules():  # trained-looking affine and running statistics (not 1 and 0)
+        if isinstance(m, (torch.nn.BatchNorm2d, torch.nn.GroupNorm)):
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.normal_(0, 0.2)
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.normal_(0, 0.3)
+            m.running_var.uniform_(0.5, 2.0)
+    new = SemanticSegmentation(4, width=16, aspp_channels=32, **kw)
+    new.load_state_dict(widen_state(old.state_dict(), new.state_dict(), fixed_out={"head.4"},
+                                    concat_in={"head.0.project.0": 5}, noise=0.0))
+    x = torch.randn(2, 3, 64, 80)
+    for train in (False, True):
+        old.train(train), new.train(train)
+        a, b = _seg_logits(old, x), _seg_logits(new, x)
+        assert a.shape == b.shape == (2, 4, 64, 80)
+        assert torch.allclose(a, b, atol=1e-4, rtol=1e-4), (train, (a - b).abs().max())
+    assert sum(p.numel() for p in new.parameters()) > 3 * sum(p.numel() for p in old.parameters())
+
+
+def test_init_widens_a_narrower_checkpoints_segmentation_and_says_so(tmp_path):
+    """`--init` from seg_width 8 into seg_width 16 (with another object list): the masks of the shared
+    objects are the checkpoint's up to the symmetry-breaking noise; the pose branch loads as it is."""
+    over = ["model.norm=batch", "model.seg_width=8", "model.seg_aspp_channels=16", "model.seg_dropout=0"]
+    src = _checkpoint(tmp_path / "ck.pt", [1, 2, 3], ["drill", "mug", "duck"], over=over)
+    wide = over[:1] + ["model.seg_width=16", "model.seg_aspp_channels=32", "model.seg_dropout=0"]
+    torch.manual_seed(1)
+    model = build_model(load_config("small", FAST + wide).model, 3)
+    rep = load_init_weights(model, tmp_path / "ck.pt", [3, 1, 7])
+    narrow = build_model(load_config("small", FAST + over).model, 3)
+    narrow.load_state_dict(src)
+    now = model.state_dict()
+
+    assert SEG in rep.widened and "segmentation.backbone.conv1.weight" in rep.widened
+    assert not any(k.startswith("segmentation.") for k in rep.reinitialised)
+    assert "segmentation widened from the checkpoint's narrower one" in rep.message()
+    assert now[SEG].shape[1] == 2 * src[SEG].shape[1]
+    assert torch.equal(now[ROT][4:8], src[ROT][0:4])  # the pose branch: as before
+    model.eval(), narrow.eval()
+    x = torch.randn(1, 3, 96, 128)
+    a = _seg_logits(narrow.segmentation, x)[:, [0, 3, 1]]  # background, duck, drill
+    b = _seg_logits(model.segmentation, x)[:, :3]
+    assert (a - b).abs().max() < 0.1 * a.abs().max()  # the 1 % noise, not a fresh network
+    assert (a.argmax(1) == b.argmax(1)).float().mean() > 0.99
+    assert not torch.allclose(a, b)  # the noise is there (copies would never drift apart)
+
+
+def test_a_narrower_or_other_segmentation_is_not_widened():
+    from mpf6d.models.widen import copy_map, widen_state
+
+    with pytest.raises(ValueError, match="cannot widen 16 channels to 8"):
+        copy_map(16, 8)
+    assert copy_map(2, 6).tolist() == [0, 0, 0, 1, 1, 1]
+    with pytest.raises(ValueError, match="cannot be widened"):
+        widen_state({"c.weight": torch.zeros(4, 3, 3, 3)}, {"c.weight": torch.zeros(8, 3, 5, 5)})

@@ -9,6 +9,10 @@ background row is copied. Every other tensor is loaded when the checkpoint has o
 shape, and keeps its fresh initialisation otherwise (a different architecture or width). A refiner
 the checkpoint never trained (:func:`~mpf6d.checkpoint.refiner_trained`) is not loaded: its weights are
 its own random init, and the run's (``model.refiner_identity_init``, for one) is kept instead.
+
+A segmentation built wider than the checkpoint's (a larger ``model.seg_width`` or
+``model.seg_aspp_channels``, the same blocks) starts from the checkpoint's, widened so that it computes
+the same masks (:func:`~mpf6d.models.widen.widen_state`); its classifier then loads class by class.
 """
 from __future__ import annotations
 
@@ -24,6 +28,7 @@ from mpf6d.errors import ConfigError
 from mpf6d.models.heads import PoseHeads
 from mpf6d.models.refiner import PoseRefiner
 from mpf6d.models.segmentation import SemanticSegmentation
+from mpf6d.models.widen import WIDEN_NOISE, widen_state
 
 _SHOWN = 4  # names listed in the message before "and N more"
 
@@ -46,6 +51,8 @@ class WarmStartReport:
 
     Attributes:
         loaded: tensors copied whole; by_class: class-indexed tensors copied row group by row group;
+        widened: tensors of a wider segmentation made from the checkpoint's narrower one (also in
+        ``loaded`` or ``by_class``);
         reinitialised: tensors of the network the checkpoint has no fitting tensor for (kept fresh);
         untrained: the refiner's tensors, kept fresh because the checkpoint never trained its refiner;
         unused: checkpoint tensors the network has no place for.
@@ -59,6 +66,7 @@ class WarmStartReport:
     total: int
     loaded: list[str] = field(default_factory=list)
     by_class: list[str] = field(default_factory=list)
+    widened: list[str] = field(default_factory=list)
     reinitialised: list[str] = field(default_factory=list)
     untrained: list[str] = field(default_factory=list)
     unused: list[str] = field(default_factory=list)
@@ -76,6 +84,9 @@ class WarmStartReport:
                  f"({len(self.by_class)} class-indexed ones row by row for the matched objects)",
                  f"classes matched by obj_id: {self._names(self.matched)} ({len(self.matched)} of {n_run})",
                  f"re-initialised for new objects: {self._names(self.new)}"]
+        if self.widened:
+            parts.append(f"segmentation widened from the checkpoint's narrower one (its masks, "
+                         f"{WIDEN_NOISE:.0%} symmetry-breaking noise): {len(self.widened)} tensors")
         if self.reinitialised:
             parts.append(f"re-initialised (no tensor of that name and shape in the checkpoint): "
                          f"{_listing(self.reinitialised)}")
@@ -115,6 +126,29 @@ def class_indexed_tensors(module: nn.Module) -> dict[str, ClassRows]:
             if k.rsplit(".", 1)[0] in layers}
 
 
+def widened_segmentation(module: nn.Module, state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The checkpoint tensors ``state`` of each :class:`SemanticSegmentation` in ``module`` that is a
+    wider build of the checkpoint's (same tensor names, some shapes larger), widened to ``module``'s
+    shapes; {} where none is. Names without DDP / torch.compile prefixes."""
+    out: dict[str, torch.Tensor] = {}
+    for name, m in strip_prefixes(dict(module.named_modules())).items():
+        if not isinstance(m, SemanticSegmentation):
+            continue
+        p = f"{name}." if name else ""
+        new = m.state_dict()
+        if not all(p + k in state for k in new) or all(state[p + k].shape == v.shape for k, v in new.items()):
+            continue
+        old = {k: state[p + k] for k in new}
+        aspp = m.head[0]
+        try:
+            wide = widen_state(old, new, fixed_out={f"head.{len(m.head) - 1}"},
+                               concat_in={"head.0.project.0": len(aspp.branches) + 1})
+        except ValueError:
+            continue  # another architecture: its tensors are re-initialised as any other misfit
+        out.update({p + k: v for k, v in wide.items() if v.shape != old[k].shape})
+    return out
+
+
 def refiner_tensors(module: nn.Module) -> set[str]:
     """Names (without DDP / torch.compile prefixes) of the state-dict tensors of ``module``'s refiners."""
     prefixes = tuple(f"{name}." for name, m in strip_prefixes(dict(module.named_modules())).items()
@@ -150,9 +184,12 @@ def load_init_weights(module: nn.Module, checkpoint: str | Path | Checkpoint, ob
         names={**ckpt_names, **run_names},
         renamed={o: (ckpt_names[o], run_names[o]) for o in obj_ids
                  if o in src_class and o in ckpt_names and o in run_names and ckpt_names[o] != run_names[o]})
+    widened = widened_segmentation(module, ckpt.model_state)
+    report.widened = sorted(widened)
+    source = {**ckpt.model_state, **widened}
     with torch.no_grad():
         for name, own_name in keys.items():
-            dst, src, layout = own[own_name], ckpt.model_state.get(name), layouts.get(name)
+            dst, src, layout = own[own_name], source.get(name), layouts.get(name)
             if name in untrained and src is not None:
                 report.untrained.append(name)
             elif src is None:
