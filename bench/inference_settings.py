@@ -7,7 +7,11 @@ checkpoint once per variant on the same frames and prints one row per variant: m
 (predicted mask IoU ≥ 0.5), the share not found (no predicted mask at all, as ``mpf6d eval`` counts it),
 ADD(-S) < 0.1 d from GT and from predicted masks, and the predicted-mask error split into translation
 alone and rotation alone (metres); with ``model.icp_iters`` > 0, the same after the depth refinement
-(a dash where a variant has none).
+(a dash where a variant has none). The last four columns say where the predicted masks' failures go
+(with ICP where it runs; the not-found share is the fifth kind): instances that the GT mask poses right
+and a predicted mask of IoU < 0.5, 0.5–0.8 or ≥ 0.8 with the visible one does not, and those that fail
+from GT masks too (``val/gap_*``, :func:`mpf6d.training.trainer.mask_gap_counts`); with the
+predicted-mask pass rate they sum to 100 %.
 
     .venv/bin/python bench/inference_settings.py --checkpoint runs/ship_demo/best.pt --data runs/ship_data \\
         --val-frames 60 --variant base: --variant no-dilation:model.mask_dilate_kernel=1 \\
@@ -49,7 +53,11 @@ COLUMNS = (("val/miou", "mIoU", 1.0, ".3f"), ("val/found", "found %", 100.0, ".1
            ("val/acc_gt", "GT masks %", 100.0, ".1f"), ("val/acc_pred", "predicted masks %", 100.0, ".1f"),
            ("val/terr_pred", "translation error mm", 1000.0, ".1f"), ("val/radd_pred", "rotation alone mm", 1000.0, ".1f"),
            ("val/acc_gt_icp", "GT masks + ICP %", 100.0, ".1f"), ("val/acc_pred_icp", "predicted masks + ICP %", 100.0, ".1f"),
-           ("val/terr_pred_icp", "translation error + ICP mm", 1000.0, ".1f"))
+           ("val/terr_pred_icp", "translation error + ICP mm", 1000.0, ".1f"),
+           ("val/gap_wrong_mask", "fail: mask IoU < 0.5 %", 100.0, ".1f"),
+           ("val/gap_loose_mask", "fail: mask IoU 0.5-0.8 %", 100.0, ".1f"),
+           ("val/gap_good_mask", "fail: mask IoU ≥ 0.8 %", 100.0, ".1f"),
+           ("val/gap_gt_fails", "fail from GT masks too %", 100.0, ".1f"))
 
 
 def parse_variant(text: str) -> tuple[str, list[str]]:

@@ -75,6 +75,15 @@ def test_validation_runs_the_refiner_as_asked_and_the_settings_bench_as_inferenc
     header = next(r for r in out.splitlines() if r.startswith("| variant |")).split("|")
     row = next(r for r in out.splitlines() if r.startswith("| as trained |")).split("|")
     assert 0.0 <= float(row[header.index(" not found % ")]) <= 100.0
+    # where the predicted masks' failures go: with the pass rate, every instance once
+    icp = "_icp" if cfg.model.icp_iters > 0 else ""
+    shares = [float(row[header.index(f" {c} ")]) for c in (f"predicted masks{' + ICP' if icp else ''} %",
+              "not found %", "fail: mask IoU < 0.5 %", "fail: mask IoU 0.5-0.8 %", "fail: mask IoU ≥ 0.8 %",
+              "fail from GT masks too %")]
+    assert sum(shares) == pytest.approx(100.0, abs=0.35)  # six figures rounded to 0.1
+    gaps = [plain[f"val/gap_{k}"] for k in ("lost", "wrong_mask", "loose_mask", "good_mask", "gt_fails")]
+    assert plain[f"val/acc_pred{icp}"] + sum(gaps) == pytest.approx(1.0)
+    assert plain["val/gap_lost"] == pytest.approx(plain[f"val/lost_pred{icp}"] / plain["val/instances"])
     # the generalization gap: training frames instead of the hold-out; another dataset's split
     assert bench.main(["--checkpoint", str(tmp_path / "run" / "last.pt"), "--data", str(data), "--threads", "1",
                        "--training-frames", "2"]) == 0
@@ -219,3 +228,17 @@ def test_validation_reports_the_poses_after_the_depth_refinement_beside_the_netw
     assert icp["val/add_gt_icp"] != pytest.approx(icp["val/add_gt"], rel=1e-6)  # ICP moved the poses
     assert {k: v for k, v in icp_more.items() if not k.endswith("_icp")} == plain  # its own draws
     assert icp_more["val/add_gt_icp"] != pytest.approx(icp["val/add_gt_icp"], rel=1e-6)  # other points
+
+
+def test_mask_gap_counts_sorts_each_failure_once():
+    """Six instances: one passes, one has no predicted mask, three fail from masks of IoU 0.3 / 0.6 /
+    0.9 that the GT mask poses right, one fails from its GT mask too."""
+    from mpf6d.training.trainer import MASK_GAP, mask_gap_counts
+
+    t = torch.tensor
+    ok_gt = t([True, True, True, True, True, False])
+    ok_pred = t([True, False, False, False, False, False])
+    found = t([True, False, True, True, True, True])
+    iou = t([0.95, 0.0, 0.3, 0.6, 0.9, 0.7])
+    counts = dict(zip(MASK_GAP, mask_gap_counts(ok_gt, ok_pred, found, iou).tolist()))
+    assert counts == {"lost": 1, "wrong_mask": 1, "loose_mask": 1, "good_mask": 1, "gt_fails": 1}

@@ -397,6 +397,25 @@ def _freeze_batchnorm(model: nn.Module) -> None:
             m.eval()
 
 
+#: the kinds of failure from predicted masks (:func:`mask_gap_counts`), in the order of its counts
+MASK_GAP = ("lost", "wrong_mask", "loose_mask", "good_mask", "gt_fails")
+
+
+def mask_gap_counts(ok_gt: torch.Tensor, ok_pred: torch.Tensor, found: torch.Tensor, iou: torch.Tensor
+                    ) -> torch.Tensor:
+    """Counts ``(5,)`` of the instances that fail from predicted masks, by why (:data:`MASK_GAP`): not
+    posed, no predicted mask (``lost``, as ``val/lost_pred``); the GT mask poses it right and the predicted one has IoU < 0.5 with it
+    (``wrong_mask``), 0.5–0.8 (``loose_mask``) or ≥ 0.8 (``good_mask``); the GT mask fails too
+    (``gt_fails``). Inputs ``(I,)``: the passes from GT and from predicted masks, whether a mask was
+    posed from its predicted mask, and that mask's IoU with the visible GT mask."""
+    fail = ~ok_pred
+    lost = fail & ~found
+    gt_fails = fail & found & ~ok_gt
+    mask = fail & found & ok_gt
+    kinds = (lost, mask & (iou < 0.5), mask & (iou >= 0.5) & (iou < 0.8), mask & (iou >= 0.8), gt_fails)
+    return torch.stack([k.sum() for k in kinds]).double()
+
+
 def _worker_init(worker_id: int) -> None:
     # the workers are the parallelism: one thread each (OpenCV / torch would start one per core)
     import cv2
@@ -729,11 +748,12 @@ class Trainer:
                           tuple(m.icp_max_distance), m.icp_trim, out.valid)
 
     def _pose_stats(self, out, batch, refined: bool, pose: tuple[torch.Tensor, torch.Tensor] | None = None
-                    ) -> torch.Tensor:
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Per-class sums ``(C+1, 6)`` of one validation forward: n, n_found, ADD(-S) sum (m), n_ok, and
         the two halves of the error: translation error ‖t̂ − t‖ sum (m) and the ADD(-S) of (R̂, t) —
-        the estimated rotation at the true translation — sum (m). ``pose``: (R, t) instead of the
-        network's (refined or not)."""
+        the estimated rotation at the true translation — sum (m); and per instance ``(I,)`` bool: its
+        pass, and whether it was posed at all. ``pose``: (R, t) instead of the network's (refined or
+        not)."""
         t, cls = self.tcfg, batch.inst_class
         R, tt = pose if pose is not None else self._final_pose(out, refined)
         x = self.table.sample_points(cls, max(t.num_model_points, VAL_MODEL_POINTS), None)
@@ -746,7 +766,7 @@ class Trainer:
         upd = torch.stack([torch.ones_like(d), found.double(), torch.where(found, d, 0.0), ok.double(),
                            torch.where(found, d_t, 0.0), torch.where(found, d_rot, 0.0)], 1)
         C1 = len(self.obj_ids) + 1
-        return torch.zeros(C1, 6, dtype=torch.float64, device=self.device).index_add_(0, cls, upd)
+        return torch.zeros(C1, 6, dtype=torch.float64, device=self.device).index_add_(0, cls, upd), ok, found
 
     @torch.no_grad()
     def validate(self, refine_iters: int | None = None) -> dict[str, float]:
@@ -772,6 +792,8 @@ class Trainer:
           half of the pose the error comes from);
         * ``val/acc``, ``val/add_mean``, ``val/lost``: those of the masks training uses now (GT during the
           warm-up), which drive `best`, the warm-up and the margins;
+        * ``val/gap_<kind>``: where the instances that fail from predicted masks but not (or also) from
+          GT masks go, as shares of all instances (:data:`MASK_GAP`, with ICP where it runs);
         * ``val/seg_loss`` (the training cross-entropy), ``val/miou`` (object classes), per object
           ``val/acc/<obj>``, ``val/add/<obj>``, ``val/iou/<obj>``.
         """
@@ -787,6 +809,7 @@ class Trainer:
         found_iou = torch.zeros(2, dtype=torch.float64, device=self.device)  # n IoU ≥ 0.5, n
         confusion = torch.zeros(C1, C1, dtype=torch.int64, device=self.device)
         seg = torch.zeros(2, dtype=torch.float64, device=self.device)  # loss sum over frames, frames
+        gap = torch.zeros(len(MASK_GAP), dtype=torch.float64, device=self.device)  # see mask_gap_counts
         idx = shard_evenly(self.plan.val_indices, self.ctx.rank, self.ctx.world_size)
         if idx:
             if self._val_loader is None:
@@ -810,22 +833,27 @@ class Trainer:
                 label = model.labels(seg_logits)  # once, for the masks and the found rate
                 pred = model.predict_masks(seg_logits, fr, cls, label)
                 args = (batch.rgb, batch.depth, batch.K, fr, cls)
+                passed: dict[str, list[torch.Tensor]] = {}  # mode → each instance's [pass, posed]
                 for key, (masks, stride, boxes, found) in {
                         "gt": (gt_masks, 1, gt_boxes, gt_found),
                         "pred": (pred.masks, pred.stride, pred.boxes, pred.found)}.items():
                     out = model.estimate_poses(seg_logits, *args, masks, stride, boxes, found, iters, gen)
-                    stats[key] += self._pose_stats(out, batch, iters > 0)
+                    s_, *passed[key] = self._pose_stats(out, batch, iters > 0)
+                    stats[key] += s_
                     if iters > 0:  # the same poses before the refiner: what it buys
-                        stats[f"{key}_unrefined"] += self._pose_stats(out, batch, False)
+                        stats[f"{key}_unrefined"] += self._pose_stats(out, batch, False)[0]
                     if icp:  # and after the depth refinement inference runs
-                        stats[f"{key}_icp"] += self._pose_stats(out, batch, iters > 0,
-                                                                self._icp_pose(out, iters > 0, batch, icp_gen))
+                        s_, *passed[f"{key}_icp"] = self._pose_stats(out, batch, iters > 0,
+                                                                   self._icp_pose(out, iters > 0, batch, icp_gen))
+                        stats[f"{key}_icp"] += s_
+                (ok_gt, _), (ok_pred, posed) = passed["gt_icp" if icp else "gt"], passed["pred_icp" if icp else "pred"]
+                gap += mask_gap_counts(ok_gt, ok_pred, posed, instance_mask_iou(pred.masks, pred.stride, gt_masks))
                 # found: the raw predicted mask of the instance's class vs its visible GT mask
                 iou = instance_mask_iou(label[fr] == cls[:, None, None], self.cfg.model.seg_input_downsample,
                                         gt_masks)
                 found_iou += torch.tensor([float((iou >= 0.5).sum()), float(len(cls))], dtype=torch.float64,
                                           device=self.device)
-        for tensor in (*stats.values(), found_iou, confusion, seg):
+        for tensor in (*stats.values(), found_iou, confusion, seg, gap):
             all_reduce_sum(tensor, self.ctx)
         self._set_train_modes()
         iou = iou_from_confusion(confusion.cpu())
@@ -857,6 +885,7 @@ class Trainer:
             "val/gt_masks": float(self.warmup.use_gt_masks),
             "val/refined": float(iters > 0),
         })
+        m.update({f"val/gap_{k}": float(v) / max(float(n.sum()), 1.0) for k, v in zip(MASK_GAP, gap.tolist())})
         for k, name in enumerate(self.class_names, start=1):
             if n[k] > 0:
                 m[f"val/acc/{name}"] = float(ok[k] / n[k])
