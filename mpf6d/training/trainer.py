@@ -403,11 +403,12 @@ MASK_GAP = ("lost", "wrong_mask", "loose_mask", "good_mask", "gt_fails")
 
 def mask_gap_counts(ok_gt: torch.Tensor, ok_pred: torch.Tensor, found: torch.Tensor, iou: torch.Tensor
                     ) -> torch.Tensor:
-    """Counts ``(5,)`` of the instances that fail from predicted masks, by why (:data:`MASK_GAP`): not
-    posed, no predicted mask (``lost``, as ``val/lost_pred``); the GT mask poses it right and the predicted one has IoU < 0.5 with it
-    (``wrong_mask``), 0.5–0.8 (``loose_mask``) or ≥ 0.8 (``good_mask``); the GT mask fails too
-    (``gt_fails``). Inputs ``(I,)``: the passes from GT and from predicted masks, whether a mask was
-    posed from its predicted mask, and that mask's IoU with the visible GT mask."""
+    """Counts ``(5,)`` of the instances that fail from predicted masks, by why (:data:`MASK_GAP`): no
+    predicted mask to pose from (``lost``, as ``val/lost_pred``); the GT mask poses it right and the
+    predicted one has IoU < 0.5 with it (``wrong_mask``), 0.5–0.8 (``loose_mask``) or ≥ 0.8
+    (``good_mask``); the GT mask fails too (``gt_fails``). Inputs ``(I,)``: the passes from GT and
+    from predicted masks, whether the instance was posed from a predicted mask, and that mask's IoU
+    with the visible GT mask."""
     fail = ~ok_pred
     lost = fail & ~found
     gt_fails = fail & found & ~ok_gt
@@ -846,7 +847,8 @@ class Trainer:
                         s_, *passed[f"{key}_icp"] = self._pose_stats(out, batch, iters > 0,
                                                                    self._icp_pose(out, iters > 0, batch, icp_gen))
                         stats[f"{key}_icp"] += s_
-                (ok_gt, _), (ok_pred, posed) = passed["gt_icp" if icp else "gt"], passed["pred_icp" if icp else "pred"]
+                final = "_icp" if icp else ""  # the poses inference returns
+                (ok_gt, _), (ok_pred, posed) = passed[f"gt{final}"], passed[f"pred{final}"]
                 gap += mask_gap_counts(ok_gt, ok_pred, posed, instance_mask_iou(pred.masks, pred.stride, gt_masks))
                 # found: the raw predicted mask of the instance's class vs its visible GT mask
                 iou = instance_mask_iou(label[fr] == cls[:, None, None], self.cfg.model.seg_input_downsample,
