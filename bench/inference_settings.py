@@ -4,7 +4,7 @@ The settings that do not change what the weights learnt (``mpf6d export --weight
 them: translation vote, background logit bias, mask post-processing, refiner iterations) are chosen on
 held-out frames of the training data, never on a test split. This runs :meth:`Trainer.validate` of the
 checkpoint once per variant on the same frames and prints one row per variant: mIoU, the found rate
-(predicted mask IoU ≥ 0.5), the share not found (no predicted mask at all, as ``mpf6d eval`` counts it),
+(predicted mask IoU ≥ 0.5), the share not found (no predicted mask at all, as ``mpf6d eval`` counts it; ``val/gap_lost``),
 ADD(-S) < 0.1 d from GT and from predicted masks, and the predicted-mask error split into translation
 alone and rotation alone (metres); with ``model.icp_iters`` > 0, the same after the depth refinement
 (a dash where a variant has none). The last four columns say where the predicted masks' failures go
@@ -49,7 +49,7 @@ from mpf6d.training.distributed import DistContext
 from mpf6d.training.trainer import Trainer, plan_run
 
 COLUMNS = (("val/miou", "mIoU", 1.0, ".3f"), ("val/found", "found %", 100.0, ".1f"),
-           ("val/not_found_pred", "not found %", 100.0, ".1f"),
+           ("val/gap_lost", "not found %", 100.0, ".1f"),
            ("val/acc_gt", "GT masks %", 100.0, ".1f"), ("val/acc_pred", "predicted masks %", 100.0, ".1f"),
            ("val/terr_pred", "translation error mm", 1000.0, ".1f"), ("val/radd_pred", "rotation alone mm", 1000.0, ".1f"),
            ("val/acc_gt_icp", "GT masks + ICP %", 100.0, ".1f"), ("val/acc_pred_icp", "predicted masks + ICP %", 100.0, ".1f"),
@@ -125,8 +125,6 @@ def main(argv: list[str] | None = None) -> int:
             trainer.module.load_state_dict(ckpt.model_state)
             # the refiner as inference runs it: model.refine_iters_eval iterations once it was trained
             m = trainer.validate(cfg.model.refine_iters_eval if refiner_trained(ckpt) else 0)
-        # issue #12's "not found": instances the predicted masks give no mask at all (not the IoU < 0.5 ones)
-        m["val/not_found_pred"] = m["val/lost_pred"] / max(m["val/instances"], 1.0)
         cells = " | ".join(f"{m[k] * scale:{fmt}}" if k in m else "–" for k, _, scale, fmt in COLUMNS)
         print(f"| {name} | {cells} |", flush=True)
     return 0
