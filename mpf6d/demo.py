@@ -104,7 +104,9 @@ def run_demo(s: DemoSettings) -> int:
     if (run_dir / "last.pt").is_file():
         train_args.append("--resume")
     timings["train"] = _run(_mpf6d(*train_args), f"2/4 train the '{s.config}' config jointly", log)
-    ckpt = run_dir / "best.pt" if (run_dir / "best.pt").is_file() else run_dir / "last.pt"
+    # the end of the budget, not best.pt: a run this short is still learning its masks, and `best` is
+    # chosen on the GT-mask distance of the warm-up, which the predicted-mask figures do not follow
+    ckpt = run_dir / "last.pt"
     timings["eval"] = _run(
         _mpf6d("eval", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--protocol", "linemod",
                "--out", str(out)),

@@ -8,10 +8,11 @@ import pytest
 import torch
 
 from mpf6d.config import load_config
+from mpf6d.errors import ConfigError
 from mpf6d.models import build_model
 from mpf6d.models.resnet import BasicBlock
 from mpf6d.training.curves import plot_learning_curve, validation_points
-from mpf6d.training.losses import segmentation_loss
+from mpf6d.training.losses import segmentation_loss, soft_dice_loss
 from mpf6d.training.run_log import read_metrics
 from mpf6d.training.trainer import train
 from train_data import write_bop
@@ -29,6 +30,22 @@ def test_background_weight_is_a_weighted_mean():
     expect = (w * ce[0] + ce[1]) / (w + 1)
     assert float(segmentation_loss(logits, label, background_weight=w)) == pytest.approx(float(expect))
     assert float(segmentation_loss(logits, label)) == pytest.approx(float(ce.mean()))
+
+
+def test_soft_dice_loss_counts_each_object_class_alike():
+    """Known masks give known Dice: a perfect prediction costs ~0, a class it misses costs its share."""
+    label = torch.zeros(1, 4, 4, dtype=torch.long)
+    label[0, :2, :2] = 1  # class 1: 4 pixels
+    label[0, 3, 3] = 2  # class 2: 1 pixel
+    perfect = torch.nn.functional.one_hot(label, 3).permute(0, 3, 1, 2).float() * 50.0
+    assert float(soft_dice_loss(perfect, label)) == pytest.approx(0.0, abs=1e-6)
+    # class 2's single pixel predicted as background: its Dice is smooth / (1 + smooth) = 0.5, class 1's is 1
+    miss = perfect.clone()
+    miss[0, :, 3, 3] = torch.tensor([50.0, 0.0, 0.0])
+    assert float(soft_dice_loss(miss, label)) == pytest.approx(1 - (1.0 + 0.5) / 2, abs=1e-6)
+    # the cross-entropy of the miss is one pixel in 16, the Dice term a quarter: the small object counts
+    ce = float(segmentation_loss(miss, label))
+    assert float(segmentation_loss(miss, label, dice_weight=2.0)) == pytest.approx(ce + 2 * 0.25, abs=1e-5)
 
 
 def test_zero_init_residual_makes_every_block_an_identity_branch():
@@ -85,7 +102,8 @@ def test_step_validations_both_mask_sources_segmentation_only_and_time_budget(tm
     data = write_bop(tmp_path / "ds", num_frames=8)
     # segmentation only (pose_max_instances=0), validation every 2 steps, 3 steps per epoch
     cfg = load_config("small", FAST + ["train.epochs=2", "train.val_every_steps=2", "train.pose_max_instances=0",
-                                       "train.val_holdout=0.25", "train.seg_background_weight=0.2"])
+                                       "train.val_holdout=0.25", "train.seg_background_weight=0.2",
+                                       "train.seg_dice_weight=1"])
     res = train(cfg, data, tmp_path / "run", val_split="heldout")
     rows = read_metrics(tmp_path / "run")
     names = {r["name"] for r in rows}
@@ -104,6 +122,8 @@ def test_step_validations_both_mask_sources_segmentation_only_and_time_budget(tm
     res = train(cfg, data, tmp_path / "timed", val_split="heldout")
     assert res.step == 1 and len(res.history) == 1
     assert "max_minutes=0.0001" in (tmp_path / "timed" / "train.log").read_text()
+    with pytest.raises(ConfigError, match="seg_dice_weight must be ≥ 0"):
+        train(load_config("small", FAST + ["train.seg_dice_weight=-1"]), data, tmp_path / "bad")
 
 
 def test_unknown_schedule_is_an_error(tmp_path):

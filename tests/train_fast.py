@@ -14,6 +14,7 @@ FAST = [
     "model.mask_feature_dim=16", "model.pointnet_dims=[32,64]", "model.fusion_channels=[32,64,64]",
     "model.global_dims=[64,128]", "model.head_dims=[64,32,16]", "model.refiner_point_dims=[32,64]",
     "model.refiner_global_dims=[64,128]", "model.refiner_head_dims=[64,32]",
+    "model.icp_iters=0",  # `small`'s depth refinement off: the tests that need it set it
     "train.batch_size=2", "train.workers=0", "train.log_every=1", "train.progress=false",
 ]
 

@@ -45,8 +45,8 @@ model:
   refine_iters_train: 2
   refine_iters_eval: 4
   refiner_identity_init: false
-  icp_iters: 0  # depth refinement after the network (docs/api.md); the shipped checkpoints set it
-  icp_num_points: 0  # its observed points per object (0: the network's num_points)
+  icp_iters: 40  # depth refinement after the network (not the paper's; docs/api.md): the fresh demo run's predicted-mask ADD(-S) < 0.1 d on validation 16.8 -> 50.5 %
+  icp_num_points: 512  # its observed points per object, drawn from the object's crop (0: the network's num_points)
 # Training (every knob: mpf6d/training/config.py, TrainConfig; docs/training.md). DenseFusion's schedule
 # (margins 16 mm → lr, w × 0.3; 13 mm → refiner; ±3 cm translation noise) with the CPU recipe of
 # docs/training.md: lr 1e-3, 8 frames a step (the segmentation on 2 object-centred crops of each) and at

@@ -89,6 +89,10 @@ class TrainConfig:
     from random weights (1: plain cross-entropy, the paper)."""
     seg_loss_full_resolution: bool = True
     """Cross-entropy on logits upsampled to the frame (DeepLab); False: on the logits' grid (labels resized)."""
+    seg_dice_weight: float = 0.0
+    """Weight of a soft Dice term added to the segmentation cross-entropy (nnU-Net's CE + Dice;
+    ``mpf6d.training.losses.soft_dice_loss``): the mean over object classes of 1 − Dice, so each object
+    class counts alike however few pixels it covers. 0: cross-entropy alone (the paper)."""
     pose_loss_weight: float = 1.0
     pose_max_instances: int | None = None
     """At most this many instances of each batch (the first ones, per chunk) go through the pose branch

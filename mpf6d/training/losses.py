@@ -268,20 +268,47 @@ def refiner_loss(refined: list[tuple[Tensor, Tensor]], valid: Tensor, R: Tensor,
 
 
 def segmentation_loss(seg_logits: Tensor, label: Tensor, full_resolution: bool = True,
-                      background_weight: float = 1.0) -> Tensor:
+                      background_weight: float = 1.0, dice_weight: float = 0.0) -> Tensor:
     """Pixel-wise cross-entropy of logits ``(B, C+1, h, w)`` against labels ``(B, H, W)`` (int64, 0 =
     background). When the sizes differ: ``full_resolution`` resizes the logits bilinearly to the labels
     (DeepLab's training), else the labels are resized (nearest, cell centres) to the logits' grid.
-    ``background_weight`` weighs class 0 (objects weigh 1); the mean is the weighted mean (PyTorch's)."""
+    ``background_weight`` weighs class 0 (objects weigh 1); the mean is the weighted mean (PyTorch's).
+    ``dice_weight`` > 0 adds that multiple of :func:`soft_dice_loss` on the same logits and labels."""
     weight = None
     if background_weight != 1.0:
         weight = torch.ones(seg_logits.shape[1], device=seg_logits.device, dtype=seg_logits.dtype)
         weight[0] = background_weight
     if full_resolution:
-        return F.cross_entropy(upsample_logits(seg_logits, label.shape[-2:]), label, weight=weight)
-    from mpf6d.models.segmentation import resize_labels
+        logits = upsample_logits(seg_logits, label.shape[-2:])
+    else:
+        from mpf6d.models.segmentation import resize_labels
 
-    return F.cross_entropy(seg_logits, resize_labels(label, tuple(seg_logits.shape[-2:])), weight=weight)
+        logits, label = seg_logits, resize_labels(label, tuple(seg_logits.shape[-2:]))
+    if dice_weight <= 0:
+        return F.cross_entropy(logits, label, weight=weight)
+    logp = F.log_softmax(logits.float(), 1)  # one softmax for both terms
+    return F.nll_loss(logp, label, weight=weight) + dice_weight * soft_dice_loss(logp, label, log_probs=True)
+
+
+def soft_dice_loss(logits: Tensor, label: Tensor, smooth: float = 1.0, log_probs: bool = False) -> Tensor:
+    """1 − the mean soft Dice of the object classes over the batch (nnU-Net's batch Dice), unitless in [0, 1].
+
+    Logits ``(B, C+1, H, W)`` (log-probabilities with ``log_probs``) and labels ``(B, H, W)`` (int64,
+    0 = background) on one grid; each object class's Dice 2·Σ p·g / (Σ p + Σ g) of its softmax
+    probability p and its indicator g is taken over every pixel of the batch, and averaged over the
+    classes present in the labels (all object classes when none is). It weighs every object by its
+    class, not by its pixels, so the small objects of a LineMOD frame count as much as the
+    background's bulk does not: the overlap that mIoU measures."""
+    C1 = logits.shape[1]
+    prob = logits.float().exp() if log_probs else logits.float().softmax(1)
+    flat = label.reshape(-1)
+    # Σ p·g per class: each pixel's probability of its own class, summed by class (no one-hot)
+    own = prob.gather(1, label.unsqueeze(1)).reshape(-1)
+    inter = torch.zeros(C1, device=prob.device, dtype=prob.dtype).index_add_(0, flat, own)[1:]
+    count = torch.bincount(flat, minlength=C1)[1:].to(prob.dtype)
+    dice = (2 * inter + smooth) / (prob.sum((0, 2, 3))[1:] + count + smooth)
+    present = count > 0
+    return 1 - (dice[present].mean() if bool(present.any()) else dice.mean())
 
 
 def upsample_logits(seg_logits: Tensor, size: tuple[int, int] | torch.Size) -> Tensor:

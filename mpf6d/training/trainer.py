@@ -445,6 +445,8 @@ class Trainer:
             raise ConfigError(f"train.optimizer must be adam or sgd, got '{t.optimizer}'")
         if t.lr_schedule not in LR_SCHEDULES:
             raise ConfigError(f"train.lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got '{t.lr_schedule}'")
+        if not t.seg_dice_weight >= 0:
+            raise ConfigError(f"train.seg_dice_weight must be ≥ 0 (0: cross-entropy alone), got {t.seg_dice_weight}")
         if not t.pose_lr_scale > 0:
             raise ConfigError(f"train.pose_lr_scale must be > 0 (1: one rate for the whole network), got {t.pose_lr_scale}")
         if t.best_metric not in BEST_METRICS:
@@ -670,7 +672,7 @@ class Trainer:
         x = self.table.sample_points(cls, t.num_model_points, gen if t.resample_model_points else None)
         mode, syms = self.table.mode[cls], self.table.symmetries[cls]
         seg = segmentation_loss(out.seg_logits.float(), batch.label if seg_label is None else seg_label,
-                                t.seg_loss_full_resolution, t.seg_background_weight)
+                                t.seg_loss_full_resolution, t.seg_background_weight, t.seg_dice_weight)
         valid = out.valid
         if t.pose_min_mask_iou > 0 and not self.warmup.use_gt_masks:
             iou = instance_mask_iou(out.masks, out.mask_stride, batch.inst_mask.bool())
