@@ -77,14 +77,29 @@ def _learning_curve(run_dir: Path, out: Path, config: str) -> str:
     if not pts:
         return ""
     plot_learning_curve(pts, out / "learning_curve.png", f"'{config}' trained by the demo (held-out validation frames)")
+    icp = any("acc_pred_icp" in p for p in pts)
     rows = "\n".join(
         f"| {int(p['step'])} | {p.get('elapsed_s', float('nan')) / 60:.1f} | {p.get('miou', 0):.3f} | "
         f"{p.get('found', 0) * 100:.1f}% | {p.get('acc_gt', 0) * 100:.1f}% | {p.get('acc_pred', 0) * 100:.1f}% |"
+        + (f" {p.get('acc_pred_icp', 0) * 100:.1f}% |" if icp else "")
         for p in pts)
     return ("\n## Learning curve (validation frames held out of the training split)\n\n"
             "![learning curve](learning_curve.png)\n\n"
             "| step | training min | mIoU | found (mask IoU ≥ 0.5) | ADD(-S) < 0.1d, GT masks | "
-            "ADD(-S) < 0.1d, predicted masks |\n|---|---|---|---|---|---|\n" + rows + "\n")
+            "ADD(-S) < 0.1d, predicted masks |" + (" predicted masks + ICP |" if icp else "")
+            + "\n|---|---|---|---|---|---|" + ("---|" if icp else "") + "\n" + rows + "\n")
+
+
+def _last_validation(run_dir: Path) -> str:
+    """The run's last validation (held-out training frames), as the end of the demo's summary line."""
+    from mpf6d.training.curves import validation_points
+
+    pts = validation_points(run_dir)
+    if not pts:
+        return ""
+    p = pts[-1]
+    lost = f", {p['gap_lost'] * 100:.1f}% not found" if "gap_lost" in p else ""
+    return f"; its last validation: mIoU {p.get('miou', 0):.3f}{lost}"
 
 
 def run_demo(s: DemoSettings) -> int:
@@ -136,7 +151,7 @@ def run_demo(s: DemoSettings) -> int:
     print(f"  fresh '{s.config}' ({s.train_steps} steps, {timings['train'] / 60:.1f} min): "
           f"ADD(-S) < 0.1d {fresh.get('accuracy_add_s_0.1d', 0) * 100:.1f}% "
           f"(mean ADD(-S) {fresh.get('add_s', float('nan')) * 1000:.1f} mm) on {fresh.get('n', 0)} test instances, "
-          f"{fresh.get('not_found', 0)} not found")
+          f"{fresh.get('not_found', 0)} not found" + _last_validation(run_dir))
     if shipped_ok:
         sh = _overall(out / "shipped" / "metrics.json")
         icp = json.loads((out / "shipped" / "metrics.json").read_text()).get("estimator", {}).get("icp_iters", 0)

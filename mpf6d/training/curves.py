@@ -2,7 +2,8 @@
 
 Used by the demo's report and by ``bench/learning_curve.py``. The figures are those of
 :meth:`mpf6d.training.trainer.Trainer.validate`: segmentation mIoU, the found rate (predicted mask IoU
-≥ 0.5 with the visible GT mask) and ADD(-S) < 0.1 d with ground-truth and with predicted masks.
+≥ 0.5 with the visible GT mask) and ADD(-S) < 0.1 d with ground-truth and with predicted masks (and after
+the depth refinement, where the run's config runs it).
 """
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from mpf6d.training.run_log import read_metrics
 
 #: (key in a validation point, legend) of the curves drawn
 CURVES = (("miou", "val mIoU"), ("found", "found (mask IoU ≥ 0.5)"), ("acc_gt", "ADD(-S) < 0.1d, GT masks"),
-          ("acc_pred", "ADD(-S) < 0.1d, predicted masks"))
+          ("acc_pred", "ADD(-S) < 0.1d, predicted masks"), ("acc_pred_icp", "ADD(-S) < 0.1d, predicted masks + ICP"))
 
 
 def validation_points(run_dir: str | Path) -> list[dict]:
