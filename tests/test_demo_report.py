@@ -1,0 +1,30 @@
+"""The demo's report of its fresh run: the learning-curve table and the summary's last validation."""
+from pathlib import Path
+
+from mpf6d.demo import _last_validation, _learning_curve
+
+
+def _metrics(run: Path, rows: list[tuple[int, str, float]]) -> None:
+    run.mkdir(parents=True, exist_ok=True)
+    lines = ["step,epoch,name,value,wall_time"] + [f"{s},0,{n},{v},0.0" for s, n, v in rows]
+    (run / "metrics.csv").write_text("\n".join(lines) + "\n")
+
+
+def test_learning_curve_table_and_summary_carry_the_icp_figure_and_the_last_validation(tmp_path):
+    run = tmp_path / "train"
+    base = [("val/miou", 0.30), ("val/found", 0.40), ("val/acc_gt", 0.20), ("val/acc_pred", 0.05),
+            ("val/elapsed_s", 60.0)]
+    _metrics(run, [(100, n, v) for n, v in base] + [(100, "val/acc_pred_icp", 0.25), (100, "val/gap_lost", 0.10)]
+             + [(200, n, v * 1.5) for n, v in base] + [(200, "val/acc_pred_icp", 0.5), (200, "val/gap_lost", 0.05)])
+    md = _learning_curve(run, tmp_path, "small")
+    assert "predicted masks + ICP |" in md and (tmp_path / "learning_curve.png").stat().st_size > 1000
+    assert "| 200 | 1.5 | 0.450 | 60.0% | 30.0% | 7.5% | 50.0% |" in md
+    assert _last_validation(run) == "; its last validation: mIoU 0.450, 5.0% not found"
+    # a run without the depth refinement: no ICP column; no validation at all: nothing to say
+    plain = tmp_path / "plain"
+    _metrics(plain, [(100, n, v) for n, v in base])
+    md = _learning_curve(plain, tmp_path, "small")
+    assert "ICP" not in md and "| 100 | 1.0 | 0.300 | 40.0% | 20.0% | 5.0% |" in md
+    assert _last_validation(plain) == "; its last validation: mIoU 0.300"
+    _metrics(tmp_path / "none", [(10, "train/loss", 1.0)])
+    assert _last_validation(tmp_path / "none") == "" and _learning_curve(tmp_path / "none", tmp_path, "x") == ""
