@@ -122,6 +122,11 @@ def test_step_validations_both_mask_sources_segmentation_only_and_time_budget(tm
     res = train(cfg, data, tmp_path / "timed", val_split="heldout")
     assert res.step == 1 and len(res.history) == 1
     assert "max_minutes=0.0001" in (tmp_path / "timed" / "train.log").read_text()
+    # a step budget that ends inside an epoch (3 steps each) validates the weights it ends on, without
+    # val_every_steps: what the demo evaluates is what its learning curve ends with
+    cfg = load_config("small", FAST + ["train.epochs=5", "train.max_steps=2", "train.val_holdout=0.25"])
+    res = train(cfg, data, tmp_path / "steps", val_split="heldout")
+    assert res.step == 2 and [h["step"] for h in res.history] == [2.0]
     with pytest.raises(ConfigError, match="seg_dice_weight must be ≥ 0"):
         train(load_config("small", FAST + ["train.seg_dice_weight=-1"]), data, tmp_path / "bad")
 
