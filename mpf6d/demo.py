@@ -36,7 +36,6 @@ class DemoSettings:
     objects_per_frame: str = "2-4"
     train_steps: int = 1000
     epochs: int = 100  # the step budget ends the run (about 7 epochs of batch 8)
-    lr: float = 1e-3
     config: str = "small"
 
 
@@ -115,7 +114,7 @@ def run_demo(s: DemoSettings) -> int:
     train_args = ["train", "--config", s.config, "--data", str(data), "--out", str(run_dir),
                   # validate on frames held out of the train split: the test split stays unseen
                   "--val-split", "heldout", "--seed", str(s.seed),
-                  "--set", f"train.max_steps={s.train_steps}", f"train.epochs={s.epochs}", f"train.lr={s.lr}"]
+                  "--set", f"train.max_steps={s.train_steps}", f"train.epochs={s.epochs}"]
     if (run_dir / "last.pt").is_file():
         train_args.append("--resume")
     timings["train"] = _run(_mpf6d(*train_args), f"2/4 train the '{s.config}' config jointly", log)
