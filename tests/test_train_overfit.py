@@ -18,7 +18,8 @@ from train_fast import FAST, one_thread  # noqa: F401 (fixture)
 
 def test_small_overfits_three_frames_below_one_centimetre(tmp_path, one_thread):
     data = write_bop(tmp_path / "ds", num_frames=3)
-    over = FAST + ["train.batch_size=3", "train.lr=2e-3", "train.epochs=1000", "train.val_every=10",
+    over = FAST + ["train.batch_size=3", "train.lr=2e-3", "train.pose_lr_scale=1", "train.epochs=1000",
+                   "train.val_every=10",
                    "train.log_every=20", "train.augment=false", "train.translation_noise=0", "train.refine=false",
             "train.warmup_epochs=1000",  # GT masks throughout (the switch is covered by test_train_loop)
             # DenseFusion's M and whole-frame segmentation: the proof is of the wiring, not of small's

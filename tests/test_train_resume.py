@@ -85,7 +85,7 @@ def test_a_run_written_before_a_config_field_existed_resumes_and_a_weights_only_
     last = tmp_path / "old" / "last.pt"
     ck = load_checkpoint(last)
     cfg = {**ck.config, "train": dict(ck.config["train"]), "model": dict(ck.config["model"])}
-    del cfg["train"]["pose_lr_scale"], cfg["model"]["translation_vote"]  # as an older mpf6d wrote it
+    del cfg["train"]["seg_dice_weight"], cfg["model"]["translation_vote"]  # as an older mpf6d wrote it
     save_checkpoint(last, model_state=ck.model_state, config=cfg, obj_ids=ck.obj_ids,
                     objects=list(ck.objects.values()), epoch=ck.epoch, step=ck.step, metrics=ck.metrics,
                     train_state=ck.train_state)

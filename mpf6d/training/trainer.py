@@ -446,7 +446,8 @@ class Trainer:
         if t.lr_schedule not in LR_SCHEDULES:
             raise ConfigError(f"train.lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got '{t.lr_schedule}'")
         if not t.seg_dice_weight >= 0:
-            raise ConfigError(f"train.seg_dice_weight must be ≥ 0 (0: cross-entropy alone), got {t.seg_dice_weight}")
+            raise ConfigError(f"train.seg_dice_weight must be ≥ 0 (0: cross-entropy alone), "
+                              f"got {t.seg_dice_weight}")
         if not t.pose_lr_scale > 0:
             raise ConfigError(f"train.pose_lr_scale must be > 0 (1: one rate for the whole network), got {t.pose_lr_scale}")
         if t.best_metric not in BEST_METRICS:
