@@ -45,7 +45,9 @@ model:
   refine_iters_train: 2
   refine_iters_eval: 4
   refiner_identity_init: false
-  icp_iters: 40  # depth refinement after the network (not the paper's; docs/api.md): the fresh demo run's predicted-mask ADD(-S) < 0.1 d on validation 16.8 -> 50.5 %
+  # depth refinement after the network (not the paper's; docs/api.md): on the demo's fresh 1,000-step
+  # run, same weights, validation ADD(-S) < 0.1 d from predicted masks 16.8 -> 50.5 %
+  icp_iters: 40
   icp_num_points: 512  # its observed points per object, drawn from the object's crop (0: the network's num_points)
 # Training (every knob: mpf6d/training/config.py, TrainConfig; docs/training.md). DenseFusion's schedule
 # (margins 16 mm → lr, w × 0.3; 13 mm → refiner; ±3 cm translation noise) with the CPU recipe of
@@ -56,7 +58,9 @@ train:
   epochs: 30
   batch_size: 8
   pose_max_instances: 16
-  lr: 2.0e-3          # the segmentation's rate; at the demo's budget (2 seeds) mIoU +0.04-0.05, not found 8.2 -> 6.1 % and 11.7 -> 5.1 %
+  # the segmentation's rate; at the demo's budget, 2 seeds: mIoU +0.035 / +0.050, not found 8.2 -> 6.1 %
+  # and 11.7 -> 5.1 % (docs/benchmarks.md, "Four levers at the demo's budget")
+  lr: 2.0e-3
   pose_lr_scale: 0.5  # the pose branch and refiner at 1e-3, as before (3x that raised the rotation's error)
   seg_background_weight: 0.1
   seg_crop_size: 256         # the segmentation trains on 2 crops of 256² a frame, 80 % on an object
