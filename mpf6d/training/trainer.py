@@ -1072,11 +1072,12 @@ class Trainer:
                     self._end_of_epoch_validation(epoch_end=False)
                 stop = ((t.max_steps is not None and self.step >= t.max_steps) or self._out_of_time()) \
                     and self.batch_in_epoch < spe
+                if stop and (not self.history or self.history[-1]["step"] != self.step):
+                    # the weights the budget ends on are validated (the learning curve's last point),
+                    # before last.pt is written so that its metrics and `best` state include it
+                    self._end_of_epoch_validation(epoch_end=False)
                 if stop or (self.step % t.ckpt_every == 0 and self.batch_in_epoch < spe):
                     self.last_path = self._save(LAST, with_state=True)
-                if stop and (not self.history or self.history[-1]["step"] != self.step):
-                    # the weights the budget ends on are validated: the learning curve's last point
-                    self._end_of_epoch_validation(epoch_end=False)
                 if stop:
                     why = f"max_steps={t.max_steps}" if not self._out_of_time() else f"max_minutes={t.max_minutes}"
                     self.logger.info(f"stopping at {why} (step {self.step}, epoch {self.epoch + 1}, "
