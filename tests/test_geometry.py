@@ -188,6 +188,23 @@ def test_icp_pulls_a_perturbed_pose_back_through_outliers_and_leaves_inactive_on
         icp_refine(obs, X.expand(3, -1, -1), R0, t0, 5, trim=0.0)
 
 
+def test_icp_nearest_model_points_k_d_tree_matches_cdist():
+    """The CPU's k-d trees find the very matches (and distances, metres) of the cdist other devices use."""
+    from mpf6d.geometry.icp import NearestModelPoints
+
+    g = torch.Generator().manual_seed(6)
+    X = torch.rand(3, 400, 3, generator=g, dtype=torch.float64) * 0.1
+    P = torch.rand(3, 150, 3, generator=g, dtype=torch.float64) * 0.12 - 0.01
+    nearest = NearestModelPoints(X)
+    assert nearest.trees is not None and len(nearest.trees) == 3
+    dist, idx = nearest(P)
+    ref_dist, ref_idx = torch.cdist(P, X).min(dim=2)
+    assert dist.dtype == P.dtype and idx.dtype == torch.int64 and dist.shape == idx.shape == (3, 150)
+    assert torch.equal(idx, ref_idx) and torch.allclose(dist, ref_dist, atol=1e-12)
+    nearest.trees = None  # the path of other devices
+    assert torch.equal(nearest(P)[1], ref_idx)
+
+
 def test_icp_leaves_a_pose_whose_cloud_cannot_determine_it():
     """A mask with one or two depth pixels gives a cloud of one point repeated, or of two: the rotation
     about them is free, so ICP keeps the pose instead of taking an arbitrary one."""

@@ -9,6 +9,7 @@ from mpf6d.models.crop import crop_objects, densefusion_boxes, square_boxes
 from mpf6d.models.mask_postprocess import (
     MaskPostprocess,
     connected_components,
+    connected_components_propagation,
     dilate_binary,
     mask_boxes,
     median_filter_binary,
@@ -170,6 +171,8 @@ def test_connected_components_match_scipy() -> None:
     g = torch.Generator().manual_seed(3)
     masks = torch.rand(4, 40, 50, generator=g) < 0.45
     labels = connected_components(masks)
+    # the torch propagation (other devices) gives the very labels of the CPU path
+    assert torch.equal(connected_components_propagation(masks), labels)
     for i in range(4):
         ref, n = ndimage.label(masks[i].numpy(), structure=np.ones((3, 3)))
         ours = labels[i].numpy()
@@ -177,3 +180,7 @@ def test_connected_components_match_scipy() -> None:
         # the same partition: a bijection between our labels and scipy's
         pairs = {(a, b) for a, b in zip(ours[ref > 0].tolist(), ref[ref > 0].tolist())}
         assert len(pairs) == n == len({a for a, _ in pairs})
+        # a component's label is the flat index + 1 of its last pixel, inside its own mask's range
+        flat = np.arange(1, 40 * 50 + 1).reshape(40, 50) + i * 40 * 50
+        for a, b in pairs:
+            assert a == flat[ref == b].max()

@@ -1,14 +1,18 @@
 """Predicted-mask post-processing (MaskedFusion): median 3×3, dilation 5×5, largest component, box.
 
-All in torch and batched over masks; no OpenCV, no Python loop over objects. It runs on the grid of the
-segmentation (full resolution when ``seg_input_downsample = 1``, as in the paper).
+Batched over masks, no Python loop over objects. It runs on the grid of the segmentation (full
+resolution when ``seg_input_downsample = 1``, as in the paper). Filters are torch pooling; the
+connected components are SciPy's labelling on the CPU (one call for the batch) and a torch label
+propagation on other devices, with the same labels.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
+from scipy import ndimage
 from torch import Tensor, nn
 
 
@@ -51,12 +55,37 @@ def dilate_binary(masks: Tensor, kernel: int) -> Tensor:
     return F.max_pool2d(masks[:, None].float(), kernel, 1, kernel // 2)[:, 0] > 0.5
 
 
+#: 8-connectivity within each mask of a batch ``(M, h, w)``, none across masks
+_BATCHED_8_CONNECTIVITY = np.zeros((3, 3, 3), dtype=bool)
+_BATCHED_8_CONNECTIVITY[1] = True
+
+
 def connected_components(masks: Tensor) -> Tensor:
     """8-connected component labels ``(M, h, w)`` int64 of binary masks ``(M, h, w)``; 0 = background.
 
+    A component's label is the flat index + 1 (over the whole batch) of its last pixel, so labels are
+    unique across the batch and those of mask m lie in ``[m·h·w + 1, (m + 1)·h·w]``. On the CPU SciPy's
+    ``ndimage.label`` finds the components (~100× faster than the propagation at the validation's
+    batch sizes); elsewhere :func:`connected_components_propagation`. Both give the same labels.
+    """
+    if masks.device.type != "cpu":
+        return connected_components_propagation(masks)
+    M, h, w = masks.shape
+    comp, n = ndimage.label(masks.numpy(), structure=_BATCHED_8_CONNECTIVITY)
+    comp = torch.from_numpy(comp.astype(np.int64, copy=False)).reshape(-1)
+    flat = torch.arange(1, M * h * w + 1, dtype=torch.int64)
+    last = torch.zeros(n + 1, dtype=torch.int64).scatter_reduce_(0, comp, flat, "amax", include_self=True)
+    last[0] = 0
+    return last[comp].view(M, h, w)
+
+
+def connected_components_propagation(masks: Tensor) -> Tensor:
+    """:func:`connected_components` in torch alone, on any device.
+
     Label propagation by 3×3 max-pooling with pointer jumping (a label is the flat index + 1 of a
     member pixel, so a pixel can adopt the label of the pixel its label names), iterated to the fixed
-    point; labels are unique across the batch. Converges in a few dozen iterations for compact blobs.
+    point, where every pixel holds its component's largest index. Converges in a few dozen iterations
+    for compact blobs.
     """
     M, h, w = masks.shape
     n = M * h * w
