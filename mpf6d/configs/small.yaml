@@ -51,17 +51,18 @@ model:
   icp_num_points: 512  # its observed points per object, drawn from the object's crop (0: the network's num_points)
 # Training (every knob: mpf6d/training/config.py, TrainConfig; docs/training.md). DenseFusion's schedule
 # (margins 16 mm → lr, w × 0.3; 13 mm → refiner; ±3 cm translation noise) with the CPU recipe of
-# docs/training.md: lr 2e-3 for the segmentation and 1e-3 for the pose branch, 8 frames a step (the
+# docs/training.md: lr 3e-3 for the segmentation and 1e-3 for the pose branch, 8 frames a step (the
 # segmentation on 2 object-centred crops of each) and at most 16 instances for the pose branch,
 # background weight 0.1, continuous symmetries discretized, 200 model points in the loss.
 train:
   epochs: 30
   batch_size: 8
   pose_max_instances: 16
-  # the segmentation's rate; at the demo's budget, 2 seeds: mIoU +0.035 / +0.050, not found 8.2 -> 6.1 %
-  # and 11.7 -> 5.1 % (docs/benchmarks.md, "Four levers at the demo's budget")
-  lr: 2.0e-3
-  pose_lr_scale: 0.5  # the pose branch and refiner at 1e-3, as before (3x that raised the rotation's error)
+  # the segmentation's rate; at the demo's budget (1,000 steps), 2 seeds each: 1e-3 -> 2e-3 -> 3e-3 gave
+  # mIoU 0.529 -> 0.579 -> 0.614 and 0.509 -> 0.544 -> 0.602; 5e-3 (seed 1) 0.583 (docs/benchmarks.md,
+  # "The segmentation's rate, per step")
+  lr: 3.0e-3
+  pose_lr_scale: 0.333333  # the pose branch and refiner at 1e-3, as before (3e-3 raised the rotation's error)
   seg_background_weight: 0.1
   seg_crop_size: 256         # the segmentation trains on 2 crops of 256² a frame, 80 % on an object
   seg_crops_per_frame: 2
