@@ -98,6 +98,34 @@ def test_pose_lr_scale_gives_the_pose_branch_its_own_rate(tmp_path):
     assert [g["lr_scale"] for g in groups] == [1.0, 4.0]
 
 
+@pytest.mark.parametrize("crops", [True, False])
+def test_segmentation_updates_per_step_step_the_segmentation_alone(tmp_path, crops):
+    """train.seg_updates_per_step = 2: the segmentation takes two Adam steps per training step (one alone
+    on half its images, one with the pose branch on the rest); the pose branch, which shares no weights
+    with it and sees GT masks, trains exactly as with one update (the same random draws)."""
+    from mpf6d.checkpoint import load_checkpoint
+
+    data = write_bop(tmp_path / "ds", num_frames=8)
+    base = FAST + ["train.epochs=1", "train.val_holdout=0.25", "train.pose_lr_scale=0.5", "train.warmup_epochs=10",
+                   "train.seg_crop_size=64" if crops else "train.seg_crop_size=null"]
+    runs = {}
+    for k in (1, 2):
+        train(load_config("small", base + [f"train.seg_updates_per_step={k}"]), data, tmp_path / f"k{k}",
+              val_split="heldout")
+        runs[k] = load_checkpoint(tmp_path / f"k{k}" / "last.pt")
+    assert runs[2].step == runs[1].step == 3  # 6 training frames, 2 a step
+    state, groups = runs[2].train_state["optimizer"]["state"], runs[2].train_state["optimizer"]["param_groups"]
+    assert {int(state[i]["step"]) for i in groups[0]["params"]} == {6}  # the segmentation: 2 a step
+    # the pose branch: 1 a step (the refiner, not started, has no state)
+    assert {int(state[i]["step"]) for i in groups[1]["params"] if i in state} == {3}
+    seg = [n for n in runs[1].model_state if n.startswith("segmentation.")]
+    pose = [n for n in runs[1].model_state if not n.startswith("segmentation.") and
+            runs[1].model_state[n].is_floating_point()]
+    assert seg and pose
+    assert all(torch.equal(runs[1].model_state[n], runs[2].model_state[n]) for n in pose)
+    assert not all(torch.equal(runs[1].model_state[n], runs[2].model_state[n]) for n in seg)
+
+
 def test_step_validations_both_mask_sources_segmentation_only_and_time_budget(tmp_path):
     data = write_bop(tmp_path / "ds", num_frames=8)
     # segmentation only (pose_max_instances=0), validation every 2 steps, 3 steps per epoch
@@ -138,6 +166,9 @@ def test_unknown_schedule_is_an_error(tmp_path):
     cfg = load_config("small", FAST + ["train.lr_schedule=step"])
     with pytest.raises(ConfigError, match="lr_schedule must be one of constant, poly, cosine"):
         train(cfg, data, tmp_path / "run")
+    cfg = load_config("small", FAST + ["train.seg_updates_per_step=0"])
+    with pytest.raises(ConfigError, match="seg_updates_per_step must be ≥ 1"):
+        train(cfg, data, tmp_path / "run2")
 
 
 def test_frame_cache_gives_the_same_samples_and_is_not_mutated_by_augmentation(tmp_path):

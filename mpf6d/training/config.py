@@ -83,6 +83,11 @@ class TrainConfig:
     seg_crops_per_frame: int = 2
     seg_crop_object_prob: float = 0.8
     """Share of the crops centred on an annotated instance (the others anywhere in the frame)."""
+    seg_updates_per_step: int = 1
+    """Optimiser steps the segmentation takes per training step (1: one, with the pose branch, the paper).
+    With k > 1 a step's segmentation images (its crops, or its frames without ``seg_crop_size``) are split
+    into k parts: the segmentation alone takes a step on each of the first k − 1 and trains with the pose
+    branch on the last. The same images and compute: k× the updates, each on 1/k of the batch."""
     seg_background_weight: float = 1.0
     """Weight of the background class in the segmentation cross-entropy (objects: 1). Objects cover a few
     per cent of a LineMOD frame; a lower weight stops the all-background plateau of a network trained

@@ -70,6 +70,15 @@ def all_reduce_sum(t: torch.Tensor, ctx: DistContext) -> torch.Tensor:
     return t
 
 
+def all_min(value: int, ctx: DistContext) -> int:
+    """The smallest of ``value`` over ranks (so that all ranks take the same number of steps)."""
+    if not ctx.distributed:
+        return value
+    t = torch.tensor([value], dtype=torch.int64, device=ctx.device)
+    dist.all_reduce(t, op=dist.ReduceOp.MIN)
+    return int(t.item())
+
+
 def all_true(flag: bool, ctx: DistContext) -> bool:
     """True when ``flag`` is True on every rank (so that all ranks take the same branch)."""
     if not ctx.distributed:

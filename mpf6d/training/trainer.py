@@ -42,6 +42,7 @@ from mpf6d.errors import ConfigError, DataError, Mpf6dError
 from mpf6d.geometry.icp import class_point_table, icp_refine
 from mpf6d.training.distributed import (
     DistContext,
+    all_min,
     all_reduce_sum,
     all_true,
     barrier,
@@ -450,6 +451,9 @@ class Trainer:
                               f"got {t.seg_dice_weight}")
         if not t.pose_lr_scale > 0:
             raise ConfigError(f"train.pose_lr_scale must be > 0 (1: one rate for the whole network), got {t.pose_lr_scale}")
+        if t.seg_updates_per_step < 1:
+            raise ConfigError(f"train.seg_updates_per_step must be ≥ 1 (1: the segmentation steps with the pose "
+                              f"branch only), got {t.seg_updates_per_step}")
         if t.best_metric not in BEST_METRICS:
             raise ConfigError(f"train.best_metric must be one of {', '.join(BEST_METRICS)}, got '{t.best_metric}'")
         if not 0.0 <= t.pose_min_mask_iou <= 1.0:
@@ -653,6 +657,11 @@ class Trainer:
                                 f"{t.refine_margin * 1000:.1f} mm")
 
     # -- one forward
+    def _autocast(self) -> torch.autocast:
+        """bfloat16 autocast where ``train.amp`` asks for it and the device is CUDA; a no-op otherwise."""
+        amp = self.tcfg.amp and self.device.type == "cuda"
+        return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=amp)
+
     def _forward(self, model: nn.Module, batch, gen: torch.Generator, noise: torch.Tensor | None,
                  seg_rgb: torch.Tensor | None = None):
         kwargs = {"inst_mask": batch.inst_mask if self.warmup.use_gt_masks else None,
@@ -661,8 +670,7 @@ class Trainer:
             kwargs["cloud_shift"] = noise
         if seg_rgb is not None:
             kwargs["seg_rgb"] = seg_rgb
-        amp = self.tcfg.amp and self.device.type == "cuda"
-        with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=amp):
+        with self._autocast():
             return model(batch.rgb, batch.depth, batch.K, batch.inst_frame, batch.inst_class, **kwargs)
 
     def _losses(self, out, batch, gen: torch.Generator | None, noise: torch.Tensor | None,
@@ -1092,14 +1100,15 @@ class Trainer:
         t = self.tcfg
         k = max(1, min(t.grad_accumulation, batch.batch_size))
         chunks = split_frames(batch, k)
-        self.optimizer.zero_grad(set_to_none=True)
-        total: dict[str, torch.Tensor] = {}
         full_chunks = chunks
         if t.pose_max_instances is not None:
             per_chunk = math.ceil(t.pose_max_instances / len(chunks))
             chunks = [keep_first_instances(ch, per_chunk) for ch in chunks]
+        # each chunk's random draws, in this order from its own generator: translation noise, segmentation
+        # crops, then the forward's point sampling. Chunk c of rank r is global chunk r·k + c: K ranks ×
+        # k chunks sample exactly like 1 rank × K·k
+        plans: list[list] = []
         for c, chunk in enumerate(chunks):
-            # chunk c of rank r is global chunk r·k + c: K ranks × k chunks sample exactly like 1 rank × K·k
             gen = self._generator(self.step, self.ctx.rank * k + c)
             noise = self._noise(chunk.num_instances, gen)
             seg_rgb = seg_label = None
@@ -1110,6 +1119,12 @@ class Trainer:
                 seg_rgb, seg_label = segmentation_crops(full.rgb, full.label, full.inst_frame, full.inst_mask,
                                                         t.seg_crop_size, t.seg_crops_per_frame,
                                                         t.seg_crop_object_prob, gen)
+            plans.append([gen, noise, seg_rgb, seg_label])
+        if t.seg_updates_per_step > 1 and not self._estimator_frozen():
+            self._segmentation_updates(plans, full_chunks)
+        self.optimizer.zero_grad(set_to_none=True)
+        total: dict[str, torch.Tensor] = {}
+        for c, (chunk, (gen, noise, seg_rgb, seg_label)) in enumerate(zip(chunks, plans)):
             sync = c == len(chunks) - 1 or not self.ctx.distributed
             with contextlib.nullcontext() if sync else self.model.no_sync():
                 out = self._forward(self.model, chunk, gen, noise, seg_rgb)
@@ -1128,6 +1143,44 @@ class Trainer:
         self.optimizer.step()
         total["grad_norm"] = torch.tensor(grad_norm)
         return total
+
+    def _segmentation_updates(self, plans: list[list], full_chunks: list[FrameBatch]) -> None:
+        """The first k − 1 of the segmentation's ``seg_updates_per_step`` = k optimiser steps of this
+        training step, the segmentation alone: each chunk's segmentation images (its crops, or its frames)
+        are split into k parts, step i trains on part i of every chunk, and the last part is left in
+        ``plans`` for the joint step. Only the segmentation has gradients, so Adam moves only its weights
+        (under DDP they are averaged over ranks by hand: the segmentation runs outside the DDP wrapper)."""
+        t = self.tcfg
+        images = [(p[2], p[3]) if p[2] is not None else (f.rgb, f.label) for p, f in zip(plans, full_chunks)]
+        n = all_min(min([t.seg_updates_per_step] + [len(rgb) for rgb, _ in images]), self.ctx)
+        if n < 2:
+            return
+        parts = [list(zip(torch.tensor_split(rgb, n), torch.tensor_split(label, n))) for rgb, label in images]
+        for plan, chunk_parts in zip(plans, parts):
+            plan[2], plan[3] = chunk_parts[-1]
+        seg_params = [p for p in self.module.segmentation.parameters() if p.requires_grad]
+        max_norm = t.grad_clip_norm if t.grad_clip_norm is not None else math.inf
+        for i in range(n - 1):
+            self.optimizer.zero_grad(set_to_none=True)
+            loss_sum = 0.0
+            for chunk_parts in parts:
+                rgb, label = chunk_parts[i]
+                with self._autocast():
+                    logits = self.module.segment(rgb)
+                loss = t.seg_loss_weight * segmentation_loss(logits.float(), label, t.seg_loss_full_resolution,
+                                                             t.seg_background_weight, t.seg_dice_weight)
+                (loss / len(parts)).backward()
+                loss_sum += float(loss.detach())
+            grads = [p for p in seg_params if p.grad is not None]
+            if self.ctx.distributed:
+                for p in grads:
+                    all_reduce_sum(p.grad, self.ctx).div_(self.ctx.world_size)
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(grads, max_norm)) if grads else 0.0
+            if not all_true(math.isfinite(loss_sum) and math.isfinite(grad_norm), self.ctx):
+                self.logger.close()
+                raise self._diverged({"seg_loss": torch.tensor(loss_sum / len(parts))}, grad_norm)
+            self._apply_lr()
+            self.optimizer.step()
 
     def _log_train(self, acc: dict[str, float], n: int, window: dict) -> None:
         keys = sorted(acc)
