@@ -5,8 +5,9 @@ points and targets, a detached head), the error would not go below the object's 
 is `small` shrunk by FAST (a tiny width/depth on 96 × 128 frames) to fit the 3-minute budget of 2
 cores; the learning rate is raised and the data kept fixed (no augmentation, no translation noise, no
 refiner, ground-truth masks throughout) as an overfitting run should be. The criterion is the trainer's
-own validation on the same frames (ADD over the model points, most confident hypothesis); ~150 steps
-reach it here.
+own validation on the same frames (ADD over the model points, most confident hypothesis). Where it is
+reached depends on the CPU's float kernels: ~150 steps on the machines of earlier sessions, 310 on an
+AMD EPYC (a plateau at 12–15 mm from step 200 to 290, then 2 mm); the budget is 400 steps.
 """
 from __future__ import annotations
 
@@ -23,10 +24,10 @@ def test_small_overfits_three_frames_below_one_centimetre(tmp_path, one_thread):
                    "train.log_every=20", "train.augment=false", "train.translation_noise=0", "train.refine=false",
             "train.warmup_epochs=1000",  # GT masks throughout (the switch is covered by test_train_loop)
             # DenseFusion's M and whole-frame segmentation: the proof is of the wiring, not of small's
-            # CPU recipe (with M = 200 and crops it stood at 13–15 mm after 280 steps)
+            # CPU recipe (with M = 200 and crops it stood at 13–15 mm after 280 steps on an earlier CPU)
             "train.num_model_points=500", "train.seg_crop_size=null"]
     # train in slices of 20 steps (resuming, which is exact) and stop at the first success
-    for budget in range(100, 281, 20):
+    for budget in range(100, 401, 20):
         res = train(load_config("small", over + [f"train.max_steps={budget}"]), data, tmp_path / "run",
                     val_data=data, val_split="train", resume=budget > 100)
         if res.metrics["val/add_mean"] < 0.01:
