@@ -52,8 +52,8 @@ model:
 # Training (every knob: mpf6d/training/config.py, TrainConfig; docs/training.md). DenseFusion's schedule
 # (margins 16 mm → lr, w × 0.3; 13 mm → refiner; ±3 cm translation noise) with the CPU recipe of
 # docs/training.md: lr 3e-3 for the segmentation and 1e-3 for the pose branch, 8 frames a step (the
-# segmentation on 2 object-centred crops of each) and at most 16 instances for the pose branch,
-# background weight 0.1, continuous symmetries discretized, 200 model points in the loss.
+# segmentation on 2 object-centred crops of each, in two updates) and at most 16 instances for the pose
+# branch, background weight 0.1, continuous symmetries discretized, 200 model points in the loss.
 train:
   epochs: 30
   batch_size: 8
@@ -66,6 +66,10 @@ train:
   seg_background_weight: 0.1
   seg_crop_size: 256         # the segmentation trains on 2 crops of 256² a frame, 80 % on an object
   seg_crops_per_frame: 2
+  # two segmentation updates a step (8 crops each, the same images): at 1,000 steps, two seeds, mIoU
+  # 0.561 -> 0.572 and 0.602 -> 0.651, found +4 / +6 points, ahead at epochs 2-6 in both runs
+  # (docs/benchmarks.md, "The segmentation's updates")
+  seg_updates_per_step: 2
   symmetric_loss: discretized
   w: 0.015
   num_model_points: 200
