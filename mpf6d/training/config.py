@@ -87,7 +87,8 @@ class TrainConfig:
     """Optimiser steps the segmentation takes per training step (1: one, with the pose branch, the paper).
     With k > 1 a step's segmentation images (its crops, or its frames without ``seg_crop_size``) are split
     into k parts: the segmentation alone takes a step on each of the first k − 1 and trains with the pose
-    branch on the last. The same images and compute: k× the updates, each on 1/k of the batch."""
+    branch on the last. The same images and compute: k× the updates, each on 1/k of the batch (without
+    crops, once masks are predicted the frames are segmented once more, without gradient, for the masks)."""
     seg_background_weight: float = 1.0
     """Weight of the background class in the segmentation cross-entropy (objects: 1). Objects cover a few
     per cent of a LineMOD frame; a lower weight stops the all-background plateau of a network trained
