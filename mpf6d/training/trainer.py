@@ -673,6 +673,12 @@ class Trainer:
         with self._autocast():
             return model(batch.rgb, batch.depth, batch.K, batch.inst_frame, batch.inst_class, **kwargs)
 
+    def _segmentation_loss(self, seg_logits: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
+        """The training's segmentation loss (cross-entropy with the background weight, + Dice if set)."""
+        t = self.tcfg
+        return segmentation_loss(seg_logits.float(), label, t.seg_loss_full_resolution, t.seg_background_weight,
+                                 t.seg_dice_weight)
+
     def _losses(self, out, batch, gen: torch.Generator | None, noise: torch.Tensor | None,
                 seg_label: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         t = self.tcfg
@@ -680,8 +686,7 @@ class Trainer:
         target_t = batch.inst_t if noise is None else batch.inst_t + noise
         x = self.table.sample_points(cls, t.num_model_points, gen if t.resample_model_points else None)
         mode, syms = self.table.mode[cls], self.table.symmetries[cls]
-        seg = segmentation_loss(out.seg_logits.float(), batch.label if seg_label is None else seg_label,
-                                t.seg_loss_full_resolution, t.seg_background_weight, t.seg_dice_weight)
+        seg = self._segmentation_loss(out.seg_logits, batch.label if seg_label is None else seg_label)
         valid = out.valid
         if t.pose_min_mask_iou > 0 and not self.warmup.use_gt_masks:
             iou = instance_mask_iou(out.masks, out.mask_stride, batch.inst_mask.bool())
@@ -1132,17 +1137,24 @@ class Trainer:
                 (losses["loss"] / len(chunks)).backward()
             for name, v in losses.items():
                 total[name] = total.get(name, 0.0) + v.detach() / len(chunks)
-        params = [p for p in self.module.parameters() if p.grad is not None]
-        max_norm = t.grad_clip_norm if t.grad_clip_norm is not None else math.inf
-        grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm)) if params else 0.0
-        finite = math.isfinite(float(total["loss"])) and math.isfinite(grad_norm)
-        if not all_true(finite, self.ctx):
-            self.logger.close()
-            raise self._diverged(total, grad_norm)
-        self._apply_lr()
-        self.optimizer.step()
+        grad_norm = self._optimizer_step([p for p in self.module.parameters() if p.grad is not None],
+                                         float(total["loss"]), total)
         total["grad_norm"] = torch.tensor(grad_norm)
         return total
+
+    def _optimizer_step(self, params: list[nn.Parameter], loss: float, losses: dict[str, torch.Tensor]) -> float:
+        """Clip ``params``' gradients (``train.grad_clip_norm``), stop the run on every rank if ``loss`` or
+        the gradient is not finite (``losses`` go in the message), else apply the lr and take the optimiser
+        step. Returns the gradient norm before clipping."""
+        t = self.tcfg
+        max_norm = t.grad_clip_norm if t.grad_clip_norm is not None else math.inf
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(params, max_norm)) if params else 0.0
+        if not all_true(math.isfinite(loss) and math.isfinite(grad_norm), self.ctx):
+            self.logger.close()
+            raise self._diverged(losses, grad_norm)
+        self._apply_lr()
+        self.optimizer.step()
+        return grad_norm
 
     def _segmentation_updates(self, plans: list[list], full_chunks: list[FrameBatch]) -> None:
         """The first k − 1 of the segmentation's ``seg_updates_per_step`` = k optimiser steps of this
@@ -1159,28 +1171,21 @@ class Trainer:
         for plan, chunk_parts in zip(plans, parts):
             plan[2], plan[3] = chunk_parts[-1]
         seg_params = [p for p in self.module.segmentation.parameters() if p.requires_grad]
-        max_norm = t.grad_clip_norm if t.grad_clip_norm is not None else math.inf
         for i in range(n - 1):
             self.optimizer.zero_grad(set_to_none=True)
-            loss_sum = 0.0
+            loss = 0.0
             for chunk_parts in parts:
                 rgb, label = chunk_parts[i]
                 with self._autocast():
                     logits = self.module.segment(rgb)
-                loss = t.seg_loss_weight * segmentation_loss(logits.float(), label, t.seg_loss_full_resolution,
-                                                             t.seg_background_weight, t.seg_dice_weight)
-                (loss / len(parts)).backward()
-                loss_sum += float(loss.detach())
+                chunk_loss = t.seg_loss_weight * self._segmentation_loss(logits, label) / len(parts)
+                chunk_loss.backward()
+                loss += float(chunk_loss.detach())
             grads = [p for p in seg_params if p.grad is not None]
             if self.ctx.distributed:
                 for p in grads:
                     all_reduce_sum(p.grad, self.ctx).div_(self.ctx.world_size)
-            grad_norm = float(torch.nn.utils.clip_grad_norm_(grads, max_norm)) if grads else 0.0
-            if not all_true(math.isfinite(loss_sum) and math.isfinite(grad_norm), self.ctx):
-                self.logger.close()
-                raise self._diverged({"seg_loss": torch.tensor(loss_sum / len(parts))}, grad_norm)
-            self._apply_lr()
-            self.optimizer.step()
+            self._optimizer_step(grads, loss, {"seg_loss": torch.tensor(loss)})
 
     def _log_train(self, acc: dict[str, float], n: int, window: dict) -> None:
         keys = sorted(acc)
