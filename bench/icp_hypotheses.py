@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     n_total = 0
     with tempfile.TemporaryDirectory(prefix="mpf6d-icp-starts-") as tmp:
         trainer = Trainer(plan_run(cfg, args.data, os.path.join(tmp, "run"), val_split="heldout"), DistContext())
-        trainer.module.load_state_dict(ckpt.model_state)
+        trainer.load_weights(ckpt.model_state)
         model = trainer.module.eval()
         table = class_point_table([i.points for i in trainer.object_infos])[0].to(trainer.device)
         refine = m.refine_iters_eval if refiner_trained(ckpt) else 0  # as inference runs it

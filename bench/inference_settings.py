@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
                                            val_source=f"{len(chosen)} training frames, evenly spaced",
                                            sources={**plan.sources, "val_indices": chosen})
             trainer = Trainer(plan, DistContext())
-            trainer.module.load_state_dict(ckpt.model_state)
+            trainer.load_weights(ckpt.model_state)
             # the refiner as inference runs it: model.refine_iters_eval iterations once it was trained
             m = trainer.validate(cfg.model.refine_iters_eval if refiner_trained(ckpt) else 0)
         cells = " | ".join(f"{m[k] * scale:{fmt}}" if k in m else "–" for k, _, scale, fmt in COLUMNS)

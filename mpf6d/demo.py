@@ -101,6 +101,26 @@ def _last_validation(run_dir: Path) -> str:
     return f"; its last validation: mIoU {p.get('miou', 0):.3f}{lost}"
 
 
+def _throughput(run_dir: Path) -> str:
+    """The training's throughput and where a step's time went (the trainer's ``perf/*`` scalars, means
+    over the run's logged windows), as a markdown section."""
+    from mpf6d.training.run_log import read_metrics
+    from mpf6d.training.trainer import STEP_PHASES
+
+    rows: dict[str, list[float]] = {}
+    for r in read_metrics(run_dir):
+        if r["name"].startswith("perf/"):
+            rows.setdefault(r["name"][5:], []).append(float(r["value"]))
+    if "instances_per_s" not in rows:
+        return ""
+    mean = {k: sum(v) / len(v) for k, v in rows.items()}
+    phases = [(k, mean[f"phase_{k}_s"]) for k in STEP_PHASES if mean.get(f"phase_{k}_s", 0) > 0]
+    return ("\n## Training throughput (this machine)\n\n"
+            f"{mean['instances_per_s']:.1f} instances/s, {mean.get('samples_per_s', float('nan')):.2f} frames/s "
+            f"(means over the run's logged windows). A step's time: "
+            + ", ".join(f"{k} {v * 1000:.0f} ms" for k, v in phases) + ".\n")
+
+
 def run_demo(s: DemoSettings) -> int:
     out = s.out
     out.mkdir(parents=True, exist_ok=True)
@@ -114,7 +134,11 @@ def run_demo(s: DemoSettings) -> int:
     train_args = ["train", "--config", s.config, "--data", str(data), "--out", str(run_dir),
                   # validate on frames held out of the train split: the test split stays unseen
                   "--val-split", "heldout", "--seed", str(s.seed),
-                  "--set", f"train.max_steps={s.train_steps}", f"train.epochs={s.epochs}"]
+                  "--set", f"train.max_steps={s.train_steps}", f"train.epochs={s.epochs}",
+                  # the demo's ~1,200 frames fit in memory (~3.5 GB decoded): later epochs skip the PNG
+                  # decoding, whose worker competed with the step for the 2 cores (0.89 -> 0.73 s a step,
+                  # docs/benchmarks.md "Training throughput"); the same samples, so the same training
+                  "train.cache_frames=true"]
     if (run_dir / "last.pt").is_file():
         train_args.append("--resume")
     timings["train"] = _run(_mpf6d(*train_args), f"2/4 train the '{s.config}' config jointly", log)
@@ -138,6 +162,7 @@ def run_demo(s: DemoSettings) -> int:
     curve_md = _learning_curve(run_dir, out, s.config)
     with open(report, "a") as f:
         f.write(curve_md)
+        f.write(_throughput(run_dir))
         f.write("\n## Demo timings (this machine)\n\n| step | seconds |\n|---|---|\n")
         for k, v in timings.items():
             f.write(f"| {k} | {v:.1f} |\n")

@@ -28,3 +28,18 @@ def test_learning_curve_table_and_summary_carry_the_icp_figure_and_the_last_vali
     assert _last_validation(plain) == "; its last validation: mIoU 0.300"
     _metrics(tmp_path / "none", [(10, "train/loss", 1.0)])
     assert _last_validation(tmp_path / "none") == "" and _learning_curve(tmp_path / "none", tmp_path, "x") == ""
+
+
+def test_throughput_section_gives_the_means_of_the_logged_windows_and_the_step_s_phases(tmp_path):
+    from mpf6d.demo import _throughput
+
+    run = tmp_path / "train"
+    _metrics(run, [(10, "perf/instances_per_s", 20.0), (10, "perf/samples_per_s", 7.0), (10, "perf/phase_forward_s", 0.4),
+                   (10, "perf/phase_backward_s", 0.5), (10, "perf/phase_ema_s", 0.0),
+                   (20, "perf/instances_per_s", 30.0), (20, "perf/samples_per_s", 9.0), (20, "perf/phase_forward_s", 0.2),
+                   (20, "perf/phase_backward_s", 0.7), (20, "perf/phase_ema_s", 0.0)])
+    md = _throughput(run)
+    assert "25.0 instances/s, 8.00 frames/s" in md and "forward 300 ms, backward 600 ms." in md
+    assert "ema" not in md  # phases that took no time are left out
+    _metrics(tmp_path / "none", [(10, "train/loss", 1.0)])
+    assert _throughput(tmp_path / "none") == ""

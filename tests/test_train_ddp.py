@@ -29,7 +29,8 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 STEPS = 3
 OVER = FAST + ["model.norm=batch", "model.seg_dropout=0.0", "train.epochs=20", "train.val_every=20",
-               f"train.max_steps={STEPS}", "train.augment=true", "train.translation_noise=0.03"]
+               f"train.max_steps={STEPS}", "train.augment=true", "train.translation_noise=0.03",
+               "train.ema_decay=0.5"]  # the weights' average: each rank keeps its own, the same on every rank
 
 
 def _free_port() -> int:
@@ -46,6 +47,8 @@ def _run(data, out, overrides, result_path) -> None:
         trainer = Trainer(plan, ctx)
         trainer.run()
         torch.save({n: p.detach().clone() for n, p in trainer.module.named_parameters()}, result_path)
+        torch.save({n: p.detach().clone() for n, p in trainer.eval_module.named_parameters()},
+                   str(result_path) + ".ema")
     finally:
         teardown_distributed(ctx)
 
@@ -87,3 +90,7 @@ def test_two_gloo_ranks_match_one_process_with_the_doubled_batch(data, tmp_path)
     print(f"relative update difference: DDP vs doubled batch {same:.2e}, other batch {other:.2e}")
     assert same < 1e-3, f"DDP update differs from the doubled batch by {same:.2e} (relative)"
     assert other > 100 * same  # the check can tell batches apart
+    ema = {k: torch.load(str(tmp_path / f"{k}.pt") + ".ema") for k in ("rank0", "rank1", "one", "half")}
+    assert all(torch.equal(ema["rank0"][n], ema["rank1"][n]) for n in ema["rank0"])
+    assert rel_diff(ema["rank0"], ema["one"]) < 1e-3 < rel_diff(ema["half"], ema["one"])
+    assert rel_diff(ema["one"], one) > 1e-3  # the average is not the trained weights

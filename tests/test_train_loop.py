@@ -58,7 +58,7 @@ def test_validation_runs_the_refiner_as_asked_and_the_settings_bench_as_inferenc
     ck = load_checkpoint(tmp_path / "run" / "last.pt")
     assert ck.train_state["refining"]
     trainer = Trainer(plan_run(cfg, data, tmp_path / "v", val_split="heldout"), DistContext())
-    trainer.module.load_state_dict(ck.model_state)
+    trainer.load_weights(ck.model_state)
     assert not trainer.refining
     plain, refined = trainer.validate(), trainer.validate(refine_iters=2)
     assert plain["val/refined"] == 0.0 and refined["val/refined"] == 1.0
@@ -212,7 +212,7 @@ def test_validation_reports_the_poses_after_the_depth_refinement_beside_the_netw
         cfg = load_config("small", FAST + [f"model.icp_iters={iters}", "model.icp_max_distance=[1.0,0.5]",
                                            f"model.icp_num_points={points}"])
         trainer = Trainer(plan_run(cfg, data, tmp_path / f"v{iters}_{points}", val_split="heldout"), DistContext())
-        heads = trainer.module.pose_net.heads
+        heads = trainer.eval_module.pose_net.heads  # the network validate() scores
         with torch.no_grad():  # poses ICP can start from: the cloud's median, no rotation (random ones are
             for head, bias in ((heads.rotation, (1.0, 0.0, 0.0, 0.0)), (heads.translation, (0.0, 0.0, 0.0))):
                 head[-1].weight.zero_()  # so far off that every point meets the same model point)

@@ -25,7 +25,8 @@ def test_small_overfits_three_frames_below_one_centimetre(tmp_path, one_thread):
             "train.warmup_epochs=1000",  # GT masks throughout (the switch is covered by test_train_loop)
             # DenseFusion's M and whole-frame segmentation: the proof is of the wiring, not of small's
             # CPU recipe (with M = 200 and crops it stood at 13–15 mm after 280 steps on an earlier CPU)
-            "train.num_model_points=500", "train.seg_crop_size=null", "train.seg_updates_per_step=1"]
+            "train.num_model_points=500", "train.seg_crop_size=null", "train.seg_updates_per_step=1",
+            "train.ema_decay=null"]  # the trained weights themselves are validated
     # train in slices of 20 steps (resuming, which is exact) and stop at the first success
     for budget in range(100, 401, 20):
         res = train(load_config("small", over + [f"train.max_steps={budget}"]), data, tmp_path / "run",

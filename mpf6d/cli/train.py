@@ -77,7 +77,11 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(f"stopped after {result.step} steps (epoch {result.epochs_done + 1} not finished)")
     if result.perf:
-        print(f"throughput {result.perf['samples_per_s']:.2f} samples/s, waiting for data "
-              f"{result.perf['data_wait_frac'] * 100:.1f}% of step time")
+        from mpf6d.training.trainer import STEP_PHASES
+
+        p = result.perf
+        print(f"throughput {p['samples_per_s']:.2f} frames/s, {p['instances_per_s']:.1f} instances/s, "
+              f"waiting for data {p['data_wait_frac'] * 100:.1f}% of step time; a step {p['step_time_s']:.3f} s: "
+              + ", ".join(f"{k} {p[f'phase_{k}_s'] * 1000:.0f} ms" for k in STEP_PHASES if p[f"phase_{k}_s"] > 0))
     print(f"run folder: {result.run_dir} (last: {result.last}, best: {result.best})")
     return 0

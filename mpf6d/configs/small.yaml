@@ -53,7 +53,8 @@ model:
 # (margins 16 mm → lr, w × 0.3; 13 mm → refiner; ±3 cm translation noise) with the CPU recipe of
 # docs/training.md: lr 3e-3 for the segmentation and 1e-3 for the pose branch, 8 frames a step (the
 # segmentation on 2 object-centred crops of each, in two updates) and at most 16 instances for the pose
-# branch, background weight 0.1, continuous symmetries discretized, 200 model points in the loss.
+# branch, background weight 0.1, continuous symmetries discretized, 200 model points in the loss, and the
+# weights' moving average validated and saved.
 train:
   epochs: 30
   batch_size: 8
@@ -70,6 +71,10 @@ train:
   # 0.561 -> 0.572 and 0.602 -> 0.651, found +4 / +6 points, ahead at epochs 2-6 in both runs
   # (docs/benchmarks.md, "The segmentation's updates")
   seg_updates_per_step: 2
+  # validate, keep and ship the weights' moving average (torchvision's --model-ema): at 1,000 steps, two
+  # seeds, mIoU 0.572 -> 0.654 and 0.651 -> 0.665, predicted masks + ICP 56.6 -> 68.4 % and 58.2 -> 63.3 %,
+  # ahead at every validation of both runs (docs/benchmarks.md, "The weights' average")
+  ema_decay: 0.99
   symmetric_loss: discretized
   w: 0.015
   num_model_points: 200

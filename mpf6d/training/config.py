@@ -51,6 +51,16 @@ class TrainConfig:
     """Linear learning-rate warm-up from lr / warmup_steps over this many first steps (0: none)."""
     grad_clip_norm: float | None = None
     """Clip the global gradient norm to this value (None: no clipping)."""
+    ema_decay: float | None = None
+    """Keep an exponential moving average of the weights and BatchNorm statistics, updated after every
+    training step (torchvision's reference ``--model-ema``; the arithmetic of
+    ``torch.optim.swa_utils.AveragedModel`` with ``use_buffers``); None: off, the paper. Validation,
+    ``best`` and the checkpoints' ``model`` weights are then the average (what inference, export and
+    ``--init`` use); ``last``'s train_state keeps the trained weights for ``--resume``. The decay at update
+    n is min(ema_decay, (1 + n) / (10 + n)), the warm-up of TensorFlow's
+    ``ExponentialMovingAverage(num_updates=...)``, so the random start is soon forgotten; the warm-up is
+    the tighter bound up to n ≈ 9 / (1 − ema_decay) (~900 updates for 0.99): until then the average spans
+    roughly the last ninth of the steps, afterwards ~1 / (1 − ema_decay) steps."""
     amp: bool = False
     """bfloat16 autocast on CUDA (ignored on CPU)."""
     freeze_batchnorm: bool = False

@@ -65,6 +65,7 @@ from mpf6d.training.seg_crops import segmentation_crops
 from mpf6d.training.sampler import EpochIndexed, ShardedBatchSampler, epoch_seed, shard_evenly
 from mpf6d.training.warm_start import check_init, load_init_weights
 from mpf6d.training.warmup import MaskWarmup
+from mpf6d.training.weight_average import WeightAverage
 
 #: config keys that may change when resuming (run length and logistics, not the experiment itself)
 RESUME_MUTABLE = ("train.epochs", "train.max_steps", "train.workers", "train.prefetch_factor", "train.log_every",
@@ -114,14 +115,28 @@ class RunPlan:
     schedule_changes: list[str] = field(default_factory=list)  # RESUME_SCHEDULE keys a resume set
 
 
+#: the parts of a training step whose time the trainer measures (``TrainResult.perf``, ``perf/phase_*``)
+STEP_PHASES = (
+    "data",          # waiting for the DataLoader's batch (decoding and augmentation run in its workers)
+    "crops",         # translation noise and the segmentation's crops
+    "seg_updates",   # the segmentation's own updates (train.seg_updates_per_step > 1): forward, backward, Adam
+    "forward",       # the joint forward and the losses
+    "backward",      # the joint backward
+    "optimizer",     # gradient clipping, the finiteness check and the joint Adam step
+    "ema",           # the weights' moving average (train.ema_decay)
+)
+
+
 @dataclass
 class TrainResult:
     """What a finished (or max_steps-stopped) run produced.
 
     Attributes:
         metrics: the last validation figures (``val/...``); history: one dict per validation.
-        perf: ``samples_per_s`` (global, frames), ``data_wait_frac`` (share of step time waiting for
-            data), ``step_time_s``, measured over the run's steps after the first few.
+        perf: ``samples_per_s`` (global, frames), ``instances_per_s``, ``data_wait_frac`` (share of step
+            time waiting for data), ``step_time_s``, and where a step's time goes, seconds per step:
+            ``phase_<name>_s`` for each of :data:`STEP_PHASES`; measured over the run's steps after the
+            first few.
     """
 
     run_dir: Path
@@ -486,6 +501,8 @@ class Trainer:
         if t.sync_batchnorm and ctx.distributed and self.device.type == "cuda":
             self.module = nn.SyncBatchNorm.convert_sync_batchnorm(self.module)
         self.optimizer = self._make_optimizer()
+        # the weights' moving average: what validation, `best` and the checkpoints' weights are
+        self.ema = WeightAverage(self.module, t.ema_decay) if t.ema_decay is not None else None
         self.warmup = MaskWarmup.from_config(t)
         # schedule state
         self.lr, self.w = t.lr, t.w
@@ -511,7 +528,9 @@ class Trainer:
                                 resume_step=self.step if plan.resume is not None else None)
         if self.init_report is not None:
             self.logger.info(self.init_report.message())
-        self._perf = {"steps": 0, "time": 0.0, "wait": 0.0, "samples": 0, "instances": 0}
+        self._perf = {"steps": 0, "time": 0.0, "wait": 0.0, "samples": 0, "instances": 0,
+                      **{f"phase_{k}": 0.0 for k in STEP_PHASES}}
+        self._phase: dict[str, float] = {}  # seconds per phase of the current step
         self._perf_start = self.step
         self._train_loader: DataLoader | None = None
         self._train_sampler: ShardedBatchSampler | None = None
@@ -540,7 +559,10 @@ class Trainer:
 
     def _restore(self, ckpt: Checkpoint) -> None:
         s = ckpt.train_state
-        self.module.load_state_dict(ckpt.model_state)
+        # with the weights' average on, the checkpoint's weights are the average, the trained ones in its state
+        self.module.load_state_dict(s.get("train_model", ckpt.model_state))
+        if self.ema is not None and "ema" in s:
+            self.ema.load_state_dict(s["ema"], ckpt.model_state)
         self.lr, self.w = float(s["lr"]), float(s["w"])
         self.decayed, self.refining = bool(s["decayed"]), bool(s["refining"])
         if self.refining and self.tcfg.freeze_estimator_when_refining:
@@ -563,6 +585,20 @@ class Trainer:
             _set_rng_state(s["rng"])
         else:  # another rank (or another world size): a fresh deterministic stream for this step
             torch.manual_seed(_step_seed(self.tcfg.seed, self.step, 10_000 + self.ctx.rank))
+
+    def load_weights(self, state: dict[str, torch.Tensor]) -> None:
+        """Load a checkpoint's weights (``Checkpoint.model_state``) into the network, and into the weights'
+        average too, so that :meth:`validate` scores exactly these weights (benches re-validating a
+        checkpoint with other inference settings)."""
+        self.module.load_state_dict(state)
+        if self.ema is not None:
+            self.ema.module.load_state_dict(state)
+
+    @property
+    def eval_module(self) -> nn.Module:
+        """The network validation scores and checkpoints keep: the weights' average with
+        ``train.ema_decay``, else the trained network."""
+        return self.ema.module if self.ema is not None else self.module
 
     def _set_lr(self, lr: float) -> None:
         """Set the base learning rate (DenseFusion's margin decays act on it); the schedule scales it."""
@@ -814,7 +850,7 @@ class Trainer:
         * ``val/seg_loss`` (the training cross-entropy), ``val/miou`` (object classes), per object
           ``val/acc/<obj>``, ``val/add/<obj>``, ``val/iou/<obj>``.
         """
-        model = self.module
+        model = self.eval_module
         model.eval()
         C1 = len(self.obj_ids) + 1
         t = self.tcfg
@@ -917,7 +953,9 @@ class Trainer:
                 "step": self.step, "lr": self.lr, "w": self.w, "decayed": self.decayed, "refining": self.refining,
                 "warmup": self.warmup.state_dict(), "best_score": list(self.best_score), "best_any": self.best_any,
                 "history": self.history, "rng": _rng_state(), "world_size": self.ctx.world_size,
-                "elapsed_s": self.elapsed_s(), "data": self.plan.sources}
+                "elapsed_s": self.elapsed_s(), "data": self.plan.sources,
+                **({"ema": self.ema.state_dict(), "train_model": self.module.state_dict()} if self.ema is not None
+                   else {})}
 
     def _save(self, name: str, with_state: bool) -> Path | None:
         if name == LAST:
@@ -925,7 +963,7 @@ class Trainer:
         if not self.ctx.is_main:
             return None
         epochs_done = self.epoch
-        return save_checkpoint(self.plan.run_dir / name, model_state=self.module.state_dict(),
+        return save_checkpoint(self.plan.run_dir / name, model_state=self.eval_module.state_dict(),
                                config=config_to_dict(self.cfg), obj_ids=self.obj_ids, objects=self.object_infos,
                                epoch=epochs_done, step=self.step, metrics=self.metrics,
                                train_state=self._train_state() if with_state else None)
@@ -1072,6 +1110,11 @@ class Trainer:
                     self._perf["wait"] += t_data
                     self._perf["samples"] += B
                     self._perf["instances"] += n_inst
+                    self._perf["phase_data"] += t_data
+                    for name, sec in self._phase.items():
+                        self._perf[f"phase_{name}"] += sec
+                for name, sec in {"data": t_data, **self._phase}.items():
+                    window[f"phase_{name}"] = window.get(f"phase_{name}", 0.0) + sec
                 sps = window["samples"] / max(window["time"], 1e-9)
                 remaining = total_steps - self.step
                 bar.set_postfix(loss=f"{float(losses['loss']):.4f}", samples_s=f"{sps:.1f}",
@@ -1101,8 +1144,20 @@ class Trainer:
             del it
         return False
 
+    @contextlib.contextmanager
+    def _timed(self, phase: str):
+        """Add the block's wall time to the current step's ``phase`` (one of :data:`STEP_PHASES`)."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            if self.device.type == "cuda":
+                torch.cuda.synchronize(self.device)
+            self._phase[phase] = self._phase.get(phase, 0.0) + time.perf_counter() - t0
+
     def _train_step(self, batch) -> dict[str, torch.Tensor]:
         t = self.tcfg
+        self._phase = {}
         k = max(1, min(t.grad_accumulation, batch.batch_size))
         chunks = split_frames(batch, k)
         full_chunks = chunks
@@ -1113,32 +1168,40 @@ class Trainer:
         # crops, then the forward's point sampling. Chunk c of rank r is global chunk r·k + c: K ranks ×
         # k chunks sample exactly like 1 rank × K·k
         plans: list[list] = []
-        for c, chunk in enumerate(chunks):
-            gen = self._generator(self.step, self.ctx.rank * k + c)
-            noise = self._noise(chunk.num_instances, gen)
-            seg_rgb = seg_label = None
-            # the crops come from every frame of the chunk (before the pose budget); a frozen
-            # segmentation is not trained, its loss is the frames' (one forward for loss and masks)
-            if t.seg_crop_size and not self._estimator_frozen():
-                full = full_chunks[c]
-                seg_rgb, seg_label = segmentation_crops(full.rgb, full.label, full.inst_frame, full.inst_mask,
-                                                        t.seg_crop_size, t.seg_crops_per_frame,
-                                                        t.seg_crop_object_prob, gen)
-            plans.append([gen, noise, seg_rgb, seg_label])
+        with self._timed("crops"):
+            for c, chunk in enumerate(chunks):
+                gen = self._generator(self.step, self.ctx.rank * k + c)
+                noise = self._noise(chunk.num_instances, gen)
+                seg_rgb = seg_label = None
+                # the crops come from every frame of the chunk (before the pose budget); a frozen
+                # segmentation is not trained, its loss is the frames' (one forward for loss and masks)
+                if t.seg_crop_size and not self._estimator_frozen():
+                    full = full_chunks[c]
+                    seg_rgb, seg_label = segmentation_crops(full.rgb, full.label, full.inst_frame, full.inst_mask,
+                                                            t.seg_crop_size, t.seg_crops_per_frame,
+                                                            t.seg_crop_object_prob, gen)
+                plans.append([gen, noise, seg_rgb, seg_label])
         if t.seg_updates_per_step > 1 and not self._estimator_frozen():
-            self._segmentation_updates(plans, full_chunks)
+            with self._timed("seg_updates"):
+                self._segmentation_updates(plans, full_chunks)
         self.optimizer.zero_grad(set_to_none=True)
         total: dict[str, torch.Tensor] = {}
         for c, (chunk, (gen, noise, seg_rgb, seg_label)) in enumerate(zip(chunks, plans)):
             sync = c == len(chunks) - 1 or not self.ctx.distributed
             with contextlib.nullcontext() if sync else self.model.no_sync():
-                out = self._forward(self.model, chunk, gen, noise, seg_rgb)
-                losses = self._losses(out, chunk, gen, noise, seg_label)
-                (losses["loss"] / len(chunks)).backward()
+                with self._timed("forward"):
+                    out = self._forward(self.model, chunk, gen, noise, seg_rgb)
+                    losses = self._losses(out, chunk, gen, noise, seg_label)
+                with self._timed("backward"):
+                    (losses["loss"] / len(chunks)).backward()
             for name, v in losses.items():
                 total[name] = total.get(name, 0.0) + v.detach() / len(chunks)
-        grad_norm = self._optimizer_step([p for p in self.module.parameters() if p.grad is not None],
-                                         float(total["loss"]), total)
+        with self._timed("optimizer"):
+            grad_norm = self._optimizer_step([p for p in self.module.parameters() if p.grad is not None],
+                                             float(total["loss"]), total)
+        if self.ema is not None:
+            with self._timed("ema"):
+                self.ema.update(self.module)
         total["grad_norm"] = torch.tensor(grad_norm)
         return total
 
@@ -1202,6 +1265,8 @@ class Trainer:
         scalars["perf/samples_per_s"] = window["samples"] / max(total / W, 1e-9)
         scalars["perf/instances_per_s"] = window["instances"] / max(total / W, 1e-9)
         scalars["perf/data_wait_frac"] = wait / max(total, 1e-9)
+        steps = max(n, 1)  # this rank's phases, seconds per step (the data wait above is all ranks')
+        scalars.update({f"perf/{k}_s": v / steps for k, v in window.items() if k.startswith("phase_")})
         self.logger.scalars(scalars, self.step, self.epoch)
 
     def _perf_summary(self) -> dict[str, float]:
@@ -1210,7 +1275,8 @@ class Trainer:
             return {}
         return {"samples_per_s": p["samples"] / p["time"], "instances_per_s": p["instances"] / p["time"],
                 "data_wait_frac": p["wait"] / p["time"],
-                "step_time_s": p["time"] / p["steps"], "steps_measured": float(p["steps"])}
+                "step_time_s": p["time"] / p["steps"], "steps_measured": float(p["steps"]),
+                **{f"phase_{k}_s": p[f"phase_{k}"] / p["steps"] for k in STEP_PHASES}}
 
 
 def _fmt_eta(seconds: float) -> str:
