@@ -23,9 +23,11 @@ from train_fast import FAST
 
 # Two steps teach nothing: the network's detections on the test frames are those of its random start,
 # which the inference tests need to be non-empty; `small`'s two segmentation updates a step would move
-# that start (they found nothing here), so the fixture keeps one, and saves the trained weights (no average).
+# that start (they found nothing here), so the fixture keeps one, saves the trained weights (no average)
+# and keeps the default initialisation (zero-initialised residual branches start with other detections).
 TRAIN_STEPS = ["train.max_steps=2", "train.val_max_frames=1", "train.device=cpu", "train.ckpt_every=1000",
-               "train.augment=false", "train.seg_updates_per_step=1", "train.ema_decay=null"]
+               "train.augment=false", "train.seg_updates_per_step=1", "train.ema_decay=null",
+               "model.zero_init_residual=false"]
 SYNTH_ARGS = ["--models", "default", "--train-frames", "3", "--test-frames", "2", "--objects-per-frame", "1-2",
               "--distractors", "0-1", "--camera", "200,200,80,60,160,120", "--distance", "0.3-0.35",
               "--workers", "1", "--no-progress", "--seed", "3"]

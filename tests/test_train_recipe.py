@@ -55,7 +55,7 @@ def test_zero_init_residual_makes_every_block_an_identity_branch():
     assert len(blocks) > 0 and all(float(b.bn2.weight.detach().abs().sum()) == 0.0 for b in blocks)
     assert sum(len(s) for s in (net.segmentation.backbone.layer1, net.segmentation.backbone.layer2,
                                 net.segmentation.backbone.layer3, net.segmentation.backbone.layer4)) == 8
-    plain = build_model(load_config("small").model, num_classes=2)
+    plain = build_model(load_config("small", ["model.zero_init_residual=false"]).model, num_classes=2)
     assert all(float(m.bn2.weight.detach().min()) == 1.0 for m in plain.modules() if isinstance(m, BasicBlock))
 
 

@@ -22,6 +22,11 @@ model:
   mask_rgb: true
   num_points: 128
   resnet_layers: [1, 1, 1, 1]  # the pose step was bound by the per-op cost of four narrow ResNet34s
+  # every residual block starts as the identity (torchvision's zero_init_residual): at 1,000 steps with
+  # the weights' average, two seeds, mIoU 0.654 -> 0.699 and 0.665 -> 0.702, found +1.5 / +6.6 points,
+  # ahead at every validation; the pose branch from GT masks -2 / -7 points (docs/benchmarks.md,
+  # "Zero-initialised residual branches")
+  zero_init_residual: true
   rgb_width: 12
   mask_width: 8
   resnet_output_stride: 8
