@@ -115,7 +115,8 @@ class RunPlan:
     schedule_changes: list[str] = field(default_factory=list)  # RESUME_SCHEDULE keys a resume set
 
 
-#: the parts of a training step whose time the trainer measures (``TrainResult.perf``, ``perf/phase_*``)
+#: the parts of a training step whose time the trainer measures (``TrainResult.perf``, ``perf/phase_*``;
+#: wall time on the CPU, the host's time on CUDA)
 STEP_PHASES = (
     "data",          # waiting for the DataLoader's batch (decoding and augmentation run in its workers)
     "crops",         # translation noise and the segmentation's crops
@@ -1146,13 +1147,13 @@ class Trainer:
 
     @contextlib.contextmanager
     def _timed(self, phase: str):
-        """Add the block's wall time to the current step's ``phase`` (one of :data:`STEP_PHASES`)."""
+        """Add the block's wall time to the current step's ``phase`` (one of :data:`STEP_PHASES`). On CUDA
+        it is the host's time (kernels run asynchronously; no synchronisation is added to the step, which
+        is synchronised once at its end): use ``torch.profiler`` there."""
         t0 = time.perf_counter()
         try:
             yield
         finally:
-            if self.device.type == "cuda":
-                torch.cuda.synchronize(self.device)
             self._phase[phase] = self._phase.get(phase, 0.0) + time.perf_counter() - t0
 
     def _train_step(self, batch) -> dict[str, torch.Tensor]:
