@@ -41,6 +41,8 @@ class WeightAverage:
         self.module = copy.deepcopy(module).eval()
         for p in self.module.parameters():
             p.requires_grad_(False)
+        # the average's own tensors, listed once (load_state_dict copies into them in place)
+        self._avg_f, self._avg_i = self._tensors(self.module)
         self._updates = 0
 
     @property
@@ -59,8 +61,9 @@ class WeightAverage:
     def update(self, module: nn.Module) -> None:
         """Fold ``module``'s current weights and buffers into the average."""
         # one fused lerp over all tensors: torch.optim.swa_utils.AveragedModel does the same arithmetic
-        # but spent 27 ms an update in its per-tensor Python loop on `small`'s 581 tensors (this: ~1 ms)
-        (avg_f, avg_i), (cur_f, cur_i) = self._tensors(self.module), self._tensors(module)
+        # but spent 27 ms an update in its per-tensor Python loop on `small`'s 581 tensors (the lerp
+        # itself: ~1 ms; listing the trained module's tensors is most of the rest)
+        (avg_f, avg_i), (cur_f, cur_i) = (self._avg_f, self._avg_i), self._tensors(module)
         if self._updates == 0:
             torch._foreach_copy_(avg_f, cur_f)
         else:
