@@ -36,6 +36,9 @@ class DemoSettings:
     objects_per_frame: str = "2-4"
     train_steps: int = 1000
     epochs: int = 100  # the step budget ends the run (about 7 epochs of batch 8)
+    # the learning curve's points: every other epoch and the end (4 validations of ~25 s instead of 7);
+    # validation draws from its own generators, so the training is the same step for step
+    val_every: int = 2
     config: str = "small"
 
 
@@ -135,6 +138,7 @@ def run_demo(s: DemoSettings) -> int:
                   # validate on frames held out of the train split: the test split stays unseen
                   "--val-split", "heldout", "--seed", str(s.seed),
                   "--set", f"train.max_steps={s.train_steps}", f"train.epochs={s.epochs}",
+                  f"train.val_every={s.val_every}",
                   # the demo's ~1,200 frames fit in memory (~3.5 GB decoded): later epochs skip the PNG
                   # decoding, whose worker competed with the step for the 2 cores (0.89 -> 0.73 s a step,
                   # docs/benchmarks.md "Training throughput"); the same samples, so the same training
@@ -199,11 +203,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--test-frames", type=int, default=d.test_frames)
     p.add_argument("--train-steps", type=int, default=d.train_steps, help="training budget in optimiser steps")
     p.add_argument("--epochs", type=int, default=d.epochs)
+    p.add_argument("--val-every", type=int, default=d.val_every, help="validate every N epochs (and at the end)")
     a = p.parse_args(argv)
     if a.seed == SHIPPED_TRAIN_SEED:
         p.error(f"seed {SHIPPED_TRAIN_SEED} rendered the shipped checkpoint's training data; choose another")
     return run_demo(DemoSettings(out=a.out, seed=a.seed, train_frames=a.train_frames, test_frames=a.test_frames,
-                                 train_steps=a.train_steps, epochs=a.epochs))
+                                 train_steps=a.train_steps, epochs=a.epochs, val_every=a.val_every))
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ from torch import nn
 from mpf6d.checkpoint import load_checkpoint, save_weights_only
 from mpf6d.config import load_config
 from mpf6d.errors import ConfigError
+from mpf6d.training.run_log import read_metrics
 from mpf6d.training.trainer import train
 from mpf6d.training.weight_average import WeightAverage, ema_decay_at
 from train_data import write_bop
@@ -139,3 +140,20 @@ def test_resumed_run_continues_the_average_exactly(data, tmp_path):
         assert torch.allclose(r.model_state[k], v, atol=1e-6), k
     for k, v in _float_state(f.train_state["train_model"]).items():
         assert torch.allclose(r.train_state["train_model"][k], v, atol=1e-6), k
+
+
+def test_validating_more_often_leaves_the_training_unchanged(data, tmp_path):
+    """Validation draws from its own generators only (the segmentation's dropout, the points and the
+    crops train from the run's streams), so how often a run validates changes none of its trained weights:
+    the demo may validate every other epoch and still train as the lever runs did."""
+    base = FAST + ["train.epochs=2", "train.max_steps=5", "train.ema_decay=null", "model.seg_dropout=0.5"]
+    rare = train(load_config("small", base + ["train.val_every=2"]), data, tmp_path / "rare", split="train_synth")
+    often = train(load_config("small", base + ["train.val_every_steps=1"]), data, tmp_path / "often",
+                  split="train_synth")
+    assert rare.step == often.step == 5
+    r, o = load_checkpoint(tmp_path / "rare" / "last.pt"), load_checkpoint(tmp_path / "often" / "last.pt")
+    assert all(torch.equal(r.model_state[k], o.model_state[k]) for k in r.model_state)
+    # and the runs did validate differently: every step (and at the end) against once at the end
+    vals = {name: sum(1 for m in read_metrics(tmp_path / name) if m["name"] == "val/seg_loss")
+            for name in ("rare", "often")}
+    assert vals["often"] >= 5 > vals["rare"] >= 1

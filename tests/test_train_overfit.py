@@ -27,6 +27,7 @@ def test_small_overfits_three_frames_below_one_centimetre(tmp_path, one_thread):
             # CPU recipe (with M = 200 and crops it stood at 13–15 mm after 280 steps on an earlier CPU)
             "train.num_model_points=500", "train.seg_crop_size=null", "train.seg_updates_per_step=1",
             "train.ema_decay=null",  # the trained weights themselves are validated
+            "train.lr_schedule=constant",  # its budget grows slice by slice: a run-length schedule would restart
             "model.zero_init_residual=false"]  # the initialisation it was sized with
     # train in slices of 20 steps (resuming, which is exact) and stop at the first success
     for budget in range(100, 401, 20):

@@ -59,20 +59,47 @@ def test_zero_init_residual_makes_every_block_an_identity_branch():
     assert all(float(m.bn2.weight.detach().min()) == 1.0 for m in plain.modules() if isinstance(m, BasicBlock))
 
 
-@pytest.mark.parametrize("schedule", ["poly", "cosine"])
+
+@pytest.mark.parametrize("scope", ["segmentation", "pose"])
+def test_zero_init_residual_scope_zeroes_only_that_part(scope):
+    net = build_model(load_config("small", [f"model.zero_init_residual={scope}"]).model, num_classes=2)
+    zeroed = net.segmentation if scope == "segmentation" else net.pose_net
+    other = net.pose_net if scope == "segmentation" else net.segmentation
+    inside = [m for m in zeroed.modules() if isinstance(m, BasicBlock)]
+    outside = [m for m in other.modules() if isinstance(m, BasicBlock)]
+    assert inside and outside
+    assert all(float(b.bn2.weight.detach().abs().sum()) == 0.0 for b in inside)
+    assert all(float(b.bn2.weight.detach().min()) == 1.0 for b in outside)
+
+
+def test_zero_init_residual_unknown_scope_names_the_choices():
+    with pytest.raises(ConfigError, match="zero_init_residual.*segmentation, pose"):
+        load_config("small", ["model.zero_init_residual=refiner"])
+
+@pytest.mark.parametrize("schedule", ["poly", "cosine", "wsd"])
 def test_lr_schedule_warmup_and_decay_logged(tmp_path, schedule):
     data = write_bop(tmp_path / "ds", num_frames=8)
     cfg = load_config("small", FAST + ["train.epochs=1", "train.lr=1e-3", f"train.lr_schedule={schedule}",
-                                       "train.lr_warmup_steps=2", "train.val_holdout=0.25"])
+                                       "train.lr_warmup_steps=2", "train.val_holdout=0.25",
+                                       "train.lr_decay_share=0.5"])
     train(cfg, data, tmp_path / "run", val_split="heldout")
     lr = {r["step"]: r["value"] for r in read_metrics(tmp_path / "run") if r["name"] == "train/lr"}
     # 6 train frames, batch 2: 3 steps; train/lr is the rate step k used: warm-up (k / 2) × schedule at
     # progress (k - 1) / 3
     assert sorted(lr) == [1, 2, 3]
-    f = (lambda q: (1 - q) ** 0.9) if schedule == "poly" else (lambda q: 0.5 * (1 + math.cos(math.pi * q)))
+    f = {"poly": lambda q: (1 - q) ** 0.9, "cosine": lambda q: 0.5 * (1 + math.cos(math.pi * q)),
+         # constant, then linear to 0 over the last half: 1, 1, 2/3
+         "wsd": lambda q: min(1.0, (1 - q) / 0.5)}[schedule]
     assert lr[1] == pytest.approx(1e-3 * 0.5)
     assert lr[2] == pytest.approx(1e-3 * f(1 / 3))
     assert lr[3] == pytest.approx(1e-3 * f(2 / 3))
+
+
+def test_lr_decay_share_out_of_range_is_refused(tmp_path):
+    data = write_bop(tmp_path / "ds", num_frames=4)
+    cfg = load_config("small", FAST + ["train.lr_schedule=wsd", "train.lr_decay_share=0"])
+    with pytest.raises(ConfigError, match="lr_decay_share must be in"):
+        train(cfg, data, tmp_path / "run", val_split="heldout")
 
 
 def test_pose_lr_scale_gives_the_pose_branch_its_own_rate(tmp_path):
@@ -80,7 +107,8 @@ def test_pose_lr_scale_gives_the_pose_branch_its_own_rate(tmp_path):
     follow the schedule and the margin decay together); the parameter groups cover the network once."""
     data = write_bop(tmp_path / "ds", num_frames=8)
     cfg = load_config("small", FAST + ["train.epochs=1", "train.lr=1e-3", "train.pose_lr_scale=4",
-                                       "train.lr_schedule=poly", "train.val_holdout=0.25"])
+                                       "train.lr_schedule=poly", "train.pose_lr_schedule=null",
+                                       "train.val_holdout=0.25"])
     train(cfg, data, tmp_path / "run", val_split="heldout")
     rows = read_metrics(tmp_path / "run")
     seg = {r["step"]: r["value"] for r in rows if r["name"] == "train/lr"}
@@ -96,6 +124,25 @@ def test_pose_lr_scale_gives_the_pose_branch_its_own_rate(tmp_path):
     n_seg = len(list(net.segmentation.parameters()))
     assert [len(g["params"]) for g in groups] == [n_seg, len(list(net.parameters())) - n_seg]
     assert [g["lr_scale"] for g in groups] == [1.0, 4.0]
+
+
+def test_pose_lr_schedule_anneals_the_segmentation_alone(tmp_path):
+    """train.pose_lr_schedule: the segmentation decays on `wsd` while the pose branch keeps its constant
+    rate (its own parameter group, even at pose_lr_scale 1)."""
+    data = write_bop(tmp_path / "ds", num_frames=8)
+    cfg = load_config("small", FAST + ["train.epochs=1", "train.lr=1e-3", "train.pose_lr_scale=1",
+                                       "train.lr_schedule=wsd", "train.lr_decay_share=0.5",
+                                       "train.pose_lr_schedule=constant", "train.val_holdout=0.25"])
+    train(cfg, data, tmp_path / "run", val_split="heldout")
+    rows = read_metrics(tmp_path / "run")
+    seg = {r["step"]: r["value"] for r in rows if r["name"] == "train/lr"}
+    pose = {r["step"]: r["value"] for r in rows if r["name"] == "train/lr_pose"}
+    # 3 steps at progress 0, 1/3, 2/3: the segmentation at 1, 1, 2/3 of the rate, the pose branch at 1
+    assert [seg[k] for k in (1, 2, 3)] == pytest.approx([1e-3, 1e-3, 1e-3 * 2 / 3])
+    assert [pose[k] for k in (1, 2, 3)] == pytest.approx([1e-3] * 3)
+    with pytest.raises(ConfigError, match="pose_lr_schedule must be one of"):
+        train(load_config("small", FAST + ["train.pose_lr_schedule=step"]), data, tmp_path / "bad",
+              val_split="heldout")
 
 
 @pytest.mark.parametrize("crops", [True, False])

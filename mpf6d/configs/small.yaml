@@ -22,11 +22,12 @@ model:
   mask_rgb: true
   num_points: 128
   resnet_layers: [1, 1, 1, 1]  # the pose step was bound by the per-op cost of four narrow ResNet34s
-  # every residual block starts as the identity (torchvision's zero_init_residual): at 1,000 steps with
-  # the weights' average, two seeds, mIoU 0.654 -> 0.699 and 0.665 -> 0.702, found +1.5 / +6.6 points,
-  # ahead at every validation; the pose branch from GT masks -2 / -7 points (docs/benchmarks.md,
+  # the segmentation's residual blocks start as the identity (torchvision's zero_init_residual), the pose
+  # branch's keep the default init: at 1,000 steps with the weights' average, two seeds, mIoU 0.654 -> 0.699
+  # and 0.665 -> 0.702, found +1.5 / +6.6 points, predicted masks + ICP 68.4 -> 70.9 % and 63.3 -> 69.4 %
+  # (the whole network zero-initialised cost the pose branch 2-7 points from GT masks; docs/benchmarks.md,
   # "Zero-initialised residual branches")
-  zero_init_residual: true
+  zero_init_residual: segmentation
   rgb_width: 12
   mask_width: 8
   resnet_output_stride: 8
@@ -80,6 +81,14 @@ train:
   # seeds, mIoU 0.572 -> 0.654 and 0.651 -> 0.665, predicted masks + ICP 56.6 -> 68.4 % and 58.2 -> 63.3 %,
   # ahead at every validation of both runs (docs/benchmarks.md, "The weights' average")
   ema_decay: 0.99
+  # the segmentation's rate constant, then linear to 0 over the last 20 % of the run (warm-up-stable-decay);
+  # the pose branch keeps its constant rate: at 1,000 steps, two seeds, mIoU 0.699 -> 0.707 and
+  # 0.702 -> 0.705, found +1.0 / -2.5 points, predicted masks + ICP +1.0 / -2.1 (noise-level); the same
+  # decay for the pose branch cost predicted masks + ICP 5.1 / 0.5 points (docs/benchmarks.md, "Annealing
+  # the segmentation's rate")
+  lr_schedule: wsd
+  lr_decay_share: 0.2
+  pose_lr_schedule: constant
   symmetric_loss: discretized
   w: 0.015
   num_model_points: 200

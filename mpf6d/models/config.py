@@ -22,6 +22,7 @@ ARCHITECTURES = ("mpf6d", "densefusion")
 FUSIONS = ("pyramid", "concat")
 NORMS = ("batch", "group")
 TRANSLATION_VOTES = ("best", "mean", "median")
+ZERO_INIT_SCOPES = ("segmentation", "pose")  # the parts model.zero_init_residual may name
 
 
 @dataclass
@@ -97,8 +98,9 @@ class ModelConfig:
             :meth:`PoseRefiner.reset_to_identity`), so refining an untrained refiner changes nothing;
             False (the paper, DenseFusion): default init, a random residual at first.
         zero_init_residual: start every residual block's last BatchNorm at zero, so each block starts
-            as the identity (torchvision's ``zero_init_residual``, Goyal et al. 2017); the paper does not
-            say, False keeps the plain Kaiming init.
+            as the identity (torchvision's ``zero_init_residual``, Goyal et al. 2017): True in the whole
+            network, ``"segmentation"`` in the segmentation's ResNet only, ``"pose"`` in the pose branch's
+            Pyramid ResNets only; the paper does not say, False keeps the plain Kaiming init.
         seg_background_logit_bias: added to the background logit wherever labels are taken from the
             segmentation (masks, detection, mIoU; not the loss): a cross-entropy with background weight
             w learns logits shifted by log w for the background (the weighted posterior ∝ w·p), and
@@ -178,7 +180,7 @@ class ModelConfig:
     icp_max_distance: tuple[float, float] = (0.05, 0.005)
     icp_trim: float = 0.9
     icp_num_points: int = 0
-    zero_init_residual: bool = False
+    zero_init_residual: bool | str = False
     seg_background_logit_bias: float | None = None
 
     def __post_init__(self) -> None:
@@ -198,6 +200,8 @@ class ModelConfig:
             raise bad("translation_vote", f"must be one of {', '.join(TRANSLATION_VOTES)}")
         if self.norm not in NORMS:
             raise bad("norm", f"must be one of {', '.join(NORMS)}")
+        if isinstance(self.zero_init_residual, str) and self.zero_init_residual not in ZERO_INIT_SCOPES:
+            raise bad("zero_init_residual", f"must be true, false or one of {', '.join(ZERO_INIT_SCOPES)}")
         if self.seg_output_stride not in (4, 8, 16):
             raise bad("seg_output_stride", "must be 4, 8 or 16")
         if self.seg_input_downsample < 1:

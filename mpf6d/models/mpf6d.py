@@ -159,8 +159,14 @@ class MPF6D(nn.Module):
         self.refiner = PoseRefiner(self.pose_net.emb_dim, num_classes, cfg.refiner_point_dims,
                                    cfg.refiner_global_dims, cfg.refiner_head_dims, cfg.refiner_extra_layers,
                                    cfg.refiner_identity_init)
-        if cfg.zero_init_residual:
+        zero_init = cfg.zero_init_residual
+        if zero_init is True:
             zero_init_residual(self)
+        elif zero_init == "segmentation":
+            zero_init_residual(self.segmentation)
+        elif zero_init == "pose":
+            zero_init_residual(self.pose_net)
+            zero_init_residual(self.refiner)
         self.register_buffer("rgb_mean", torch.tensor(cfg.rgb_mean).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("rgb_std", torch.tensor(cfg.rgb_std).view(1, 3, 1, 1), persistent=False)
         bias = torch.zeros(1, num_classes + 1, 1, 1)

@@ -40,10 +40,16 @@ class TrainConfig:
     weight_decay: float = 0.0
     lr_schedule: str = "constant"
     """Learning rate over the run, times ``lr`` (itself × lr_decay at DenseFusion's margin): 'constant'
-    (DenseFusion, the paper); 'poly' (DeepLab: (1 − p)^lr_poly_power); 'cosine' (0.5 (1 + cos πp)), with
-    p the share of the run done: steps / the run's total steps, or the share of max_minutes elapsed
-    when that comes first."""
+    (DenseFusion, the paper); 'poly' (DeepLab: (1 − p)^lr_poly_power); 'cosine' (0.5 (1 + cos πp));
+    'wsd' (warm-up, stable, decay: constant, then linear to 0 over the last ``lr_decay_share`` of the
+    run, Hägele et al. 2024), with p the share of the run done: steps / the run's total steps, or the
+    share of max_minutes elapsed when that comes first."""
     lr_poly_power: float = 0.9
+    lr_decay_share: float = 0.2
+    """The share of the run over which 'wsd' decays the rate linearly to 0 (in (0, 1])."""
+    pose_lr_schedule: str | None = None
+    """The pose branch's and refiner's schedule (one of lr_schedule's), None: ``lr_schedule`` for the whole
+    network. The two halves share no weights, so each may anneal on its own clock."""
     pose_lr_scale: float = 1.0
     """The pose branch and refiner train at ``pose_lr_scale`` × the segmentation's learning rate (two
     Adam parameter groups; 1: one rate for the whole network, as the paper)."""

@@ -77,7 +77,7 @@ RESUME_MUTABLE = ("train.epochs", "train.max_steps", "train.workers", "train.pre
 #: schedule events a resumed run may be given (a decision taken on the run's learning curves, e.g. starting
 #: the refiner by epoch when the margin cannot be met from predicted masks); logged when they change
 RESUME_SCHEDULE = ("train.decay_epoch", "train.refine_start_epoch")
-LR_SCHEDULES = ("constant", "poly", "cosine")
+LR_SCHEDULES = ("constant", "poly", "cosine", "wsd")
 BEST_METRICS = ("distance", "accuracy")
 LAST, BEST = "last.pt", "best.pt"
 DEFAULT_VAL_SPLIT = "test"  # validation split when none is named (if the dataset has it)
@@ -462,6 +462,11 @@ class Trainer:
             raise ConfigError(f"train.optimizer must be adam or sgd, got '{t.optimizer}'")
         if t.lr_schedule not in LR_SCHEDULES:
             raise ConfigError(f"train.lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got '{t.lr_schedule}'")
+        if t.pose_lr_schedule is not None and t.pose_lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(f"train.pose_lr_schedule must be one of {', '.join(LR_SCHEDULES)} or null (the "
+                              f"segmentation's), got '{t.pose_lr_schedule}'")
+        if not 0.0 < t.lr_decay_share <= 1.0:
+            raise ConfigError(f"train.lr_decay_share must be in (0, 1], got {t.lr_decay_share}")
         if not t.seg_dice_weight >= 0:
             raise ConfigError(f"train.seg_dice_weight must be ≥ 0 (0: cross-entropy alone), "
                               f"got {t.seg_dice_weight}")
@@ -541,7 +546,7 @@ class Trainer:
     # -- set-up
     def _make_optimizer(self) -> torch.optim.Optimizer:
         params: list = [p for p in self.module.parameters() if p.requires_grad]
-        if self.tcfg.pose_lr_scale != 1.0:  # segmentation at lr, the rest (pose branch, refiner) scaled
+        if self._pose_group():  # segmentation at lr, the rest (pose branch, refiner) scaled
             seg = {id(p) for p in self.module.segmentation.parameters()}
             params = [{"params": [p for p in params if id(p) in seg], "lr_scale": 1.0},
                       {"params": [p for p in params if id(p) not in seg], "lr_scale": self.tcfg.pose_lr_scale}]
@@ -611,26 +616,37 @@ class Trainer:
         time budget buys the same training whatever the validation frequency)."""
         return self._elapsed_before + time.perf_counter() - self._t_start - self._val_time
 
-    def lr_factor(self) -> float:
-        """Warm-up × schedule factor of the base learning rate at the current step (see TrainConfig)."""
+    def _pose_group(self) -> bool:
+        """Whether the pose branch and refiner are an optimiser parameter group of their own (group 1)."""
         t = self.tcfg
+        return t.pose_lr_scale != 1.0 or (t.pose_lr_schedule is not None and t.pose_lr_schedule != t.lr_schedule)
+
+    def lr_factor(self, schedule: str | None = None) -> float:
+        """Warm-up × schedule factor of the base learning rate at the current step (see TrainConfig), for
+        ``schedule`` (default: ``train.lr_schedule``, the segmentation's)."""
+        t = self.tcfg
+        schedule = schedule or t.lr_schedule
         f = 1.0
         if t.lr_warmup_steps > 0 and self.step < t.lr_warmup_steps:
             f = (self.step + 1) / t.lr_warmup_steps
-        if t.lr_schedule == "constant":
+        if schedule == "constant":
             return f
         p = self.step / max(1, self._total_steps)
         if t.max_minutes is not None:
             p = max(p, self.elapsed_s() / (60.0 * t.max_minutes))
         p = min(max(p, 0.0), 1.0)
-        if t.lr_schedule == "poly":
+        if schedule == "poly":
             return f * (1.0 - p) ** t.lr_poly_power
+        if schedule == "wsd":
+            return f * min(1.0, (1.0 - p) / t.lr_decay_share)
         return f * 0.5 * (1.0 + math.cos(math.pi * p))
 
     def _apply_lr(self) -> None:
-        lr = self.lr * self.lr_factor()
-        for g in self.optimizer.param_groups:
-            g["lr"] = lr * g.get("lr_scale", 1.0)
+        t = self.tcfg
+        groups = self.optimizer.param_groups
+        for i, g in enumerate(groups):
+            pose = i == 1 and len(groups) == 2
+            g["lr"] = self.lr * self.lr_factor(t.pose_lr_schedule if pose else None) * g.get("lr_scale", 1.0)
 
     def _out_of_time(self) -> bool:
         return self.tcfg.max_minutes is not None and self.elapsed_s() >= 60.0 * self.tcfg.max_minutes
