@@ -282,3 +282,30 @@ def test_untrained_refiner_is_not_applied_by_default(tmp_path):
     train(cfg, data, tmp_path / "refined", val_split="heldout")
     assert Estimator.from_checkpoint(tmp_path / "refined" / "last.pt", device="cpu").refine_iters == \
         cfg.model.refine_iters_eval
+
+
+def test_channels_last_trains_the_same_network_within_rounding(tmp_path):
+    """train.channels_last: the weights live in channels-last memory format through training (the
+    average's too) and the run is the contiguous one's within float rounding (without dropout, whose
+    masks are drawn in memory order, so another realisation in channels-last)."""
+    data = write_bop(tmp_path / "ds", num_frames=6)
+    base = FAST + ["train.epochs=1", "train.max_steps=2", "train.val_holdout=0.34", "train.ema_decay=0.9",
+                   "model.seg_dropout=0"]
+    plain = train(load_config("small", base), data, tmp_path / "plain", val_split="heldout")
+    cl = train(load_config("small", base + ["train.channels_last=true"]), data, tmp_path / "cl", val_split="heldout")
+    from mpf6d.checkpoint import load_checkpoint
+
+    a, b = load_checkpoint(tmp_path / "plain" / "last.pt"), load_checkpoint(tmp_path / "cl" / "last.pt")
+    conv = "segmentation.backbone.conv1.weight"
+    assert b.model_state[conv].is_contiguous(memory_format=torch.channels_last)
+    assert b.train_state["train_model"][conv].is_contiguous(memory_format=torch.channels_last)
+    assert not a.model_state[conv].is_contiguous(memory_format=torch.channels_last)
+    # Adam's first steps are ~lr × sign(gradient): a gradient near 0 may flip sign with the rounding, so
+    # a few weights differ by up to 2 lr; all but those agree
+    close = total = 0
+    for k, v in a.model_state.items():
+        if v.is_floating_point():
+            close += int(torch.isclose(v, b.model_state[k], rtol=1e-3, atol=1e-5).sum())
+            total += v.numel()
+    assert close / total > 0.99
+    assert cl.metrics["val/seg_loss"] == pytest.approx(plain.metrics["val/seg_loss"], rel=1e-3)

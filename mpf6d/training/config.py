@@ -69,6 +69,11 @@ class TrainConfig:
     roughly the last ninth of the steps, afterwards ~1 / (1 − ema_decay) steps."""
     amp: bool = False
     """bfloat16 autocast on CUDA (ignored on CPU)."""
+    channels_last: bool = False
+    """Keep the network's weights (and so its convolutions' activations) in channels-last memory
+    format, oneDNN's preferred layout on CPU (small's step on 2 cores: 0.81 -> 0.65 s). The same
+    training within float rounding, except that dropout draws its masks in memory order: the same
+    distribution, not step for step the same run as without."""
     freeze_batchnorm: bool = False
     """Keep every BatchNorm layer in eval mode (running statistics, affine weights still trained). Makes a
     step independent of how frames are split across processes: used by the DDP equivalence test."""

@@ -506,6 +506,8 @@ class Trainer:
                             if plan.init is not None and plan.resume is None else None)
         if t.sync_batchnorm and ctx.distributed and self.device.type == "cuda":
             self.module = nn.SyncBatchNorm.convert_sync_batchnorm(self.module)
+        if t.channels_last:  # before the optimiser and the average take their references
+            self.module.to(memory_format=torch.channels_last)
         self.optimizer = self._make_optimizer()
         # the weights' moving average: what validation, `best` and the checkpoints' weights are
         self.ema = WeightAverage(self.module, t.ema_decay) if t.ema_decay is not None else None
