@@ -291,7 +291,8 @@ def test_channels_last_trains_the_same_network_within_rounding(tmp_path):
     data = write_bop(tmp_path / "ds", num_frames=6)
     base = FAST + ["train.epochs=1", "train.max_steps=2", "train.val_holdout=0.34", "train.ema_decay=0.9",
                    "model.seg_dropout=0"]
-    plain = train(load_config("small", base), data, tmp_path / "plain", val_split="heldout")
+    plain = train(load_config("small", base + ["train.channels_last=false"]), data, tmp_path / "plain",
+                  val_split="heldout")
     cl = train(load_config("small", base + ["train.channels_last=true"]), data, tmp_path / "cl", val_split="heldout")
     from mpf6d.checkpoint import load_checkpoint
 

@@ -73,10 +73,14 @@ train:
   seg_background_weight: 0.1
   seg_crop_size: 256         # the segmentation trains on 2 crops of 256² a frame, 80 % on an object
   seg_crops_per_frame: 2
-  # two segmentation updates a step (8 crops each, the same images): at 1,000 steps, two seeds, mIoU
-  # 0.561 -> 0.572 and 0.602 -> 0.651, found +4 / +6 points, ahead at epochs 2-6 in both runs
-  # (docs/benchmarks.md, "The segmentation's updates")
-  seg_updates_per_step: 2
+  # three segmentation updates a step (the same images, in three parts), paid for by channels-last weights
+  # (below): 1 -> 2 at 1,000 steps, two seeds, mIoU 0.561 -> 0.572 and 0.602 -> 0.651 (docs/benchmarks.md,
+  # "The segmentation's updates"); 2 -> 3 with channels-last and 1,150 steps in the demo's wall clock,
+  # two seeds, mIoU 0.707 -> 0.722 and 0.705 -> 0.705, predicted masks + ICP 71.9 -> 73.0 % and
+  # 67.3 -> 73.5 % ("Spending channels-last's time")
+  seg_updates_per_step: 3
+  # weights and activations in oneDNN's native layout: a step ~20 % faster, the same network within rounding
+  channels_last: true
   # validate, keep and ship the weights' moving average (torchvision's --model-ema): at 1,000 steps, two
   # seeds, mIoU 0.572 -> 0.654 and 0.651 -> 0.665, predicted masks + ICP 56.6 -> 68.4 % and 58.2 -> 63.3 %,
   # ahead at every validation of both runs (docs/benchmarks.md, "The weights' average")

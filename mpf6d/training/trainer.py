@@ -645,9 +645,9 @@ class Trainer:
 
     def _apply_lr(self) -> None:
         t = self.tcfg
-        groups = self.optimizer.param_groups
-        for i, g in enumerate(groups):
-            pose = i == 1 and len(groups) == 2
+        split = self._pose_group()  # the same fact that split the groups in _make_optimizer
+        for i, g in enumerate(self.optimizer.param_groups):
+            pose = split and i == 1
             g["lr"] = self.lr * self.lr_factor(t.pose_lr_schedule if pose else None) * g.get("lr_scale", 1.0)
 
     def _out_of_time(self) -> bool:
