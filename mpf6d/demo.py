@@ -36,7 +36,7 @@ class DemoSettings:
     objects_per_frame: str = "2-4"
     train_steps: int = 1150  # `small`'s channels-last steps in the time 1,000 took before (docs/benchmarks.md)
     epochs: int = 100  # the step budget ends the run (about 8 epochs of batch 8)
-    # the learning curve's points: every other epoch and the end (4 validations of ~25 s instead of 7);
+    # the learning curve's points: every other epoch and the end (5 validations of ~20 s instead of 9);
     # validation draws from its own generators, so the training is the same step for step
     val_every: int = 2
     config: str = "small"
