@@ -22,9 +22,13 @@ Steps, every one an ``mpf6d`` subcommand run as a subprocess (printed as it goes
 3. ``mpf6d eval --protocol linemod`` of each run's ``last.pt`` (``--eval-checkpoint best``: the lowest
    validation ADD(-S)) on the held-out test split, into OUT/eval/<config>/seed<s>/ (skipped when its
    ``bench_eval.json`` names the same checkpoint bytes).
-4. The table (ADD(-S) < 0.1 d, %, rows: objects + average, columns: configs; cells mean (std) over seeds
-   and a best-of-N column for `small`), budget, seeds, data sizes and command: printed, written to
-   OUT/table.md, all numbers in OUT/results.json.
+4. ``mpf6d bench`` of each evaluated checkpoint (inference time per 640×480 frame, all cores, one object
+   and ``BENCH_OBJECTS[-1]`` objects per frame), into OUT/eval/<config>/seed<s>/bench_infer.json (skipped when
+   it names the same checkpoint bytes and was timed on idle cores). Each timing runs alone: no training or
+   evaluation of the benchmark runs beside it.
+5. The table (ADD(-S) < 0.1 d, %, rows: objects + average, columns: configs; cells mean (std) over seeds
+   and a best-of-N column for `small`; then mean ADD(-S), wall times and inference time per frame),
+   budget, seeds, data sizes and command: printed, written to OUT/table.md, all numbers in OUT/results.json.
 """
 from __future__ import annotations
 
@@ -62,6 +66,9 @@ COLUMN_NAMES = {
 ACC_KEY = "accuracy_add_s_0.1d"
 TRAIN_MARKER = "bench_train.json"
 EVAL_MARKER = "bench_eval.json"
+INFER_MARKER = "bench_infer.json"
+BENCH_OBJECTS = (1, 4)  # objects per timed frame: LineMOD's one target, and about the test frames' mean (3-6)
+BENCH_FRAMES = 20  # timed frames per figure (after 3 warm-up frames)
 CHECKPOINT_LIMIT_MB = 20  # the largest checkpoint the repository takes (issue 8)
 
 
@@ -94,6 +101,7 @@ class RunRecord:
     eval_wall_s: float | None = None
     checkpoint: Path | None = None
     metrics: dict | None = None
+    inference: dict | None = None  # objects per frame (str) -> `mpf6d bench --json` figures
     notes: list[str] = field(default_factory=list)
 
 
@@ -275,6 +283,38 @@ def evaluate_one(r: RunRecord, a: argparse.Namespace, test_data: Path, out: Path
     r.status = "evaluated"
 
 
+def time_one(r: RunRecord, a: argparse.Namespace, out: Path) -> None:
+    """Inference time per frame of the evaluated checkpoint (``mpf6d bench``), BENCH_OBJECTS objects per frame."""
+    assert r.checkpoint is not None
+    digest = _sha256(r.checkpoint)
+    marker = _read_json(r.eval_dir / INFER_MARKER)
+    threads = os.cpu_count() or 1
+    if (marker is not None and marker.get("sha256") == digest and marker.get("frames") == BENCH_FRAMES
+            and sorted(marker.get("figures", {})) == sorted(str(k) for k in BENCH_OBJECTS)
+            and all(f["load_average"][0] <= f["threads"] for f in marker["figures"].values())):
+        print(f"\n== {r.config} seed {r.seed}: inference timed ({r.checkpoint.name}), skipped")
+        r.inference = marker["figures"]
+        return
+    figures, shown = {}, []
+    log = out / "logs" / f"bench_{r.config}_seed{r.seed}.log"
+    for k in BENCH_OBJECTS:
+        cmd = _mpf6d("bench", "--checkpoint", str(r.checkpoint), "--frames", str(BENCH_FRAMES), "--objects", str(k),
+                     "--threads", str(threads), "--json")
+        if a.device:
+            cmd += ["--device", a.device]
+        _run(cmd, f"time '{r.config}' seed {r.seed} ({r.checkpoint.name}): {k} object(s) per frame", log, quiet=True)
+        # the JSON line is the last one `mpf6d bench --json` printed into the log
+        figures[str(k)] = json.loads(log.read_text().rstrip().splitlines()[-1])
+        shown.append(_shown(cmd))
+        f = figures[str(k)]
+        print(f"   {f['total_ms_median']:.0f} ms per frame (median, p90 {f['total_ms_p90']:.0f}), load average "
+              f"{f['load_average'][0]:.2f}" + (" — above the thread count: not an idle-core figure"
+                                               if f["load_average"][0] > f["threads"] else ""))
+    _write_json(r.eval_dir / INFER_MARKER, {"checkpoint": str(r.checkpoint), "sha256": digest,
+                                            "frames": BENCH_FRAMES, "commands": shown, "figures": figures})
+    r.inference = figures
+
+
 # ----------------------------------------------------------------------------------------------------- table
 def display_name(obj_id: int, name: str) -> str:
     """LineMOD's object name for a mesh that synth named after its file (``obj_000001`` -> ``ape``)."""
@@ -425,6 +465,16 @@ def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], siz
     add_rows.append("| train wall time per run (min) | " + " | ".join(walls(c, "train_wall_s") for c in configs) + " |")
     add_rows.append("| eval wall time per run (min) | " + " | ".join(walls(c, "eval_wall_s") for c in configs) + " |")
 
+    def infer(c: str, k: int) -> str:
+        v = [r.inference[str(k)]["total_ms_median"] for r in records
+             if r.config == c and r.inference is not None and str(k) in r.inference]
+        return f"{statistics.fmean(v):.0f}" if v else "n/a"
+
+    for k in BENCH_OBJECTS:
+        add_rows.append(f"| inference per frame, {k} object{'s' if k > 1 else ''} (ms, median) | "
+                        + " | ".join(infer(c, k) for c in configs) + " |")
+    timed = [f for r in records for f in (r.inference or {}).values()]
+
     seeds_txt = ", ".join(str(s) for s in range(a.seeds))
     best_seed = agg["configs"].get("small", {}).get("best_seed")
     body = [
@@ -450,6 +500,12 @@ def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], siz
         f"- Scene: `mpf6d synth {' '.join(SYNTH_SCENE)}` on the six meshes of `../shared/data/linemod_models/`.",
         f"- Extra overrides: {' '.join(a.extra_set) if a.extra_set else 'none'}; device: {a.device or 'auto'}.",
         f"- Machine: {_machine(a.device)}.",
+        (f"- Inference: `mpf6d bench --checkpoint CKPT --frames {BENCH_FRAMES} --objects K --threads "
+         f"{timed[0]['threads']} --json` on each evaluated checkpoint: a 640×480 frame on {timed[0]['device']}, "
+         f"the checkpoint's own inference settings (refiner iterations, depth refinement: what the table's "
+         f"accuracies were scored with), one timing at a time; load average at the start "
+         f"{min(f['load_average'][0] for f in timed):.2f}–{max(f['load_average'][0] for f in timed):.2f}."
+         if timed else "- Inference: not timed."),
         f"- Command: `{command}`",
     ]
     failed = [r for r in records if r.status.startswith("failed")]
@@ -552,6 +608,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             train_one(r, a, train_data, out)
             evaluate_one(r, a, test_data, out)
+            time_one(r, a, out)
         except (StepFailed, Mpf6dError) as e:  # Mpf6dError: a config that does not load
             r.status = f"failed: {e}"
             print(f"linemod_synth: {e}", file=sys.stderr)
@@ -575,7 +632,7 @@ def main(argv: list[str] | None = None) -> int:
         "aggregate": agg,
         "runs": [{"config": r.config, "seed": r.seed, "status": r.status, "run_dir": str(r.run_dir),
                   "checkpoint": str(r.checkpoint) if r.checkpoint else None, "train_wall_s": r.train_wall_s,
-                  "eval_wall_s": r.eval_wall_s, "notes": r.notes,
+                  "eval_wall_s": r.eval_wall_s, "notes": r.notes, "inference": r.inference,
                   "metrics": None if r.metrics is None else {k: r.metrics[k] for k in ("objects", "all", "class_mean")}}
                  for r in records],
     })
