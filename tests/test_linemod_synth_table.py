@@ -1,0 +1,59 @@
+"""``bench/linemod_synth.py``'s table: known per-run accuracies and timings give known cells, the verdict
+says which configs ``small`` is behind, and the inference rows show each config's ``mpf6d bench`` figures."""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def bench():
+    spec = importlib.util.spec_from_file_location("linemod_synth", REPO / "bench" / "linemod_synth.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # its dataclasses resolve their annotations through sys.modules
+    spec.loader.exec_module(mod)
+    yield mod
+    sys.modules.pop(spec.name, None)
+
+
+def _record(bench, config: str, seed: int, ape: float, can: float, ms1: float | None) -> object:
+    key = bench.ACC_KEY
+    r = bench.RunRecord(config, seed, Path(f"/x/{config}/seed{seed}"), Path(f"/e/{config}/seed{seed}"))
+    r.status, r.train_wall_s, r.eval_wall_s = "evaluated", 600.0, 60.0
+    r.metrics = {"objects": {"1": {"name": "obj_000001", key: ape, "symmetric": False, "n": 10},
+                             "5": {"name": "obj_000005", key: can, "symmetric": False, "n": 10}},
+                 "class_mean": {key: (ape + can) / 2, "add_s": 0.02}}
+    if ms1 is not None:
+        r.inference = {str(k): {"total_ms_median": ms1 * k, "total_ms_p90": ms1 * k, "threads": 2, "device": "cpu",
+                                "load_average": [0.1, 0.1, 0.1]} for k in bench.BENCH_OBJECTS}
+    return r
+
+
+def test_the_table_has_known_cells_the_verdict_and_the_inference_rows(bench):
+    records = [_record(bench, "small", 0, 0.50, 0.70, 100.0), _record(bench, "small", 1, 0.60, 0.80, 110.0),
+               _record(bench, "ablation1_no_pyramid_resnet", 0, 0.90, 0.90, 80.0),
+               _record(bench, "densefusion", 0, 0.10, 0.30, None)]
+    configs = ["small", "ablation1_no_pyramid_resnet", "densefusion"]
+    a = argparse.Namespace(configs=configs, seeds=2, steps=3000, train_frames=1500, val_frames=60, test_frames=200,
+                           eval_checkpoint="last", data_seed=1, test_seed=2, extra_set=[], device=None)
+    agg = bench.aggregate(records, configs)
+    assert agg["configs"]["small"]["average"]["mean"] == pytest.approx(0.65)  # (0.60 + 0.70) / 2
+    assert agg["configs"]["small"]["best_seed"] == 1
+    sizes = {"train": (1500, 6715), "val": (60, 269), "test": (200, 902)}
+    text = bench.render_table(a, agg, records, sizes, "CMD")
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
+            for line in text.splitlines() if line.startswith("| ")}
+    assert rows["ape"] == ["55.0 (7.1)", "60.0", "90.0", "10.0"]  # mean (sample std) over small's two seeds
+    assert rows["**Average**"] == ["65.0 (7.1)", "70.0", "90.0", "20.0"]
+    # the mean of the seeds' medians; a config never timed says so
+    assert rows["inference per frame, 1 object (ms, median)"] == ["105", "80", "n/a"]
+    assert rows[f"inference per frame, {bench.BENCH_OBJECTS[-1]} objects (ms, median)"] == \
+        [f"{105 * bench.BENCH_OBJECTS[-1]}", f"{80 * bench.BENCH_OBJECTS[-1]}", "n/a"]
+    assert "**behind `ablation1_no_pyramid_resnet` (90.0)**" in text and "ahead of `densefusion` (20.0)" in text
+    assert "--threads 2 --json" in text and "load average at the start 0.10–0.10" in text
