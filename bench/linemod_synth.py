@@ -100,6 +100,7 @@ class RunRecord:
     train_wall_s: float | None = None
     eval_wall_s: float | None = None
     checkpoint: Path | None = None
+    checkpoint_sha256: str | None = None  # of the evaluated checkpoint: its eval and timing markers name it
     metrics: dict | None = None
     inference: dict | None = None  # objects per frame (str) -> `mpf6d bench --json` figures
     notes: list[str] = field(default_factory=list)
@@ -278,15 +279,15 @@ def evaluate_one(r: RunRecord, a: argparse.Namespace, test_data: Path, out: Path
         _write_json(r.eval_dir / EVAL_MARKER, {"checkpoint": str(ckpt), "sha256": digest, "test_frames": a.test_frames,
                                                "command": _shown(cmd),
                                                "wall_s": r.eval_wall_s})
-    r.checkpoint = ckpt
+    r.checkpoint, r.checkpoint_sha256 = ckpt, digest
     r.metrics = json.loads(metrics_path.read_text())
     r.status = "evaluated"
 
 
 def time_one(r: RunRecord, a: argparse.Namespace, out: Path) -> None:
     """Inference time per frame of the evaluated checkpoint (``mpf6d bench``), BENCH_OBJECTS objects per frame."""
-    assert r.checkpoint is not None
-    digest = _sha256(r.checkpoint)
+    assert r.checkpoint is not None and r.checkpoint_sha256 is not None, "time_one follows evaluate_one"
+    digest = r.checkpoint_sha256
     marker = _read_json(r.eval_dir / INFER_MARKER)
     threads = os.cpu_count() or 1
     if (marker is not None and marker.get("sha256") == digest and marker.get("frames") == BENCH_FRAMES
