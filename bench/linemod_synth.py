@@ -28,7 +28,8 @@ Steps, every one an ``mpf6d`` subcommand run as a subprocess (printed as it goes
    evaluation of the benchmark runs beside it.
 5. The table (ADD(-S) < 0.1 d, %, rows: objects + average, columns: configs; cells mean (std) over seeds
    and a best-of-N column for `small`; then mean ADD(-S), wall times and inference time per frame),
-   budget, seeds, data sizes and command: printed, written to OUT/table.md, all numbers in OUT/results.json.
+   the validation curves on the way (table, and OUT/validation.png), budget, seeds, data sizes and command:
+   printed, written to OUT/table.md, all numbers in OUT/results.json.
 """
 from __future__ import annotations
 
@@ -103,6 +104,7 @@ class RunRecord:
     checkpoint_sha256: str | None = None  # of the evaluated checkpoint: its eval and timing markers name it
     metrics: dict | None = None
     inference: dict | None = None  # objects per frame (str) -> `mpf6d bench --json` figures
+    validation: list[dict] = field(default_factory=list)  # the run's validations (training.curves.validation_points)
     notes: list[str] = field(default_factory=list)
 
 
@@ -317,6 +319,66 @@ def time_one(r: RunRecord, a: argparse.Namespace, out: Path) -> None:
 
 
 # ----------------------------------------------------------------------------------------------------- table
+#: (key of a validation point, row label) of the validation table, in its order
+VAL_ROWS = (("miou", "validation mIoU"), ("acc_pred_icp", "validation, predicted masks + ICP (%)"),
+            ("acc_gt_icp", "validation, GT masks + ICP (%)"))
+VAL_COLUMNS = 6  # validations shown per row, evenly spaced, the last one always
+
+
+def read_validation(r: RunRecord) -> None:
+    """The run's validation figures from its ``metrics.csv`` (none when the run never validated)."""
+    from mpf6d.training.curves import validation_points
+
+    r.validation = validation_points(r.run_dir) if (r.run_dir / "metrics.csv").is_file() else []
+
+
+def validation_table(records: list[RunRecord], configs: list[str]) -> str:
+    """Markdown: per config (first seed) the :data:`VAL_ROWS` at up to :data:`VAL_COLUMNS` shared steps."""
+    firsts = [next((r for r in records if r.config == c and r.validation), None) for c in configs]
+    firsts = [r for r in firsts if r is not None]
+    if not firsts:
+        return ""
+    shared = sorted(set.intersection(*({p["step"] for p in r.validation} for r in firsts)))
+    if not shared:
+        return ""
+    idx = sorted({round(i * (len(shared) - 1) / max(1, VAL_COLUMNS - 1)) for i in range(VAL_COLUMNS)})
+    steps = [shared[i] for i in idx]
+    lines = ["| step | " + " | ".join(f"{s:,}" for s in steps) + " |", "|---|" + "---|" * len(steps)]
+    for key, label in VAL_ROWS:
+        for r in firsts:
+            at = {p["step"]: p.get(key) for p in r.validation}
+            cells = ["n/a" if at.get(s) is None else (f"{at[s]:.3f}" if key == "miou" else f"{at[s] * 100:.1f}")
+                     for s in steps]
+            lines.append(f"| {label}, `{r.config}` seed {r.seed} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def plot_validation(records: list[RunRecord], path: Path) -> Path | None:
+    """PNG: validation ADD(-S) < 0.1 d from predicted masks + ICP against steps, one line per run."""
+    runs = [r for r in records if any("acc_pred_icp" in p for p in r.validation)]
+    if not runs:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 3.6), dpi=110)
+    for r in runs:
+        pts = [p for p in r.validation if "acc_pred_icp" in p]
+        ax.plot([p["step"] for p in pts], [100 * p["acc_pred_icp"] for p in pts], marker="o", ms=2,
+                label=f"{r.config} s{r.seed}")
+    ax.set_xlabel("optimiser step")
+    ax.set_ylabel("ADD(-S) < 0.1 d (%), pred. masks + ICP")
+    ax.set_title("validation on the way (training seed's held-out frames)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def display_name(obj_id: int, name: str) -> str:
     """LineMOD's object name for a mesh that synth named after its file (``obj_000001`` -> ``ape``)."""
     from mpf6d.data.linemod import LINEMOD_NAMES
@@ -491,6 +553,9 @@ def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], siz
         "",
         "\n".join(add_rows),
         "",
+        *(["Validation on the way (the training seed's held-out frames, `metrics.csv` of each run; "
+            "`validation.png` draws every validation):", "", vt, ""] if (vt := validation_table(records, configs))
+          else []),
         f"- Budget: {a.steps} optimiser steps per run (`--set train.max_steps={a.steps} train.epochs=…`, "
         f"the configs' own batch size), the same for every config; evaluated checkpoint: `{a.eval_checkpoint}.pt`.",
         f"- Training seeds (`train.seed`): {seeds_txt}. Data: training master seed {a.data_seed}: "
@@ -610,12 +675,14 @@ def main(argv: list[str] | None = None) -> int:
             train_one(r, a, train_data, out)
             evaluate_one(r, a, test_data, out)
             time_one(r, a, out)
+            read_validation(r)
         except (StepFailed, Mpf6dError) as e:  # Mpf6dError: a config that does not load
             r.status = f"failed: {e}"
             print(f"linemod_synth: {e}", file=sys.stderr)
             if not a.keep_going:
                 return 2
     agg = aggregate(records, a.configs)
+    plot_validation(records, out / "validation.png")
     table = render_table(a, agg, records, sizes, command)
     print("\n" + table)
     (out / "table.md").write_text("# Synthetic-LineMOD ablation benchmark\n\n" + table)
@@ -634,6 +701,7 @@ def main(argv: list[str] | None = None) -> int:
         "runs": [{"config": r.config, "seed": r.seed, "status": r.status, "run_dir": str(r.run_dir),
                   "checkpoint": str(r.checkpoint) if r.checkpoint else None, "train_wall_s": r.train_wall_s,
                   "eval_wall_s": r.eval_wall_s, "notes": r.notes, "inference": r.inference,
+                  "validation": r.validation,
                   "metrics": None if r.metrics is None else {k: r.metrics[k] for k in ("objects", "all", "class_mean")}}
                  for r in records],
     })

@@ -57,3 +57,29 @@ def test_the_table_has_known_cells_the_verdict_and_the_inference_rows(bench):
         [f"{105 * bench.BENCH_OBJECTS[-1]}", f"{80 * bench.BENCH_OBJECTS[-1]}", "n/a"]
     assert "**behind `ablation1_no_pyramid_resnet` (90.0)**" in text and "ahead of `densefusion` (20.0)" in text
     assert "--threads 2 --json" in text and "load average at the start 0.10–0.10" in text
+
+
+def test_the_validation_table_reads_each_runs_metrics_at_shared_steps(bench, tmp_path):
+    """Two runs validated at steps 100..800 (one also at 900): the table shows the shared steps, evenly
+    spaced with the last always in, each run's figures at them, and the PNG is written."""
+    records = []
+    for config, offset in (("small", 0.0), ("densefusion", 0.1)):
+        run = tmp_path / config
+        run.mkdir()
+        rows = ["step,epoch,name,value,wall_time"]
+        for i, step in enumerate(range(100, 1000 if config == "small" else 900, 100)):
+            rows += [f"{step},{i},val/miou,{0.1 * i + offset},0", f"{step},{i},val/acc_pred_icp,{0.05 * i},0",
+                     f"{step},{i},train/distance,1.0,0"]
+        (run / "metrics.csv").write_text("\n".join(rows) + "\n")
+        r = bench.RunRecord(config, 0, run, tmp_path / "e")
+        bench.read_validation(r)
+        records.append(r)
+    text = bench.validation_table(records, ["small", "densefusion"])
+    lines = text.splitlines()
+    steps = [c.strip() for c in lines[0].split("|")[2:-1]]
+    assert steps[0] == "100" and steps[-1] == "800" and len(steps) == bench.VAL_COLUMNS  # 900: small's only
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]] for line in lines[2:]}
+    assert rows["validation mIoU, `densefusion` seed 0"][-1] == "0.800"  # 0.1 * 7 + 0.1
+    assert rows["validation, predicted masks + ICP (%), `small` seed 0"][-1] == "35.0"
+    assert set(rows["validation, GT masks + ICP (%), `small` seed 0"]) == {"n/a"}  # never logged
+    assert bench.plot_validation(records, tmp_path / "v.png").stat().st_size > 1000
