@@ -99,6 +99,7 @@ class RunRecord:
     eval_dir: Path
     status: str = "pending"  # trained / evaluated / failed: ...
     train_wall_s: float | None = None
+    train_s: float | None = None  # training seconds without validations, all sittings (the trainer's elapsed_s)
     eval_wall_s: float | None = None
     checkpoint: Path | None = None
     checkpoint_sha256: str | None = None  # of the evaluated checkpoint: its eval and timing markers name it
@@ -208,6 +209,15 @@ def _checkpoint_step(path: Path) -> int:
     return load_checkpoint(path).step
 
 
+def _train_seconds(path: Path) -> float | None:
+    """Training seconds of a run up to its ``last.pt``, validations excluded, summed over every sitting (the
+    trainer's own ``elapsed_s``): exact where the subprocess wall time misses an interrupted part."""
+    from mpf6d.checkpoint import load_checkpoint
+
+    state = load_checkpoint(path).train_state or {}
+    return float(state["elapsed_s"]) if "elapsed_s" in state else None
+
+
 def train_one(r: RunRecord, a: argparse.Namespace, train_data: Path, out: Path) -> None:
     budget, epochs = budget_overrides(r.config, a.extra_set, a.steps, a.train_frames)
     overrides = list(a.extra_set) + budget + ["train.progress=false"]
@@ -231,12 +241,15 @@ def train_one(r: RunRecord, a: argparse.Namespace, train_data: Path, out: Path) 
         if done["steps"] == a.steps:
             print(f"\n== {r.config} seed {r.seed}: trained ({a.steps} steps), skipped")
             r.train_wall_s = done.get("wall_s")
+            r.train_s = done.get("train_s") or _train_seconds(last)
             r.status = "trained"
             return
         if done["steps"] > a.steps:
             raise StepFailed(f"{r.run_dir} was trained for {done['steps']} steps, more than --steps {a.steps}; "
                              f"use another --out for a smaller budget")
     resume = last.is_file()
+    # an interrupted first run, or an extension interrupted past its marker's steps: a part's wall time is lost
+    interrupted = resume and (done is None or _checkpoint_step(last) > done["steps"])
     if not resume and r.run_dir.exists():
         # the trainer stopped before its first checkpoint: nothing to continue, start over
         print(f"\n== {r.config} seed {r.seed}: {r.run_dir} has no last.pt, starting it again")
@@ -249,11 +262,13 @@ def train_one(r: RunRecord, a: argparse.Namespace, train_data: Path, out: Path) 
             f"({epochs} epochs of {a.train_frames} frames)")
     wall = _run(cmd, what, out / "logs" / f"train_{r.config}_seed{r.seed}.log", quiet=a.quiet)
     r.train_wall_s = wall + ((done or {}).get("wall_s") or 0.0)  # an extended run adds its earlier part
-    if resume and done is None:
-        r.notes.append("resumed after an interruption: train wall time is of the last part only")
+    r.train_s = _train_seconds(last)
+    if interrupted:
+        r.notes.append("resumed after an interruption: its train wall time misses the interrupted part "
+                       "(the training time without validations is exact)")
     _write_json(marker, {"config": r.config, "seed": r.seed, "steps": a.steps, "epochs": epochs,
                          "train_frames": a.train_frames, "extra_set": list(a.extra_set),
-                         "overrides": overrides, "command": _shown(cmd), "wall_s": r.train_wall_s,
+                         "overrides": overrides, "command": _shown(cmd), "wall_s": r.train_wall_s, "train_s": r.train_s,
                          "finished": datetime.now(timezone.utc).isoformat(timespec="seconds")})
     r.status = "trained"
 
@@ -526,6 +541,8 @@ def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], siz
         return f"{statistics.fmean(v) / 60:.1f}" if v else "n/a"
 
     add_rows.append("| train wall time per run (min) | " + " | ".join(walls(c, "train_wall_s") for c in configs) + " |")
+    add_rows.append("| training time per run, validations excluded (min) | "
+                    + " | ".join(walls(c, "train_s") for c in configs) + " |")
     add_rows.append("| eval wall time per run (min) | " + " | ".join(walls(c, "eval_wall_s") for c in configs) + " |")
 
     def infer(c: str, k: int) -> str:
@@ -700,7 +717,7 @@ def main(argv: list[str] | None = None) -> int:
         "aggregate": agg,
         "runs": [{"config": r.config, "seed": r.seed, "status": r.status, "run_dir": str(r.run_dir),
                   "checkpoint": str(r.checkpoint) if r.checkpoint else None, "train_wall_s": r.train_wall_s,
-                  "eval_wall_s": r.eval_wall_s, "notes": r.notes, "inference": r.inference,
+                  "train_s": r.train_s, "eval_wall_s": r.eval_wall_s, "notes": r.notes, "inference": r.inference,
                   "validation": r.validation,
                   "metrics": None if r.metrics is None else {k: r.metrics[k] for k in ("objects", "all", "class_mean")}}
                  for r in records],

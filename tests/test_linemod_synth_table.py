@@ -25,7 +25,7 @@ def bench():
 def _record(bench, config: str, seed: int, ape: float, can: float, ms1: float | None) -> object:
     key = bench.ACC_KEY
     r = bench.RunRecord(config, seed, Path(f"/x/{config}/seed{seed}"), Path(f"/e/{config}/seed{seed}"))
-    r.status, r.train_wall_s, r.eval_wall_s = "evaluated", 600.0, 60.0
+    r.status, r.train_wall_s, r.train_s, r.eval_wall_s = "evaluated", 600.0 + 60 * seed, 540.0, 60.0
     r.metrics = {"objects": {"1": {"name": "obj_000001", key: ape, "symmetric": False, "n": 10},
                              "5": {"name": "obj_000005", key: can, "symmetric": False, "n": 10}},
                  "class_mean": {key: (ape + can) / 2, "add_s": 0.02}}
@@ -51,6 +51,8 @@ def test_the_table_has_known_cells_the_verdict_and_the_inference_rows(bench):
             for line in text.splitlines() if line.startswith("| ")}
     assert rows["ape"] == ["55.0 (7.1)", "60.0", "90.0", "10.0"]  # mean (sample std) over small's two seeds
     assert rows["**Average**"] == ["65.0 (7.1)", "70.0", "90.0", "20.0"]
+    assert rows["train wall time per run (min)"] == ["10.5", "10.0", "10.0"]  # small: (10 + 11) / 2
+    assert rows["training time per run, validations excluded (min)"] == ["9.0", "9.0", "9.0"]
     # the mean of the seeds' medians; a config never timed says so
     assert rows["inference per frame, 1 object (ms, median)"] == ["105", "80", "n/a"]
     assert rows[f"inference per frame, {bench.BENCH_OBJECTS[-1]} objects (ms, median)"] == \
