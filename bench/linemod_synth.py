@@ -203,19 +203,15 @@ def budget_overrides(config: str, extra: list[str], steps: int, train_frames: in
     return [f"train.max_steps={steps}", f"train.epochs={epochs}"], epochs
 
 
-def _checkpoint_step(path: Path) -> int:
+def _progress(path: Path) -> tuple[int, float | None]:
+    """(optimiser step, training seconds) of a run's ``last.pt``. The seconds are the trainer's own
+    ``elapsed_s``: validations excluded, summed over every sitting, so exact where the subprocess wall time
+    misses an interrupted part."""
     from mpf6d.checkpoint import load_checkpoint
 
-    return load_checkpoint(path).step
-
-
-def _train_seconds(path: Path) -> float | None:
-    """Training seconds of a run up to its ``last.pt``, validations excluded, summed over every sitting (the
-    trainer's own ``elapsed_s``): exact where the subprocess wall time misses an interrupted part."""
-    from mpf6d.checkpoint import load_checkpoint
-
-    state = load_checkpoint(path).train_state or {}
-    return float(state["elapsed_s"]) if "elapsed_s" in state else None
+    ckpt = load_checkpoint(path)
+    state = ckpt.train_state or {}
+    return ckpt.step, (float(state["elapsed_s"]) if "elapsed_s" in state else None)
 
 
 def train_one(r: RunRecord, a: argparse.Namespace, train_data: Path, out: Path) -> None:
@@ -228,9 +224,10 @@ def train_one(r: RunRecord, a: argparse.Namespace, train_data: Path, out: Path) 
     marker = r.run_dir / TRAIN_MARKER
     done = _read_json(marker)
     last = r.run_dir / "last.pt"
-    if done is None and last.is_file() and _checkpoint_step(last) >= a.steps:
+    at_step, at_s = _progress(last) if last.is_file() else (0, None)
+    if done is None and at_step >= a.steps:
         # finished, but stopped before the marker was written: resuming would train one step more
-        done = {"config": r.config, "seed": r.seed, "steps": _checkpoint_step(last), "wall_s": None,
+        done = {"config": r.config, "seed": r.seed, "steps": at_step, "wall_s": None,
                 "note": "marker written after the fact from last.pt"}
         _write_json(marker, done)
     if done is not None:
@@ -238,10 +235,14 @@ def train_one(r: RunRecord, a: argparse.Namespace, train_data: Path, out: Path) 
         differs = [f"{k} {done[k]} (now {v})" for k, v in same.items() if k in done and done[k] != v]
         if differs:
             raise StepFailed(f"{r.run_dir} was trained with {', '.join(differs)}; use another --out")
+        if done["steps"] == a.steps and at_step > a.steps:
+            # an extension to a larger --steps was interrupted: last.pt is no longer the marker's checkpoint
+            raise StepFailed(f"{r.run_dir}/last.pt is at step {at_step}, past the {a.steps} steps it was trained "
+                             f"for: an extension is in progress; rerun with its larger --steps")
         if done["steps"] == a.steps:
             print(f"\n== {r.config} seed {r.seed}: trained ({a.steps} steps), skipped")
             r.train_wall_s = done.get("wall_s")
-            r.train_s = done.get("train_s") or _train_seconds(last)
+            r.train_s = done.get("train_s") or at_s
             r.status = "trained"
             return
         if done["steps"] > a.steps:
@@ -249,7 +250,7 @@ def train_one(r: RunRecord, a: argparse.Namespace, train_data: Path, out: Path) 
                              f"use another --out for a smaller budget")
     resume = last.is_file()
     # an interrupted first run, or an extension interrupted past its marker's steps: a part's wall time is lost
-    interrupted = resume and (done is None or _checkpoint_step(last) > done["steps"])
+    interrupted = resume and (done is None or at_step > done["steps"])
     if not resume and r.run_dir.exists():
         # the trainer stopped before its first checkpoint: nothing to continue, start over
         print(f"\n== {r.config} seed {r.seed}: {r.run_dir} has no last.pt, starting it again")
@@ -262,7 +263,7 @@ def train_one(r: RunRecord, a: argparse.Namespace, train_data: Path, out: Path) 
             f"({epochs} epochs of {a.train_frames} frames)")
     wall = _run(cmd, what, out / "logs" / f"train_{r.config}_seed{r.seed}.log", quiet=a.quiet)
     r.train_wall_s = wall + ((done or {}).get("wall_s") or 0.0)  # an extended run adds its earlier part
-    r.train_s = _train_seconds(last)
+    r.train_s = _progress(last)[1]
     if interrupted:
         r.notes.append("resumed after an interruption: its train wall time misses the interrupted part "
                        "(the training time without validations is exact)")
