@@ -106,7 +106,8 @@ def main(argv: list[str] | None = None) -> int:
         model = trainer.module.eval()
         table = class_point_table([i.points for i in trainer.object_infos])[0].to(trainer.device)
         refine = m.refine_iters_eval if refiner_trained(ckpt) else 0  # as inference runs it
-        loader = trainer._loader(trainer.val_set, ShardedBatchSampler(trainer.plan.val_indices, 8, shuffle=False))
+        loader = trainer._loader(trainer.val_set, ShardedBatchSampler(trainer.plan.val_indices, 8, shuffle=False,
+                                                                        pad=False))
         gen = torch.Generator(device=trainer.device).manual_seed(0)
         icp_gen = torch.Generator(device=trainer.device).manual_seed(1)
         with torch.inference_mode():

@@ -242,3 +242,25 @@ def test_mask_gap_counts_sorts_each_failure_once():
     iou = t([0.95, 0.0, 0.3, 0.6, 0.9, 0.7])
     counts = dict(zip(MASK_GAP, mask_gap_counts(ok_gt, ok_pred, found, iou).tolist()))
     assert counts == {"lost": 1, "wrong_mask": 1, "loose_mask": 1, "good_mask": 1, "gt_fails": 1}
+
+
+def test_validation_counts_each_frame_once_when_the_frames_do_not_fill_the_last_batch(tmp_path):
+    """3 validation frames of one instance each at batch 2: the last batch is short, not filled up with
+    a repeated frame (which would count 4 instances and weigh one frame twice)."""
+    data = write_bop(tmp_path / "ds", num_frames=3, extra_split="test")
+    cfg = load_config("small", FAST + ["train.max_steps=1", "train.batch_size=2"])
+    train(cfg, data, tmp_path / "run")
+    by = {r["name"]: r["value"] for r in read_metrics(tmp_path / "run")}
+    assert by["val/instances"] == 3.0
+    assert by["val/lost_gt"] == 0.0 and by["val/acc_gt"] in (0.0, 1 / 3, 2 / 3, 1.0)
+
+
+def test_unpadded_sampler_yields_every_index_once():
+    from mpf6d.training.sampler import ShardedBatchSampler
+    idx = list(range(10, 27))  # 17 frames
+    one = [[i for _, i in b] for b in ShardedBatchSampler(idx, 4, shuffle=False, pad=False)]
+    assert one == [idx[0:4], idx[4:8], idx[8:12], idx[12:16], idx[16:17]]
+    padded = [[i for _, i in b] for b in ShardedBatchSampler(idx, 4, shuffle=False)]
+    assert padded[-1] == [26, 10, 11, 12]  # training's cyclic fill, unchanged
+    ranks = [[i for b in ShardedBatchSampler(idx, 2, r, 2, shuffle=False, pad=False) for _, i in b] for r in (0, 1)]
+    assert sorted(ranks[0] + ranks[1]) == idx

@@ -30,6 +30,9 @@ class ShardedBatchSampler(Sampler[list[tuple[int, int]]]):
         seed, epoch: determine the permutation.
         shuffle: False keeps ``indices`` order (validation).
         start_batch: skip this many batches (resume mid-epoch).
+        pad: fill the last global batch up with frames from the start (training: every rank takes the same
+            number of equal steps); False: the last batch is short and every index comes once
+            (validation, whose sums would otherwise count the repeated frames twice).
 
     ``epoch`` and ``start_batch`` may be changed between iterations (one sampler serves a persistent
     DataLoader for the whole run). Batches are lists of ``(epoch, index)`` so that the epoch travels
@@ -37,7 +40,7 @@ class ShardedBatchSampler(Sampler[list[tuple[int, int]]]):
     """
 
     def __init__(self, indices: Sequence[int], batch_size: int, rank: int = 0, world_size: int = 1, seed: int = 0,
-                 epoch: int = 0, shuffle: bool = True, start_batch: int = 0) -> None:
+                 epoch: int = 0, shuffle: bool = True, start_batch: int = 0, pad: bool = True) -> None:
         if len(indices) == 0:
             raise ValueError("no frames to sample from")
         self.indices = list(indices)
@@ -45,6 +48,7 @@ class ShardedBatchSampler(Sampler[list[tuple[int, int]]]):
         self.rank, self.world_size = rank, world_size
         self.seed, self.epoch, self.shuffle = seed, epoch, shuffle
         self.start_batch = start_batch
+        self.pad = pad
 
     @staticmethod
     def batches_per_epoch(n: int, batch_size: int, world_size: int) -> int:
@@ -62,11 +66,13 @@ class ShardedBatchSampler(Sampler[list[tuple[int, int]]]):
             order = list(range(n))
         steps = self.batches_per_epoch(n, self.batch_size, self.world_size)
         per_step = self.batch_size * self.world_size
-        total = steps * per_step
-        order = [order[i % n] for i in range(total)]
+        if self.pad:
+            order = [order[i % n] for i in range(steps * per_step)]
         for s in range(self.start_batch, steps):
             lo = s * per_step + self.rank * self.batch_size
-            yield [(self.epoch, self.indices[i]) for i in order[lo: lo + self.batch_size]]
+            batch = [(self.epoch, self.indices[i]) for i in order[lo: lo + self.batch_size]]
+            if batch:  # unpadded, a rank's share of the last step may be empty
+                yield batch
 
 
 class EpochIndexed(Dataset):

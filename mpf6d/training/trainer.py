@@ -885,7 +885,8 @@ class Trainer:
         idx = shard_evenly(self.plan.val_indices, self.ctx.rank, self.ctx.world_size)
         if idx:
             if self._val_loader is None:
-                self._val_loader = self._loader(self.val_set, ShardedBatchSampler(idx, t.batch_size, shuffle=False))
+                self._val_loader = self._loader(self.val_set, ShardedBatchSampler(idx, t.batch_size, shuffle=False,
+                                                                                  pad=False))
             gen = torch.Generator(device=self.device).manual_seed(_step_seed(t.seed, 0, 0) + 7)
             # the depth refinement's own draws, so that its settings leave the network's figures alone
             icp_gen = torch.Generator(device=self.device).manual_seed(_step_seed(t.seed, 0, 0) + 11)
