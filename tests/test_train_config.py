@@ -132,3 +132,15 @@ def test_sampler_shards_match_one_process_with_the_doubled_batch_and_resume():
     assert sorted(set(sum(one, []))) == idx  # every frame seen
     assert batches(idx, 4, seed=3, epoch=1, start_batch=2) == one[2:]
     assert batches(idx, 4, seed=3, epoch=2) != one  # a new order each epoch
+
+
+def test_unpadded_sampler_yields_every_index_once():
+    idx = list(range(10, 27))  # 17 frames
+    one = [[i for _, i in b] for b in ShardedBatchSampler(idx, 4, shuffle=False, pad=False)]
+    assert one == [idx[0:4], idx[4:8], idx[8:12], idx[12:16], idx[16:17]]
+    padded = [[i for _, i in b] for b in ShardedBatchSampler(idx, 4, shuffle=False)]
+    assert padded[-1] == [26, 10, 11, 12]  # training's cyclic fill, unchanged
+    ranks = [list(ShardedBatchSampler(idx, 2, r, 2, shuffle=False, pad=False)) for r in (0, 1)]
+    assert sorted(i for r in ranks for b in r for _, i in b) == idx
+    assert [len(r) for r in ranks] == [5, 4]  # 17 frames in steps of 2 × 2: rank 1 has nothing in the fifth
+    assert [len(ShardedBatchSampler(idx, 2, r, 2, shuffle=False, pad=False)) for r in (0, 1)] == [5, 4]

@@ -252,15 +252,5 @@ def test_validation_counts_each_frame_once_when_the_frames_do_not_fill_the_last_
     train(cfg, data, tmp_path / "run")
     by = {r["name"]: r["value"] for r in read_metrics(tmp_path / "run")}
     assert by["val/instances"] == 3.0
-    assert by["val/lost_gt"] == 0.0 and by["val/acc_gt"] in (0.0, 1 / 3, 2 / 3, 1.0)
-
-
-def test_unpadded_sampler_yields_every_index_once():
-    from mpf6d.training.sampler import ShardedBatchSampler
-    idx = list(range(10, 27))  # 17 frames
-    one = [[i for _, i in b] for b in ShardedBatchSampler(idx, 4, shuffle=False, pad=False)]
-    assert one == [idx[0:4], idx[4:8], idx[8:12], idx[12:16], idx[16:17]]
-    padded = [[i for _, i in b] for b in ShardedBatchSampler(idx, 4, shuffle=False)]
-    assert padded[-1] == [26, 10, 11, 12]  # training's cyclic fill, unchanged
-    ranks = [[i for b in ShardedBatchSampler(idx, 2, r, 2, shuffle=False, pad=False) for _, i in b] for r in (0, 1)]
-    assert sorted(ranks[0] + ranks[1]) == idx
+    assert by["val/lost_gt"] == 0.0
+    assert by["val/acc_gt"] * 3 == pytest.approx(round(by["val/acc_gt"] * 3))  # k of 3, not of 4

@@ -4,7 +4,8 @@ Each epoch's order is a permutation drawn from ``(seed, epoch)`` only, padded cy
 number of global batches (``batch_size × world_size`` frames), so every rank takes the same number of
 steps. Step s of the epoch uses global positions ``[s·W·B, (s+1)·W·B)``, of which rank r takes the r-th
 block of B: K ranks with batch B see exactly the frames one process with batch K·B sees. Resuming at
-batch k of an epoch just starts the iteration there; nothing else has to be stored.
+batch k of an epoch just starts the iteration there; nothing else has to be stored. Validation
+(``pad=False``) takes every index once instead: its last batch is short.
 """
 from __future__ import annotations
 
@@ -55,7 +56,11 @@ class ShardedBatchSampler(Sampler[list[tuple[int, int]]]):
         return max(1, math.ceil(n / (batch_size * world_size)))
 
     def __len__(self) -> int:
-        return self.batches_per_epoch(len(self.indices), self.batch_size, self.world_size) - self.start_batch
+        steps = self.batches_per_epoch(len(self.indices), self.batch_size, self.world_size)
+        if not self.pad:  # a rank whose share of the last step is empty takes one step fewer
+            steps = min(steps, max(0, math.ceil((len(self.indices) - self.rank * self.batch_size)
+                                                / (self.batch_size * self.world_size))))
+        return steps - self.start_batch
 
     def __iter__(self) -> Iterator[list[tuple[int, int]]]:
         n = len(self.indices)
