@@ -1,12 +1,14 @@
 """Experiment configs: ``name``, ``objects``, ``model:`` and ``train:``, with ``base:`` inheritance.
 
-A config is named (``small`` → ``mpf6d/configs/small.yaml``, shipped with the package) or a YAML path.
-``base: NAME_OR_PATH`` inherits another config (a relative path is relative to the file that names it);
+A config is named (``small`` → ``mpf6d/configs/small.yaml``, shipped with the package), a YAML path, or a
+checkpoint (``.pt``), whose stored config is the one that trained it (a shipped model's recipe, to train again
+or to fine-tune with). ``base: NAME_OR_PATH`` inherits another config (a relative path is relative to the file that names it);
 the child's keys win, nested sections merge. Command-line overrides (``train.lr=5e-5``) are applied last.
 Every key must exist in the dataclasses: a typo is a :class:`ConfigError`, never silently ignored.
 """
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -37,6 +39,9 @@ class ExperimentConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
 
 
+CHECKPOINT_SUFFIXES = (".pt", ".pth")  # a config path with these suffixes is read from the checkpoint
+
+
 def configs_dir() -> Path:
     """Folder of the shipped configs (``mpf6d/configs``)."""
     return Path(str(resources.files("mpf6d") / "configs"))
@@ -51,7 +56,7 @@ def _locate(name_or_path: str | Path, relative_to: Path | None = None) -> Path:
     """The YAML file of a config name or path."""
     text = str(name_or_path)
     candidates = []
-    if text.endswith((".yaml", ".yml")) or "/" in text or Path(text).is_file():
+    if text.endswith((".yaml", ".yml", *CHECKPOINT_SUFFIXES)) or "/" in text or Path(text).is_file():
         p = Path(text).expanduser()
         if not p.is_absolute() and relative_to is not None:
             candidates.append(relative_to / p)
@@ -62,7 +67,7 @@ def _locate(name_or_path: str | Path, relative_to: Path | None = None) -> Path:
         if c.is_file():
             return c
     known = ", ".join(available_configs()) or "none"
-    raise ConfigError(f"config '{text}' not found (shipped configs: {known}; or give a YAML path)")
+    raise ConfigError(f"config '{text}' not found (shipped configs: {known}; or give a YAML path or a checkpoint)")
 
 
 def _resolve_file(path: Path, chain: tuple[Path, ...] = ()) -> dict:
@@ -71,7 +76,7 @@ def _resolve_file(path: Path, chain: tuple[Path, ...] = ()) -> dict:
     if path in chain:
         cycle = " -> ".join(p.name for p in (*chain, path))
         raise ConfigError(f"config inheritance cycle: {cycle}", path)
-    data = read_yaml(path)
+    data = _read_checkpoint_config(path) if path.suffix in CHECKPOINT_SUFFIXES else read_yaml(path)
     base = data.pop("base", None)
     if base is None:
         return data
@@ -80,6 +85,16 @@ def _resolve_file(path: Path, chain: tuple[Path, ...] = ()) -> dict:
     parent = _resolve_file(_locate(base, path.parent), (*chain, path))
     parent.pop("name", None)
     return merge(parent, data)
+
+
+def _read_checkpoint_config(path: Path) -> dict:
+    """The resolved config a checkpoint was trained with (its ``config`` entry)."""
+    from mpf6d.checkpoint import load_checkpoint  # torch: only when a checkpoint is named
+
+    config = load_checkpoint(path).config  # a file that is not a checkpoint: CheckpointError says what it is
+    if not isinstance(config, dict):
+        raise ConfigError("the checkpoint stores no config", path)
+    return copy.deepcopy(config)
 
 
 def config_from_dict(data: dict, source: str = "config") -> ExperimentConfig:

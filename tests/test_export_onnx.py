@@ -97,3 +97,23 @@ def test_densefusion_export_falls_back_to_the_dynamo_exporter(tmp_path):
     a, b = ref.predict(rgb, depth, K), est.predict(rgb, depth, K)
     assert [p.obj_id for p in a] == [p.obj_id for p in b]
     assert all(np.abs(p.t - q.t).max() < 1e-4 for p, q in zip(a, b))
+
+
+def test_the_segmentations_test_time_flip_is_exported(tmp_path):
+    """With ``model.seg_test_flip`` the exported segmentation graph holds the mirrored pass too: its
+    logits match PyTorch's (which differ from the unflipped network's)."""
+    import torch
+
+    from mpf6d.inference.export import sample_inputs
+
+    cfg = tiny_model_config(seg_test_flip=True)
+    model = calibrated_model(cfg, 2)
+    res = export_onnx(model, tmp_path / "flip.onnx", config={"name": "tiny", "model": model_config_dict(cfg)},
+                      obj_ids=[1, 2], objects=[])
+    assert res.max_abs_diff["segmentation"] < 1e-4, res.max_abs_diff
+    rgb = sample_inputs(cfg, 2, 1, 1, (96, 128))["segmentation"][0]
+    plain = calibrated_model(tiny_model_config(), 2)
+    plain.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        assert (model.segment(rgb) - plain.eval().segment(rgb)).abs().max() > 1e-3
+    assert Estimator.from_onnx(res.manifest).model_config.seg_test_flip

@@ -376,3 +376,27 @@ def test_segmentation_output_stride_keeps_the_tensors_and_doubles_the_grid() -> 
         assert at8.backbone(x).shape[-2:] == (8, 12) and at4.backbone(x).shape[-2:] == (16, 24)
         assert at8(x).shape == at4(x).shape == (1, 3, 64, 96)
         assert not torch.allclose(at8(x), at4(x))  # the same weights, a denser (other) function
+
+
+def test_test_time_flip_averages_the_frame_and_its_mirror_at_inference_only() -> None:
+    """``seg_test_flip``: in eval mode the logits are the mean of the frame's and its mirror's (mirrored
+    back), so a mirrored frame segments as the mirrored segmentation; training's passes are untouched;
+    the exported segmentation stage sees the same logits."""
+    from mpf6d.inference.stages import SegmentationStage
+
+    torch.manual_seed(0)
+    plain = build_model(tiny(), C).eval()
+    flip = build_model(tiny(seg_test_flip=True), C).eval()
+    flip.load_state_dict(plain.state_dict())
+    rgb, _, _ = frames()
+    with torch.no_grad():
+        a, mirrored = plain.segment(rgb), plain.segment(rgb.flip(-1)).flip(-1)
+        assert (a - mirrored).abs().max() > 1e-3  # a random network is not mirror-symmetric: the test can fail
+        torch.testing.assert_close(flip.segment(rgb), 0.5 * (a + mirrored))
+        torch.testing.assert_close(flip.segment(rgb.flip(-1)), flip.segment(rgb).flip(-1))
+        assert torch.equal(SegmentationStage(flip)(rgb), flip.label_logits(flip.segment(rgb)).argmax(dim=1))
+    plain.train(), flip.train()
+    torch.manual_seed(3)
+    train_plain = plain.segment(rgb)
+    torch.manual_seed(3)  # the same dropout draws
+    torch.testing.assert_close(flip.segment(rgb), train_plain)

@@ -115,6 +115,26 @@ def test_checkpoint_rejects_code_and_reports_config_differences(tmp_path):
     assert strip_prefixes({"module._orig_mod.x": 1}) == {"x": 1}
 
 
+def test_a_checkpoint_names_the_config_it_was_trained_with(tmp_path):
+    cfg = load_config("small", ["train.lr=2e-4", "model.num_points=96", "objects=[1,2]"])
+    path = save_checkpoint(tmp_path / "model.pt", model_state={}, config=config_to_dict(cfg), obj_ids=[1, 2],
+                           objects=[], epoch=0, step=0)
+    again = load_config(path)  # a Path, or a string the way `--config` passes it
+    assert config_to_dict(again) == config_to_dict(cfg) and again.name == "small"
+    assert load_config(str(path), ["train.lr=1e-5"]).train.lr == pytest.approx(1e-5)  # overrides last, as for YAML
+    child = tmp_path / "child.yaml"  # and `base:` may name one
+    child.write_text("base: model.pt\ntrain:\n  epochs: 3\n")
+    derived = load_config(child)
+    assert derived.train.epochs == 3 and derived.train.lr == pytest.approx(2e-4) and derived.model.num_points == 96
+    text = tmp_path / "notes.pt"
+    text.write_text("not a checkpoint")
+    with pytest.raises(Mpf6dError, match="not an mpf6d checkpoint: it is a text file") as e:
+        load_config(text)
+    assert "weights_only" not in str(e.value)
+    with pytest.raises(ConfigError, match="or a checkpoint"):
+        load_config(tmp_path / "missing.pt")
+
+
 def test_sampler_shards_match_one_process_with_the_doubled_batch_and_resume():
     idx = list(range(10, 27))  # 17 frames
 

@@ -13,6 +13,7 @@ EPILOG = """examples:
   mpf6d train --config paper --data Linemod_preprocessed --out runs/lm --set train.epochs=50 train.batch_size=8
   mpf6d train --out runs/lm --resume
   mpf6d train --config small --data my_data --out runs/mine --init checkpoints/demo_small.pt
+  mpf6d train --config checkpoints/demo_small.pt --init checkpoints/demo_small.pt --data my_data --out runs/ft
   torchrun --nproc_per_node=4 -m mpf6d train --config paper --data ycbv --out runs/ycbv
 
 --init CKPT (warm start, fine-tuning): a new run whose network starts from CKPT's weights, with a new
@@ -31,8 +32,8 @@ dataset, splits and validation frames, all recorded in its checkpoint. Other fra
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("train", help="train MPF6D jointly (segmentation + pose + refiner)",
                               description=__doc__, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", help="shipped config name (small, paper, ...) or YAML path; with --resume it "
-                   "defaults to RUN_DIR/config.yaml")
+    p.add_argument("--config", help="shipped config name (small, paper, ...), YAML path, or checkpoint (the config "
+                   "that trained it); with --resume it defaults to RUN_DIR/config.yaml")
     p.add_argument("--data", help="training dataset (BOP, LineMOD or YCB-Video layout); with --resume it defaults "
                    "to the run's")
     p.add_argument("--split", help="training split (default: train; with --resume the run's)")
@@ -59,7 +60,8 @@ def run(args: argparse.Namespace) -> int:
     config = args.config
     if config is None:
         if not args.resume:
-            raise ConfigError("--config is required (a shipped name such as 'small' or 'paper', or a YAML path)")
+            raise ConfigError("--config is required (a shipped name such as 'small' or 'paper', a YAML path "
+                              "or a checkpoint)")
         config = str(Path(args.out) / "config.yaml")
     overrides = list(args.overrides)
     if args.seed is not None:

@@ -52,7 +52,7 @@ class _SegmentationExport(nn.Module):
         self.model = model
 
     def forward(self, rgb: Tensor) -> tuple[Tensor, Tensor]:
-        logits = self.model.label_logits(self.model.segmentation(self.model.normalize(rgb)))
+        logits = self.model.label_logits(self.model.segment(rgb))
         return logits, logits.argmax(dim=1)
 
 

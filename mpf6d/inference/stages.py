@@ -49,7 +49,7 @@ class SegmentationStage(nn.Module):
         self.model = model
 
     def forward(self, rgb: Tensor) -> Tensor:
-        return self.model.label_logits(self.model.segmentation(self.model.normalize(rgb))).argmax(dim=1)
+        return self.model.label_logits(self.model.segment(rgb)).argmax(dim=1)
 
 
 class FeatureStage(nn.Module):

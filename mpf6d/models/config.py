@@ -49,6 +49,10 @@ class ModelConfig:
         seg_dropout: dropout after the ASPP projection (training only).
         seg_layers: blocks per stage of the segmentation backbone ((3, 4, 6, 3) = ResNet34, the paper's;
             (2, 2, 2, 2) = ResNet18, fewer layers learn faster per CPU minute from random weights).
+        seg_test_flip: at inference (eval mode) the segmentation's logits are the mean of the frame's and
+            of its horizontal mirror's, mirrored back (test-time augmentation, as DeepLab's evaluation; not
+            the paper's): the segmentation's time twice, never in training. An inference setting, chosen on
+            validation frames (docs/models.md).
 
         mask_median_kernel: median filter of predicted masks (MaskedFusion: 3); 1 disables it.
         mask_dilate_kernel: dilation of predicted masks (MaskedFusion: 5); 1 disables it.
@@ -135,6 +139,7 @@ class ModelConfig:
     seg_aspp_rates: tuple[int, int, int] = (12, 24, 36)
     seg_dropout: float = 0.1
     seg_layers: tuple[int, ...] = (3, 4, 6, 3)
+    seg_test_flip: bool = False
 
     mask_median_kernel: int = 3
     mask_dilate_kernel: int = 5

@@ -185,10 +185,15 @@ class MPF6D(nn.Module):
         """Segmentation logits ``(B, C + 1, h, w)`` of RGB ``(B, 3, H, W)`` in [0, 1].
 
         Same as ``self.segmentation(self.normalize(rgb))``; pooling first (pooling and the per-channel
-        normalisation commute) saves normalising the full frame.
+        normalisation commute) saves normalising the full frame. In eval mode with ``cfg.seg_test_flip``,
+        the mean of the frame's logits and its mirror's (mirrored back): then ``segment(rgb.flip(-1))``
+        is ``segment(rgb).flip(-1)``.
         """
-        x = downsample_frame(rgb, self.cfg.seg_input_downsample)
-        return self.segmentation.logits(self.normalize(x))
+        x = self.normalize(downsample_frame(rgb, self.cfg.seg_input_downsample))
+        logits = self.segmentation.logits(x)
+        if self.cfg.seg_test_flip and not self.training:
+            logits = 0.5 * (logits + self.segmentation.logits(x.flip(-1)).flip(-1))
+        return logits
 
     def label_logits(self, seg_logits: Tensor) -> Tensor:
         """Logits ``(B, C + 1, h, w)`` with ``cfg.seg_background_logit_bias`` added to the background's:
