@@ -117,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
                 if len(cls) == 0:
                     continue
                 n_total += len(cls)
-                seg_logits = model.segment(batch.rgb).float()
+                seg_logits = model.segment(batch.rgb, model.cfg.seg_test_flip).float()
                 gt_masks = batch.inst_mask.bool()
                 gt_boxes, gt_found = mask_boxes(gt_masks)
                 pred = model.predict_masks(seg_logits, fr, cls, model.labels(seg_logits))

@@ -1,8 +1,8 @@
 """Experiment configs: ``name``, ``objects``, ``model:`` and ``train:``, with ``base:`` inheritance.
 
 A config is named (``small`` → ``mpf6d/configs/small.yaml``, shipped with the package), a YAML path, or a
-checkpoint (``.pt``), whose stored config is the one that trained it (a shipped model's recipe, to train again
-or to fine-tune with). ``base: NAME_OR_PATH`` inherits another config (a relative path is relative to the file that names it);
+checkpoint (``.pt``), whose stored config is the one its last training ran with (plus any inference setting a
+weights-only copy changed): a shipped model's recipe, to fine-tune with or to start from. ``base: NAME_OR_PATH`` inherits another config (a relative path is relative to the file that names it);
 the child's keys win, nested sections merge. Command-line overrides (``train.lr=5e-5``) are applied last.
 Every key must exist in the dataclasses: a typo is a :class:`ConfigError`, never silently ignored.
 """
@@ -56,7 +56,7 @@ def _locate(name_or_path: str | Path, relative_to: Path | None = None) -> Path:
     """The YAML file of a config name or path."""
     text = str(name_or_path)
     candidates = []
-    if text.endswith((".yaml", ".yml", *CHECKPOINT_SUFFIXES)) or "/" in text or Path(text).is_file():
+    if text.lower().endswith((".yaml", ".yml", *CHECKPOINT_SUFFIXES)) or "/" in text or Path(text).is_file():
         p = Path(text).expanduser()
         if not p.is_absolute() and relative_to is not None:
             candidates.append(relative_to / p)
@@ -76,7 +76,7 @@ def _resolve_file(path: Path, chain: tuple[Path, ...] = ()) -> dict:
     if path in chain:
         cycle = " -> ".join(p.name for p in (*chain, path))
         raise ConfigError(f"config inheritance cycle: {cycle}", path)
-    data = _read_checkpoint_config(path) if path.suffix in CHECKPOINT_SUFFIXES else read_yaml(path)
+    data = _read_checkpoint_config(path) if path.suffix.lower() in CHECKPOINT_SUFFIXES else read_yaml(path)
     base = data.pop("base", None)
     if base is None:
         return data
@@ -111,15 +111,17 @@ def config_from_dict(data: dict, source: str = "config") -> ExperimentConfig:
 
 
 def load_config(name_or_path: str | Path, overrides: list[str] | None = None) -> ExperimentConfig:
-    """Load a shipped config by name or a YAML file, resolving ``base:``, then apply ``key=value`` overrides.
+    """Load a shipped config by name, a YAML file or a checkpoint's config, resolving ``base:``, then apply ``key=value`` overrides.
 
     Args:
-        name_or_path: ``"small"``, ``"paper"``, ... or a path to a YAML file.
+        name_or_path: ``"small"``, ``"paper"``, ..., a path to a YAML file, or a checkpoint (``.pt``: its
+            stored config).
         overrides: dotted overrides such as ``["train.lr=5e-5", "objects=[1,2]"]``.
 
     Raises:
         ConfigError: missing file, malformed YAML, inheritance cycle, unknown key or wrong type (the
             message names the key and the file or override it came from).
+        CheckpointError: a ``.pt`` that is not an mpf6d checkpoint (the message says what it is).
     """
     path = _locate(name_or_path)
     data = _resolve_file(path)

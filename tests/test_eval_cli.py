@@ -42,6 +42,7 @@ def test_eval_writes_csv_metrics_report_curves_and_overlays(tmp_path, capsys):
 
 def test_eval_ycbv_protocol_on_a_subset_and_bad_input(tmp_path, capsys):
     data, ckpt = synth_dataset(), trained_checkpoint()
+    capsys.readouterr()  # what building them printed (when this test is the first to need them)
     out = tmp_path / "ycbv"
     assert main(["eval", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--protocol", "ycbv",
                  "--out", str(out), "--max-frames", "1", "--overlays", "0", "--json"]) == 0
@@ -51,9 +52,10 @@ def test_eval_ycbv_protocol_on_a_subset_and_bad_input(tmp_path, capsys):
     assert metrics["estimator"]["icp_iters"] == 0  # the config's default: the network's poses
     assert main(["eval", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--protocol", "ycbv",
                  "--out", str(tmp_path / "icp"), "--max-frames", "1", "--overlays", "0", "--icp-iters", "3",
-                 "--icp-points", "200", "--json"]) == 0
+                 "--icp-points", "200", "--seg-flip", "--json"]) == 0
     estimator = json.loads(capsys.readouterr().out)["estimator"]
-    assert (estimator["icp_iters"], estimator["icp_num_points"]) == (3, 200)
+    assert (estimator["icp_iters"], estimator["icp_num_points"], estimator["seg_test_flip"]) == (3, 200, True)
+    assert metrics["estimator"]["seg_test_flip"] is False  # the checkpoint's
     assert main(["eval", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--protocol", "ycbv",
                  "--out", str(tmp_path / "icp"), "--icp-iters", "-1"]) == 2
     assert "--icp-iters must be ≥ 0" in capsys.readouterr().err

@@ -99,9 +99,10 @@ def test_densefusion_export_falls_back_to_the_dynamo_exporter(tmp_path):
     assert all(np.abs(p.t - q.t).max() < 1e-4 for p, q in zip(a, b))
 
 
-def test_the_segmentations_test_time_flip_is_exported(tmp_path):
+def test_the_segmentations_test_time_flip_is_exported_and_switched_at_run_time(tmp_path):
     """With ``model.seg_test_flip`` the exported segmentation graph holds the mirrored pass too: its
-    logits match PyTorch's (which differ from the unflipped network's)."""
+    logits are the mean of the unflipped network's on the frame and on its mirror. The torch backend
+    switches it at run time; an ONNX bundle has it in its graph and refuses the other setting."""
     import torch
 
     from mpf6d.inference.export import sample_inputs
@@ -110,10 +111,21 @@ def test_the_segmentations_test_time_flip_is_exported(tmp_path):
     model = calibrated_model(cfg, 2)
     res = export_onnx(model, tmp_path / "flip.onnx", config={"name": "tiny", "model": model_config_dict(cfg)},
                       obj_ids=[1, 2], objects=[])
-    assert res.max_abs_diff["segmentation"] < 1e-4, res.max_abs_diff
+    assert res.worst_relative < 1e-4, (res.max_abs_diff, res.output_scale)
     rgb = sample_inputs(cfg, 2, 1, 1, (96, 128))["segmentation"][0]
-    plain = calibrated_model(tiny_model_config(), 2)
-    plain.load_state_dict(model.state_dict())
     with torch.no_grad():
-        assert (model.segment(rgb) - plain.eval().segment(rgb)).abs().max() > 1e-3
-    assert Estimator.from_onnx(res.manifest).model_config.seg_test_flip
+        a, mirrored = model.segment(rgb), model.segment(rgb.flip(-1)).flip(-1)  # no flip: the plain network's
+    assert (a - mirrored).abs().max() > 1e-3
+    ort = Estimator.from_onnx(res.manifest)
+    logits = ort._backend._run("segmentation", {"rgb": rgb}, ["logits"])[0]
+    torch.testing.assert_close(logits, model.label_logits(0.5 * (a + mirrored)), atol=1e-4, rtol=1e-4)
+    assert ort.seg_test_flip
+    ort.seg_test_flip = True  # the bundle's own setting: fine
+    with pytest.raises(Mpf6dError, match="exported with seg_test_flip=True"):
+        ort.seg_test_flip = False
+    est = Estimator.from_model(model, [1, 2], device="cpu", channels_last=False)
+    assert est.seg_test_flip
+    with torch.no_grad():
+        assert torch.equal(est._backend.segment(rgb), model.labels(0.5 * (a + mirrored)))
+        est.seg_test_flip = False
+        assert torch.equal(est._backend.segment(rgb), model.labels(a))

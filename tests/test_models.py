@@ -379,23 +379,28 @@ def test_segmentation_output_stride_keeps_the_tensors_and_doubles_the_grid() -> 
 
 
 def test_test_time_flip_averages_the_frame_and_its_mirror_at_inference_only() -> None:
-    """``seg_test_flip``: in eval mode the logits are the mean of the frame's and its mirror's (mirrored
-    back), so a mirrored frame segments as the mirrored segmentation; training's passes are untouched;
-    the exported segmentation stage sees the same logits."""
+    """``seg_test_flip``: where inference segments (``segment(rgb, cfg.seg_test_flip)``: detection, the
+    segmentation stage, validation) the logits are the mean of the frame's and its mirror's (mirrored back),
+    so a mirrored frame segments as the mirrored segmentation; the training forward never flips, in eval
+    mode neither (a frozen estimator under the refiner)."""
     from mpf6d.inference.stages import SegmentationStage
 
     torch.manual_seed(0)
     plain = build_model(tiny(), C).eval()
     flip = build_model(tiny(seg_test_flip=True), C).eval()
     flip.load_state_dict(plain.state_dict())
-    rgb, _, _ = frames()
+    rgb, depth, K = frames()
     with torch.no_grad():
         a, mirrored = plain.segment(rgb), plain.segment(rgb.flip(-1)).flip(-1)
         assert (a - mirrored).abs().max() > 1e-3  # a random network is not mirror-symmetric: the test can fail
-        torch.testing.assert_close(flip.segment(rgb), 0.5 * (a + mirrored))
-        torch.testing.assert_close(flip.segment(rgb.flip(-1)), flip.segment(rgb).flip(-1))
-        assert torch.equal(SegmentationStage(flip)(rgb), flip.label_logits(flip.segment(rgb)).argmax(dim=1))
-    plain.train(), flip.train()
+        torch.testing.assert_close(flip.segment(rgb, True), 0.5 * (a + mirrored))
+        torch.testing.assert_close(flip.segment(rgb.flip(-1), True), flip.segment(rgb, True).flip(-1))
+        stage = SegmentationStage(flip)
+        assert stage.test_flip and torch.equal(stage(rgb), flip.labels(0.5 * (a + mirrored)))
+        assert torch.equal(SegmentationStage(flip, test_flip=False)(rgb), plain.labels(a))
+        out = flip(rgb, depth, K, torch.tensor([0, 1]), torch.tensor([1, 2]), None)
+        torch.testing.assert_close(out.seg_logits, a)  # the training entry point, even in eval mode
+    flip.train(), plain.train()
     torch.manual_seed(3)
     train_plain = plain.segment(rgb)
     torch.manual_seed(3)  # the same dropout draws

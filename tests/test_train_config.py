@@ -121,6 +121,11 @@ def test_a_checkpoint_names_the_config_it_was_trained_with(tmp_path):
                            objects=[], epoch=0, step=0)
     again = load_config(path)  # a Path, or a string the way `--config` passes it
     assert config_to_dict(again) == config_to_dict(cfg) and again.name == "small"
+    older = config_to_dict(cfg)
+    del older["train"]["ema_decay"], older["model"]["seg_test_flip"]  # a checkpoint written before the keys
+    save_checkpoint(tmp_path / "OLD.PT", model_state={}, config=older, obj_ids=[1, 2], objects=[], epoch=0, step=0)
+    old = load_config(tmp_path / "OLD.PT")  # the suffix in any case
+    assert old.train.ema_decay is None and old.model.seg_test_flip is False and old.train.lr == pytest.approx(2e-4)
     assert load_config(str(path), ["train.lr=1e-5"]).train.lr == pytest.approx(1e-5)  # overrides last, as for YAML
     child = tmp_path / "child.yaml"  # and `base:` may name one
     child.write_text("base: model.pt\ntrain:\n  epochs: 3\n")

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from mpf6d.cli.depth_refinement_args import add_depth_refinement_args, apply_depth_refinement_args
+from mpf6d.cli.inference_args import add_inference_args, apply_inference_args
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -27,7 +27,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--onnx", default=None, help="exported bundle (model.json) for --backend onnxruntime")
     p.add_argument("--refine-iters", type=int, default=None,
                    help="refiner iterations (default: the config's; DenseFusion: 4 on LineMOD, 2 on YCB-Video)")
-    add_depth_refinement_args(p)
+    add_inference_args(p)
     p.add_argument("--threads", type=int, default=None, help="CPU threads")
     p.add_argument("--model-points", type=int, default=None, metavar="N", help="subsample model points for scoring")
     p.add_argument("--faithful-densefusion", action="store_true",
@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     ds = open_dataset(args.data, args.split)
     est = Estimator.from_checkpoint(args.checkpoint, device=args.device, backend=args.backend,
                                     refine_iters=args.refine_iters, onnx=args.onnx, threads=args.threads)
-    apply_depth_refinement_args(est, args)
+    apply_inference_args(est, args)
     run_ = evaluate(est, ds, args.protocol, args.out, max_frames=args.max_frames, overlays=args.overlays,
                     model_points=args.model_points, faithful_densefusion=args.faithful_densefusion,
                     adds_reverse=args.adds_reverse, checkpoint=str(args.checkpoint))

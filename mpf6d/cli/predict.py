@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from mpf6d.cli.depth_refinement_args import add_depth_refinement_args, apply_depth_refinement_args
+from mpf6d.cli.inference_args import add_inference_args, apply_inference_args
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -33,7 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--backend", default="torch", choices=("torch", "onnxruntime"), help="execution backend")
     p.add_argument("--onnx", default=None, help="exported ONNX bundle (model.json from `mpf6d export`) for --backend onnxruntime")
     p.add_argument("--refine-iters", type=int, default=None, help="refiner iterations (default: the checkpoint's)")
-    add_depth_refinement_args(p)
+    add_inference_args(p)
     p.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's)")
     p.add_argument("--no-overlay", action="store_true", help="do not write overlay PNGs")
     p.add_argument("--quiet", action="store_true", help="do not print each pose (name, confidence, t, R)")
@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
         raise Mpf6dError(f"--max-frames must be ≥ 1, got {args.max_frames}")
     est = Estimator.from_checkpoint(args.checkpoint, device=args.device, backend=args.backend,
                                     refine_iters=args.refine_iters, onnx=args.onnx, threads=args.threads)
-    apply_depth_refinement_args(est, args)
+    apply_inference_args(est, args)
     if dataset is not None:
         est.set_models(dataset.models, only_missing=True)
     from tqdm import tqdm

@@ -153,6 +153,8 @@ class Estimator:
             config; 0: the network's poses; :mod:`mpf6d.geometry.icp`); may be set on the instance.
         icp_num_points: observed points per object the depth refinement registers (``model.icp_num_points``;
             0: the network's ``num_points``); may be set on the instance.
+        seg_test_flip: the segmentation also on the mirrored frame, logits averaged (``model.seg_test_flip``);
+            may be set on the instance on the torch backend (an ONNX bundle has it in its graph).
     """
 
     def __init__(self, backend: TorchBackend | OnnxBackend, model_config: ModelConfig, obj_ids: list[int],
@@ -423,10 +425,26 @@ class Estimator:
             self._icp_points = (table.to(self.device), known.to(self.device))
         return self._icp_points
 
+    @property
+    def seg_test_flip(self) -> bool:
+        if isinstance(self._backend, TorchBackend):
+            return self._backend.seg.test_flip
+        return bool(self.model_config.seg_test_flip)
+
+    @seg_test_flip.setter
+    def seg_test_flip(self, value: bool) -> None:
+        if isinstance(self._backend, TorchBackend):
+            self._backend.seg.test_flip = bool(value)
+        elif bool(value) != bool(self.model_config.seg_test_flip):
+            raise Mpf6dError(f"this ONNX bundle's segmentation graph was exported with seg_test_flip="
+                             f"{bool(self.model_config.seg_test_flip)}; for the other, export a weights-only copy "
+                             f"with `mpf6d export --weights-only --set model.seg_test_flip={str(bool(value)).lower()}` "
+                             "and export that, or use the torch backend")
+
     def __repr__(self) -> str:
         return (f"Estimator({self.model_config.architecture}, {len(self.obj_ids)} objects, backend={self.backend}, "
                 f"device={self.device}, refine_iters={self.refine_iters}, icp_iters={self.icp_iters}, "
-                f"icp_num_points={self.icp_num_points}, "
+                f"icp_num_points={self.icp_num_points}, seg_test_flip={self.seg_test_flip}, "
                 f"from {self.source})")
 
 

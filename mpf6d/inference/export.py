@@ -52,7 +52,7 @@ class _SegmentationExport(nn.Module):
         self.model = model
 
     def forward(self, rgb: Tensor) -> tuple[Tensor, Tensor]:
-        logits = self.model.label_logits(self.model.segment(rgb))
+        logits = self.model.label_logits(self.model.segment(rgb, self.model.cfg.seg_test_flip))
         return logits, logits.argmax(dim=1)
 
 

@@ -42,14 +42,17 @@ NETWORK_STAGES = ("segmentation", "features", "fusion_heads", "refinement")
 
 
 class SegmentationStage(nn.Module):
-    """RGB ``(B, 3, H, W)`` in [0, 1] → label map ``(B, h, w)`` int64 on the segmentation grid."""
+    """RGB ``(B, 3, H, W)`` in [0, 1] → label map ``(B, h, w)`` int64 on the segmentation grid.
 
-    def __init__(self, model: nn.Module) -> None:
+    ``test_flip``: average with the mirrored frame's logits (default: the config's ``seg_test_flip``)."""
+
+    def __init__(self, model: nn.Module, test_flip: bool | None = None) -> None:
         super().__init__()
         self.model = model
+        self.test_flip = bool(model.cfg.seg_test_flip if test_flip is None else test_flip)
 
     def forward(self, rgb: Tensor) -> Tensor:
-        return self.model.label_logits(self.model.segment(rgb)).argmax(dim=1)
+        return self.model.label_logits(self.model.segment(rgb, self.test_flip)).argmax(dim=1)
 
 
 class FeatureStage(nn.Module):

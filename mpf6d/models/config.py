@@ -49,10 +49,10 @@ class ModelConfig:
         seg_dropout: dropout after the ASPP projection (training only).
         seg_layers: blocks per stage of the segmentation backbone ((3, 4, 6, 3) = ResNet34, the paper's;
             (2, 2, 2, 2) = ResNet18, fewer layers learn faster per CPU minute from random weights).
-        seg_test_flip: at inference (eval mode) the segmentation's logits are the mean of the frame's and
-            of its horizontal mirror's, mirrored back (test-time augmentation, as DeepLab's evaluation; not
-            the paper's): the segmentation's time twice, never in training. An inference setting, chosen on
-            validation frames (docs/models.md).
+        seg_test_flip: at inference and in validation the segmentation's logits are the mean of the
+            frame's and of its horizontal mirror's, mirrored back (test-time augmentation, as DeepLab's
+            evaluation; not the paper's): the segmentation's time twice; training never flips. An
+            inference setting (``mpf6d export --weights-only --set``, ``--seg-flip`` on eval / predict).
 
         mask_median_kernel: median filter of predicted masks (MaskedFusion: 3); 1 disables it.
         mask_dilate_kernel: dilation of predicted masks (MaskedFusion: 5); 1 disables it.

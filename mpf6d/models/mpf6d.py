@@ -181,17 +181,18 @@ class MPF6D(nn.Module):
         """RGB in [0, 1] ``(…, 3, H, W)`` → normalised with the config's mean / std."""
         return (rgb - self.rgb_mean) / self.rgb_std
 
-    def segment(self, rgb: Tensor) -> Tensor:
+    def segment(self, rgb: Tensor, test_flip: bool = False) -> Tensor:
         """Segmentation logits ``(B, C + 1, h, w)`` of RGB ``(B, 3, H, W)`` in [0, 1].
 
         Same as ``self.segmentation(self.normalize(rgb))``; pooling first (pooling and the per-channel
-        normalisation commute) saves normalising the full frame. In eval mode with ``cfg.seg_test_flip``,
-        the mean of the frame's logits and its mirror's (mirrored back): then ``segment(rgb.flip(-1))``
-        is ``segment(rgb).flip(-1)``.
+        normalisation commute) saves normalising the full frame. ``test_flip`` (what inference and
+        validation pass: ``cfg.seg_test_flip``; training never): the mean of the frame's logits and its
+        mirror's, mirrored back; then, for a width that the pooling divides, ``segment(rgb.flip(-1), True)``
+        is ``segment(rgb, True).flip(-1)``.
         """
         x = self.normalize(downsample_frame(rgb, self.cfg.seg_input_downsample))
         logits = self.segmentation.logits(x)
-        if self.cfg.seg_test_flip and not self.training:
+        if test_flip:
             logits = 0.5 * (logits + self.segmentation.logits(x.flip(-1)).flip(-1))
         return logits
 
@@ -337,7 +338,7 @@ class MPF6D(nn.Module):
                 generator: torch.Generator) -> list[list[Detection]]:
         B, _, H, W = rgb.shape
         C, s = self.num_classes, self.cfg.seg_input_downsample
-        seg_logits = self.segment(rgb)
+        seg_logits = self.segment(rgb, self.cfg.seg_test_flip)
         label = self.labels(seg_logits)
         counts = torch.zeros(B, C + 1, device=rgb.device).scatter_add_(
             1, label.view(B, -1), torch.ones(1, device=rgb.device).expand(B, label[0].numel()))

@@ -73,7 +73,9 @@ RESUME_MUTABLE = ("train.epochs", "train.max_steps", "train.workers", "train.pre
                   "train.val_every_steps", "train.cache_frames",
                   # only the validation's depth-refinement figures depend on these
                   "model.icp_iters", "model.icp_max_distance", "model.icp_trim",
-                  "model.icp_num_points")
+                  "model.icp_num_points",
+                  # only the validation's figures (inference's segmentation; training never flips)
+                  "model.seg_test_flip")
 #: schedule events a resumed run may be given (a decision taken on the run's learning curves, e.g. starting
 #: the refiner by epoch when the margin cannot be met from predicted masks); logged when they change
 RESUME_SCHEDULE = ("train.decay_epoch", "train.refine_start_epoch")
@@ -892,7 +894,7 @@ class Trainer:
             icp_gen = torch.Generator(device=self.device).manual_seed(_step_seed(t.seed, 0, 0) + 11)
             for batch in self._val_loader:
                 batch = batch.to(self.device)
-                seg_logits = model.segment(batch.rgb).float()
+                seg_logits = model.segment(batch.rgb, model.cfg.seg_test_flip).float()  # as inference segments
                 B = batch.rgb.shape[0]
                 seg[0] += float(segmentation_loss(seg_logits, batch.label, t.seg_loss_full_resolution,
                                                   t.seg_background_weight)) * B
