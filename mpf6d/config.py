@@ -2,7 +2,8 @@
 
 A config is named (``small`` → ``mpf6d/configs/small.yaml``, shipped with the package), a YAML path, or a
 checkpoint (``.pt``), whose stored config is the one its last training ran with (plus any inference setting a
-weights-only copy changed): a shipped model's recipe, to fine-tune with or to start from. ``base: NAME_OR_PATH`` inherits another config (a relative path is relative to the file that names it);
+weights-only copy changed): a shipped model's recipe, to fine-tune with or to start from.
+``base: NAME_OR_PATH`` inherits another config (a relative path is relative to the file that names it);
 the child's keys win, nested sections merge. Command-line overrides (``train.lr=5e-5``) are applied last.
 Every key must exist in the dataclasses: a typo is a :class:`ConfigError`, never silently ignored.
 """
@@ -53,7 +54,7 @@ def available_configs() -> list[str]:
 
 
 def _locate(name_or_path: str | Path, relative_to: Path | None = None) -> Path:
-    """The YAML file of a config name or path."""
+    """The file (YAML, or a checkpoint) of a config name or path."""
     text = str(name_or_path)
     candidates = []
     if text.lower().endswith((".yaml", ".yml", *CHECKPOINT_SUFFIXES)) or "/" in text or Path(text).is_file():
@@ -111,7 +112,8 @@ def config_from_dict(data: dict, source: str = "config") -> ExperimentConfig:
 
 
 def load_config(name_or_path: str | Path, overrides: list[str] | None = None) -> ExperimentConfig:
-    """Load a shipped config by name, a YAML file or a checkpoint's config, resolving ``base:``, then apply ``key=value`` overrides.
+    """Load a shipped config by name, a YAML file or a checkpoint's config, resolving ``base:``, then apply
+    ``key=value`` overrides.
 
     Args:
         name_or_path: ``"small"``, ``"paper"``, ..., a path to a YAML file, or a checkpoint (``.pt``: its

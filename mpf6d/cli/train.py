@@ -33,7 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("train", help="train MPF6D jointly (segmentation + pose + refiner)",
                               description=__doc__, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", help="shipped config name (small, paper, ...), YAML path, or checkpoint (the config "
-                   "that trained it); with --resume it defaults to RUN_DIR/config.yaml")
+                   "stored in it); with --resume it defaults to RUN_DIR/config.yaml")
     p.add_argument("--data", help="training dataset (BOP, LineMOD or YCB-Video layout); with --resume it defaults "
                    "to the run's")
     p.add_argument("--split", help="training split (default: train; with --resume the run's)")
