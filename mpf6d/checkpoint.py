@@ -309,8 +309,11 @@ def config_mismatch(expected: dict, actual: dict, ignore: tuple[str, ...] = ()) 
 
 
 def check_config(ckpt: Checkpoint, config: dict, ignore: tuple[str, ...] = ()) -> None:
-    """Raise :class:`ConfigError` naming every key where ``config`` differs from the checkpoint's."""
-    diffs = config_mismatch(ckpt.config, config, ignore)
+    """Raise :class:`ConfigError` naming every key where ``config`` differs from the checkpoint's (keys added
+    to the configs since either was written compare at their defaults, as ``--resume`` compares them)."""
+    from mpf6d.config import with_defaults
+
+    diffs = config_mismatch(with_defaults(ckpt.config), with_defaults(config), ignore)
     if diffs:
         shown = "; ".join(diffs[:5]) + (f"; and {len(diffs) - 5} more" if len(diffs) > 5 else "")
         raise ConfigError(f"config differs from the checkpoint's (checkpoint -> now): {shown}", ckpt.path)

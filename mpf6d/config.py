@@ -135,6 +135,16 @@ def load_config(name_or_path: str | Path, overrides: list[str] | None = None) ->
     return config_from_dict(data, source)
 
 
+def with_defaults(config: dict) -> dict:
+    """A stored config (a checkpoint's, a run's) with the fields added to the configs since it was written at
+    their defaults (which keep the old behaviour), so that comparing it with today's does not see them as
+    changes; as written when it no longer parses."""
+    try:
+        return config_to_dict(config_from_dict(config, "the stored config"))
+    except ConfigError:
+        return config
+
+
 def config_to_dict(cfg: ExperimentConfig) -> dict:
     """The resolved config as a plain dict (what run folders and checkpoints store)."""
     return to_dict(cfg)

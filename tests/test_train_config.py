@@ -126,6 +126,10 @@ def test_a_checkpoint_names_the_config_it_was_trained_with(tmp_path):
     save_checkpoint(tmp_path / "OLD.PT", model_state={}, config=older, obj_ids=[1, 2], objects=[], epoch=0, step=0)
     old = load_config(tmp_path / "OLD.PT")  # the suffix in any case
     assert old.train.ema_decay is None and old.model.seg_test_flip is False and old.train.lr == pytest.approx(2e-4)
+    check_config(load_checkpoint(tmp_path / "OLD.PT"), config_to_dict(old))  # the newer keys at their defaults
+    with pytest.raises(ConfigError, match=r"model\.seg_test_flip: False -> True"):
+        check_config(load_checkpoint(tmp_path / "OLD.PT"), config_to_dict(load_config(tmp_path / "OLD.PT",
+                                                                                       ["model.seg_test_flip=true"])))
     assert load_config(str(path), ["train.lr=1e-5"]).train.lr == pytest.approx(1e-5)  # overrides last, as for YAML
     child = tmp_path / "child.yaml"  # and `base:` may name one
     child.write_text("base: model.pt\ntrain:\n  epochs: 3\n")

@@ -34,7 +34,8 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 from mpf6d.checkpoint import Checkpoint, ObjectInfo, config_mismatch, load_checkpoint, save_checkpoint
-from mpf6d.config import ExperimentConfig, config_differences, config_from_dict, config_to_dict, save_config
+from mpf6d.config import (ExperimentConfig, config_differences, config_from_dict, config_to_dict, save_config,
+                          with_defaults)
 from mpf6d.data.augment import SensorNoise
 from mpf6d.data.batch import FrameBatch
 from mpf6d.data.loader import worker_context
@@ -220,16 +221,6 @@ def _check_same_sources(record: dict, now: dict, last: Path) -> list[str]:
             if record.get(k) is not None and record.get(k) != now.get(k)]
 
 
-def _with_defaults(config: dict) -> dict:
-    """A checkpoint's config with the fields added to the configs since it was written at their defaults
-    (which keep the old behaviour), so that resuming an older run does not see them as changes; as
-    written when it no longer parses."""
-    try:
-        return config_to_dict(config_from_dict(config, "the run's config"))
-    except ConfigError:
-        return config
-
-
 def plan_run(config: ExperimentConfig, data: str | Path | None, out: str | Path, *, split: str | None = None,
              val_data: str | Path | None = None, val_split: str | None = None, resume: bool = False,
              init: str | Path | None = None) -> RunPlan:
@@ -316,7 +307,7 @@ def plan_run(config: ExperimentConfig, data: str | Path | None, out: str | Path,
     resolved = config_from_dict({**config_to_dict(config), "objects": obj_ids}, "resolved config")
 
     if ckpt is not None:
-        before, now = _with_defaults(ckpt.config), config_to_dict(resolved)
+        before, now = with_defaults(ckpt.config), config_to_dict(resolved)
         diffs = config_mismatch(before, now, ignore=RESUME_MUTABLE + RESUME_SCHEDULE)
         if diffs:
             shown = "; ".join(diffs[:4]) + (f"; and {len(diffs) - 4} more" if len(diffs) > 4 else "")
