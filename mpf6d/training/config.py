@@ -131,6 +131,11 @@ class TrainConfig:
     with the visible GT mask are left out of the pose and refiner losses, as unfound ones are: a mask
     that covers mostly another object or the background gives the pose branch a target it cannot
     see. 0: every found instance (the paper); the GT-mask warm-up is not affected."""
+    gt_mask_perturb_px: int = 0
+    """While the pose branch trains on GT masks (the warm-up), each instance's mask is dilated or eroded by
+    up to this many full-resolution pixels and shifted by up to as many in x and y
+    (:func:`mpf6d.training.mask_perturbation.perturb_masks`), as a predicted mask errs, so that the pose
+    branch meets such masks before inference gives it them. 0: the GT masks as they are (the paper)."""
     refine_loss_weight: float = 1.0
     nn_chunk_elements: int = 1 << 24
     """Upper bound on distance-matrix elements per chunk in the no-grad nearest-neighbour search."""

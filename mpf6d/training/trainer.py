@@ -64,6 +64,7 @@ from mpf6d.training.losses import (
 from mpf6d.training.run_log import RunLogger
 from mpf6d.training.seg_crops import segmentation_crops
 from mpf6d.training.sampler import EpochIndexed, ShardedBatchSampler, epoch_seed, shard_evenly
+from mpf6d.training.mask_perturbation import perturb_masks
 from mpf6d.training.warm_start import check_init, load_init_weights
 from mpf6d.training.warmup import MaskWarmup
 from mpf6d.training.weight_average import WeightAverage
@@ -470,6 +471,9 @@ class Trainer:
                               f"branch only), got {t.seg_updates_per_step}")
         if t.best_metric not in BEST_METRICS:
             raise ConfigError(f"train.best_metric must be one of {', '.join(BEST_METRICS)}, got '{t.best_metric}'")
+        if t.gt_mask_perturb_px < 0:
+            raise ConfigError(f"train.gt_mask_perturb_px must be ≥ 0 (0: the GT masks as they are), "
+                              f"got {t.gt_mask_perturb_px}")
         if not 0.0 <= t.pose_min_mask_iou <= 1.0:
             raise ConfigError(f"train.pose_min_mask_iou must be in [0, 1] (0: every found instance), "
                               f"got {t.pose_min_mask_iou}")
@@ -712,7 +716,10 @@ class Trainer:
 
     def _forward(self, model: nn.Module, batch, gen: torch.Generator, noise: torch.Tensor | None,
                  seg_rgb: torch.Tensor | None = None):
-        kwargs = {"inst_mask": batch.inst_mask if self.warmup.use_gt_masks else None,
+        inst_mask = None
+        if self.warmup.use_gt_masks:
+            inst_mask = perturb_masks(batch.inst_mask, self.tcfg.gt_mask_perturb_px, gen)
+        kwargs = {"inst_mask": inst_mask,
                   "refine_iters": self.cfg.model.refine_iters_train if self.refining else 0, "generator": gen}
         if noise is not None:
             kwargs["cloud_shift"] = noise
