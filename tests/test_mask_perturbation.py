@@ -52,6 +52,20 @@ def test_drawn_perturbations_stay_in_bounds_vary_and_never_empty_a_mask():
         assert 15 - 6 <= y0 and y1 <= 24 + 6 and 15 - 6 <= x0 and x1 <= 24 + 6  # k + shift ≤ 6 px
     centres = {(_box(m)[0] + _box(m)[1], _box(m)[2] + _box(m)[3]) for m in out[:-1]}
     assert len(centres) > 5  # shifted, not only grown or shrunk
+    # the window around each object gives what the whole frame gives (the same draws, replayed)
+    g = torch.Generator().manual_seed(0)
+    k, grow = torch.randint(0, 4, (65,), generator=g).tolist(), torch.randint(0, 2, (65,), generator=g).tolist()
+    shift = torch.randint(-3, 4, (65, 2), generator=g).tolist()
+    for i in range(64):
+        assert torch.equal(out[i], perturb_mask(masks[i], k[i], bool(grow[i]), *shift[i])), i
+    border = torch.stack([_square(y=0, x=33, s=7)] * 32)  # windows clipped by the image border
+    out = perturb_masks(border, 3, torch.Generator().manual_seed(1))
+    g = torch.Generator().manual_seed(1)
+    k, grow = torch.randint(0, 4, (32,), generator=g).tolist(), torch.randint(0, 2, (32,), generator=g).tolist()
+    shift = torch.randint(-3, 4, (32, 2), generator=g).tolist()
+    for i in range(32):
+        full = perturb_mask(border[i], k[i], bool(grow[i]), *shift[i])
+        assert torch.equal(out[i], full if full.any() else border[i]), i
 
 
 @pytest.mark.usefixtures("one_thread")

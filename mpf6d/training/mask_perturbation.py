@@ -41,8 +41,17 @@ def perturb_masks(masks: Tensor, max_px: int, generator: torch.Generator | None 
     grow = torch.randint(0, 2, (n,), generator=generator, device=dev).tolist()
     shift = torch.randint(-max_px, max_px + 1, (n, 2), generator=generator, device=dev).tolist()
     out = masks.bool().clone()
+    H, W = out.shape[-2:]
+    margin = 2 * max_px  # k + |shift| ≤ 2 max_px: the perturbed mask stays inside the box grown by this
     for i in range(n):
-        m = perturb_mask(out[i], k[i], bool(grow[i]), shift[i][0], shift[i][1])
+        ys, xs = torch.nonzero(out[i], as_tuple=True)
+        if len(ys) == 0:
+            continue
+        # only a window around the object: the same result as the whole frame, a fraction of its cost
+        y0, y1 = max(int(ys.min()) - margin, 0), min(int(ys.max()) + margin + 1, H)
+        x0, x1 = max(int(xs.min()) - margin, 0), min(int(xs.max()) + margin + 1, W)
+        window = out[i, y0:y1, x0:x1]
+        m = perturb_mask(window, k[i], bool(grow[i]), shift[i][0], shift[i][1])
         if m.any():
-            out[i] = m
+            out[i, y0:y1, x0:x1] = m
     return out

@@ -61,10 +61,10 @@ from mpf6d.training.losses import (
     segmentation_confusion,
     segmentation_loss,
 )
+from mpf6d.training.mask_perturbation import perturb_masks
 from mpf6d.training.run_log import RunLogger
 from mpf6d.training.seg_crops import segmentation_crops
 from mpf6d.training.sampler import EpochIndexed, ShardedBatchSampler, epoch_seed, shard_evenly
-from mpf6d.training.mask_perturbation import perturb_masks
 from mpf6d.training.warm_start import check_init, load_init_weights
 from mpf6d.training.warmup import MaskWarmup
 from mpf6d.training.weight_average import WeightAverage
