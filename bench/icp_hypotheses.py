@@ -12,6 +12,12 @@ translation — and reports ADD(-S) < 0.1 d:
 * ``inlier X mm`` / ``truncated X mm``: the start whose refined pose puts the most observed points
   within X mm of the model, or has the lowest mean distance truncated at X mm (the usual depth
   verification of RGB-D pose hypotheses).
+* ``visible X mm``: the start whose refined pose the whole depth image agrees with best
+  (:func:`~mpf6d.geometry.multi_start_icp.depth_agreement`: model points the observed depth confirms
+  within X mm, less those it contradicts — free space the model would fill), as ``model.icp_starts``
+  chooses with ``model.icp_start_margin=0``;
+* ``visible X mm, keep``: the same, but the network's start is kept unless another beats its score by
+  ``KEEP_MARGIN`` (``model.icp_start_margin``).
 
 Sets: ``flips`` (identity and 180° about each object axis, 4), ``turns`` (identity and ±45°, ±90° about
 each object axis, 13), ``cube`` (the 24 rotations of the cube, axis permutations and sign changes).
@@ -22,8 +28,6 @@ For the poses from GT masks and from the predicted masks of the same segmentatio
 from __future__ import annotations
 
 import argparse
-import itertools
-import math
 import os
 import tempfile
 
@@ -34,6 +38,7 @@ from mpf6d.checkpoint import load_checkpoint, refiner_trained
 from mpf6d.config import config_from_dict
 from mpf6d.configtools import merge, parse_overrides
 from mpf6d.geometry.icp import class_point_table, icp_refine
+from mpf6d.geometry.multi_start_icp import START_SETS, depth_agreement, start_rotations
 from mpf6d.models.mpf6d import icp_observed_points
 from mpf6d.models.mask_postprocess import mask_boxes
 from mpf6d.training.distributed import DistContext
@@ -42,39 +47,13 @@ from mpf6d.training.sampler import ShardedBatchSampler
 from mpf6d.training.trainer import VAL_MODEL_POINTS, Trainer, plan_run
 
 TAUS_M = (0.005, 0.01, 0.02)
-
-
-def axis_rotation(axis: int, degrees: float) -> Tensor:
-    """``(3, 3)`` rotation by ``degrees`` about object axis 0 / 1 / 2 (x / y / z)."""
-    a = math.radians(degrees)
-    c, s = math.cos(a), math.sin(a)
-    i, j = [k for k in range(3) if k != axis]
-    R = torch.eye(3)
-    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
-    return R
-
-
-def cube_rotations() -> Tensor:
-    """The 24 proper rotations of the cube ``(24, 3, 3)``, the identity first."""
-    out = []
-    for perm in itertools.permutations(range(3)):
-        for signs in itertools.product((1.0, -1.0), repeat=3):
-            M = torch.zeros(3, 3)
-            for r, c in enumerate(perm):
-                M[r, c] = signs[r]
-            if torch.det(M) > 0:
-                out.append(M)
-    out.sort(key=lambda M: not bool(torch.equal(M, torch.eye(3))))
-    return torch.stack(out)
+VISIBLE_TAUS_M = (0.01, 0.02)
+KEEP_MARGIN = 0.1  # share of the model points
 
 
 def start_sets() -> dict[str, Tensor]:
     """Name → ``(K, 3, 3)`` object-frame rotations composed with the network's rotation (identity first)."""
-    eye = torch.eye(3)[None]
-    return {"flips": torch.cat([eye, torch.stack([axis_rotation(a, 180.0) for a in range(3)])]),
-            "turns": torch.cat([eye, torch.stack([axis_rotation(a, s * d) for a in range(3) for d in (45.0, 90.0)
-                                                  for s in (1, -1)])]),
-            "cube": cube_rotations()}
+    return {name: start_rotations(name) for name in START_SETS if name != "none"}
 
 
 def fit_scores(points: Tensor, model_points: Tensor, R: Tensor, t: Tensor, tau: float) -> tuple[Tensor, Tensor]:
@@ -89,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--data", required=True, help="the dataset the checkpoint was trained on (its hold-out)")
     p.add_argument("--val-frames", type=int, default=60)
+    p.add_argument("--val-data", help="pose this dataset's --val-split instead of --data's hold-out")
+    p.add_argument("--val-split", default="test", help="with --val-data: its split (default: test)")
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -101,7 +82,10 @@ def main(argv: list[str] | None = None) -> int:
     hits: dict[tuple[str, str, str], float] = {}
     n_total = 0
     with tempfile.TemporaryDirectory(prefix="mpf6d-icp-starts-") as tmp:
-        trainer = Trainer(plan_run(cfg, args.data, os.path.join(tmp, "run"), val_split="heldout"), DistContext())
+        run = os.path.join(tmp, "run")
+        plan = (plan_run(cfg, args.data, run, val_data=args.val_data, val_split=args.val_split) if args.val_data
+                else plan_run(cfg, args.data, run, val_split="heldout"))
+        trainer = Trainer(plan, DistContext())
         trainer.load_weights(ckpt.model_state)
         model = trainer.module.eval()
         table = class_point_table([i.points for i in trainer.object_infos])[0].to(trainer.device)
@@ -147,11 +131,20 @@ def main(argv: list[str] | None = None) -> int:
                             ar = torch.arange(I)
                             rows[f"inlier {tau * 1000:.0f} mm"] = ok[ar, inl.argmax(1)]
                             rows[f"truncated {tau * 1000:.0f} mm"] = ok[ar, trunc.argmin(1)]
+                        for tau in VISIBLE_TAUS_M:
+                            vis = depth_agreement(batch.depth, batch.K, rep(fr), X, R, t, tau).view(I, K)
+                            ar = torch.arange(I)
+                            best = vis.argmax(1)
+                            rows[f"visible {tau * 1000:.0f} mm"] = ok[ar, best]
+                            keep = vis[ar, best] < vis[:, 0] + KEEP_MARGIN
+                            rows[f"visible {tau * 1000:.0f} mm, keep"] = ok[ar, torch.where(keep, 0, best)]
                         for rule, v in rows.items():
                             key = (masks_name, set_name, rule)
                             hits[key] = hits.get(key, 0.0) + float(v.sum())
-    rules = ["first", "oracle"] + [f"{r} {tau * 1000:.0f} mm" for tau in TAUS_M for r in ("inlier", "truncated")]
-    print(f"{args.checkpoint} on {args.data} held-out frames (at most {args.val_frames}, {n_total} instances), "
+    rules = (["first", "oracle"] + [f"{r} {tau * 1000:.0f} mm" for tau in TAUS_M for r in ("inlier", "truncated")]
+             + [f"visible {tau * 1000:.0f} mm{k}" for tau in VISIBLE_TAUS_M for k in ("", ", keep")])
+    frames = (f"{args.val_data} '{args.val_split}' frames" if args.val_data else f"{args.data} held-out frames")
+    print(f"{args.checkpoint} on {frames} (at most {args.val_frames}, {n_total} instances), "
           f"{iters} ICP iterations per start from {m.icp_num_points or m.num_points} observed points; "
           f"ADD(-S) < 0.1 d, %")
     print("| masks | starts | " + " | ".join(rules) + " |")

@@ -98,9 +98,10 @@ def test_validation_runs_the_refiner_as_asked_and_the_settings_bench_as_inferenc
 
 
 def test_icp_start_bench_rotations_and_table(tmp_path, capsys):
-    """``bench/icp_hypotheses.py``: its start sets are proper rotations (the cube's 24 distinct, the
-    identity first everywhere), the oracle is never below the network's start, and it prints one row per
-    (masks, start set) for a trained checkpoint."""
+    """``bench/icp_hypotheses.py``: its start sets are ``model.icp_starts``' (proper rotations, the identity
+    first; the sets themselves: tests/test_multi_start_icp.py), and it prints one row per (masks, start set)
+    for a trained checkpoint, every rule's column a percentage and the oracle never below the network's
+    start."""
     import importlib.util
     from pathlib import Path
 
@@ -112,10 +113,7 @@ def test_icp_start_bench_rotations_and_table(tmp_path, capsys):
         assert torch.allclose(G[0], torch.eye(3)), name
         assert torch.allclose(G @ G.transpose(1, 2), torch.eye(3).expand_as(G), atol=1e-6), name
         assert torch.allclose(torch.linalg.det(G), torch.ones(len(G)), atol=1e-6), name
-    cube = bench.cube_rotations()
-    assert len(cube) == 24 and len({tuple(g.flatten().tolist()) for g in cube}) == 24
-    assert torch.allclose(bench.axis_rotation(2, 90.0) @ torch.tensor([1.0, 0.0, 0.0]),
-                          torch.tensor([0.0, 1.0, 0.0]), atol=1e-6)
+    assert {n: len(G) for n, G in bench.start_sets().items()} == {"flips": 4, "turns": 13, "cube": 24}
     data = write_bop(tmp_path / "ds", num_frames=3)
     train(load_config("small", FAST + ["train.max_steps=1", "model.icp_iters=2"]), data, tmp_path / "run",
           val_split="heldout")
@@ -124,6 +122,7 @@ def test_icp_start_bench_rotations_and_table(tmp_path, capsys):
             r.startswith("| predicted masks")]
     assert len(rows) == 6
     assert all(0.0 <= float(c) <= 100.0 for r in rows for c in r[3:-1])
+    assert all(float(r[4]) >= float(r[3]) for r in rows)  # oracle ≥ first
 
 
 def test_pose_min_mask_iou_leaves_badly_masked_instances_out_of_the_pose_loss(tmp_path):

@@ -1,11 +1,13 @@
 """The inference options that ``mpf6d eval`` and ``mpf6d predict`` share: the depth refinement (``--icp-iters``,
-``--icp-points``) and the segmentation's test-time flip (``--seg-flip`` / ``--no-seg-flip``); defaults from the
-checkpoint's ``model.icp_iters`` / ``model.icp_num_points`` / ``model.seg_test_flip``."""
+``--icp-points``, ``--icp-starts``) and the segmentation's test-time flip (``--seg-flip`` / ``--no-seg-flip``);
+defaults from the checkpoint's ``model.icp_iters`` / ``model.icp_num_points`` / ``model.icp_starts`` /
+``model.seg_test_flip``."""
 from __future__ import annotations
 
 import argparse
 
 from mpf6d.errors import Mpf6dError
+from mpf6d.geometry.multi_start_icp import START_SETS
 
 
 def add_inference_args(p: argparse.ArgumentParser) -> None:
@@ -15,14 +17,18 @@ def add_inference_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--icp-points", type=int, default=None, metavar="N",
                    help="observed points per object the depth refinement registers (default: the checkpoint's "
                         "model.icp_num_points; 0: the network's own num_points)")
+    p.add_argument("--icp-starts", choices=START_SETS, default=None,
+                   help="the depth refinement from several rotations per object, the result the depth image "
+                        "agrees with kept: none, flips (4), turns (13) or cube (24) starts (default: the "
+                        "checkpoint's model.icp_starts; K times the refinement's time)")
     p.add_argument("--seg-flip", action=argparse.BooleanOptionalAction, default=None,
                    help="segment the mirrored frame too and average the logits (test-time flip; default: the "
                         "checkpoint's model.seg_test_flip; twice the segmentation's time)")
 
 
 def apply_inference_args(est, args: argparse.Namespace) -> None:
-    """Set ``est.icp_iters`` / ``est.icp_num_points`` / ``est.seg_test_flip`` from the options given (a
-    one-line error if < 0, or a flip that an ONNX bundle's graph does not have)."""
+    """Set ``est.icp_iters`` / ``est.icp_num_points`` / ``est.icp_starts`` / ``est.seg_test_flip`` from the options
+    given (a one-line error if < 0, or a flip that an ONNX bundle's graph does not have)."""
     for flag, value, attr in (("--icp-iters", args.icp_iters, "icp_iters"),
                               ("--icp-points", args.icp_points, "icp_num_points")):
         if value is None:
@@ -30,5 +36,7 @@ def apply_inference_args(est, args: argparse.Namespace) -> None:
         if value < 0:
             raise Mpf6dError(f"{flag} must be ≥ 0, got {value}")
         setattr(est, attr, value)
+    if args.icp_starts is not None:
+        est.icp_starts = args.icp_starts
     if args.seg_flip is not None:
         est.seg_test_flip = args.seg_flip

@@ -36,7 +36,8 @@ from torch import Tensor, nn
 from mpf6d.checkpoint import refiner_trained
 from mpf6d.data.names import default_name
 from mpf6d.errors import ConfigError, Mpf6dError
-from mpf6d.geometry.icp import class_point_table, icp_refine
+from mpf6d.geometry.icp import class_point_table
+from mpf6d.geometry.multi_start_icp import START_SETS, multi_start_icp, start_rotations
 from mpf6d.inference.backends import BACKENDS, OnnxBackend, TorchBackend
 from mpf6d.inference.frames import InputFrame, iter_frames
 from mpf6d.inference.inputs import PreparedFrame, prepare_frame
@@ -153,6 +154,8 @@ class Estimator:
             config; 0: the network's poses; :mod:`mpf6d.geometry.icp`); may be set on the instance.
         icp_num_points: observed points per object the depth refinement registers (``model.icp_num_points``;
             0: the network's ``num_points``); may be set on the instance.
+        icp_starts: the depth refinement's start set (``model.icp_starts``: "none", "flips", "turns" or
+            "cube"; :mod:`mpf6d.geometry.multi_start_icp`); may be set on the instance.
         seg_test_flip: the segmentation also on the mirrored frame, logits averaged (``model.seg_test_flip``);
             may be set on the instance on the torch backend (an ONNX bundle has it in its graph).
     """
@@ -171,6 +174,7 @@ class Estimator:
         self.refine_iters = model_config.refine_iters_eval if refine_iters is None else int(refine_iters)
         self.icp_iters = int(model_config.icp_iters)
         self.icp_num_points = int(model_config.icp_num_points)
+        self._icp_starts = model_config.icp_starts
         self.source = source
         self._glue = Glue(model_config, len(self.obj_ids))
         self._lock = threading.Lock()
@@ -404,8 +408,9 @@ class Estimator:
     def _icp(self, props, R: Tensor, t: Tensor, frames: tuple[Tensor, Tensor, Tensor],
              generator: torch.Generator) -> tuple[Tensor, Tensor]:
         """``model.icp_iters`` iterations of depth refinement of the network's poses, for the objects
-        whose model points are known (the others keep the network's pose); ``frames``: the batch's
-        (rgb, depth, K), from which ``model.icp_num_points`` observed points are drawn when set."""
+        whose model points are known (the others keep the network's pose), from ``icp_starts``' rotations
+        (the result the depth image agrees with kept); ``frames``: the batch's (rgb, depth, K), from which
+        ``model.icp_num_points`` observed points are drawn when set."""
         iters = self.icp_iters
         if iters <= 0:
             return R, t
@@ -413,8 +418,11 @@ class Estimator:
         cls = props.inst_class
         n = self.icp_num_points
         observed = self._glue.depth_points(props, *frames, n, generator) if n > 0 else props.points
-        return icp_refine(observed.float(), points[cls], R.float(), t.float(), iters,
-                          tuple(self.model_config.icp_max_distance), self.model_config.icp_trim, known[cls])
+        m = self.model_config
+        _, depth, K = frames
+        return multi_start_icp(observed.float(), points[cls], R.float(), t.float(), iters, tuple(m.icp_max_distance),
+                               m.icp_trim, known[cls], starts=start_rotations(self.icp_starts), depth=depth, K=K,
+                               frame=props.inst_frame, tolerance=m.icp_verify_distance, margin=m.icp_start_margin)
 
     def _model_points(self) -> tuple[Tensor, Tensor]:
         """Model points per class ``(C+1, P, 3)`` metres and which classes have them ``(C+1,)``
@@ -424,6 +432,16 @@ class Estimator:
                                               for o in self.obj_ids])
             self._icp_points = (table.to(self.device), known.to(self.device))
         return self._icp_points
+
+    @property
+    def icp_starts(self) -> str:
+        return self._icp_starts
+
+    @icp_starts.setter
+    def icp_starts(self, value: str) -> None:
+        if value not in START_SETS:
+            raise Mpf6dError(f"unknown ICP start set {value!r}: one of {', '.join(START_SETS)}")
+        self._icp_starts = value
 
     @property
     def seg_test_flip(self) -> bool:
@@ -444,7 +462,8 @@ class Estimator:
     def __repr__(self) -> str:
         return (f"Estimator({self.model_config.architecture}, {len(self.obj_ids)} objects, backend={self.backend}, "
                 f"device={self.device}, refine_iters={self.refine_iters}, icp_iters={self.icp_iters}, "
-                f"icp_num_points={self.icp_num_points}, seg_test_flip={self.seg_test_flip}, "
+                f"icp_num_points={self.icp_num_points}, icp_starts={self.icp_starts!r}, "
+                f"seg_test_flip={self.seg_test_flip}, "
                 f"from {self.source})")
 
 

@@ -108,7 +108,8 @@ def evaluate(est: Any, dataset: Any, protocol: str, out: str | Path, *, max_fram
     metrics["results"] = str(csv_path)
     metrics["estimator"] = {"checkpoint": checkpoint, "backend": est.backend, "device": str(est.device),
                             "refine_iters": est.refine_iters, "icp_iters": est.icp_iters,
-                            "icp_num_points": est.icp_num_points, "seg_test_flip": est.seg_test_flip,
+                            "icp_num_points": est.icp_num_points, "icp_starts": est.icp_starts,
+                            "seg_test_flip": est.seg_test_flip,
                             "config": est.config.get("name")}
     metrics["timing"] = {"seconds_per_frame_mean": total / len(times), "seconds_per_frame_median":
                          statistics.median(times), "frames_per_s": len(times) / total if total > 0 else None}
@@ -118,6 +119,7 @@ def evaluate(est: Any, dataset: Any, protocol: str, out: str | Path, *, max_fram
                  f"(median {metrics['timing']['seconds_per_frame_median'] * 1000:.1f} ms), "
                  f"{len(times) / total:.2f} frames/s; backend {est.backend} on {est.device}, "
                  f"{est.refine_iters} refiner iterations, {est.icp_iters} ICP iterations"
+                 f"{f' from the {est.icp_starts!r} starts' if est.icp_iters and est.icp_starts != 'none' else ''}"
                  f"{', segmentation with test-time flip' if est.seg_test_flip else ''}. Per-image times are "
                  f"in the CSV's `time` column.")
     extra = [("Estimator", f"Checkpoint `{checkpoint}`; results `{csv_path.name}`."), ("Timing", timing_md)]

@@ -17,6 +17,7 @@ import math
 from dataclasses import dataclass
 
 from mpf6d.errors import ConfigError
+from mpf6d.geometry.multi_start_icp import START_SETS
 
 ARCHITECTURES = ("mpf6d", "densefusion")
 FUSIONS = ("pyramid", "concat")
@@ -123,6 +124,13 @@ class ModelConfig:
             crop as the network's ``num_points`` are (:func:`~mpf6d.models.crop.crop_objects`, the same
             window and mask); 0: the network's own ``num_points`` points. More points fit the visible
             surface better and vary less with the draw (docs/benchmarks.md, "Depth refinement").
+        icp_starts: the depth refinement from several rotations per object, the result the whole depth
+            image agrees with best kept (:mod:`mpf6d.geometry.multi_start_icp`): "none" (default: the
+            network's start only), "flips" (4 starts), "turns" (13), "cube" (24); K times the ICP's cost.
+        icp_verify_distance: metres; a model point projected into the depth image is confirmed within
+            it of the observed depth, contradicted when the observed surface lies farther behind it.
+        icp_start_margin: another start replaces the network's only when the depth agrees with it better
+            by more than this share of the model points (0: the best agreement wins).
     """
 
     architecture: str = "mpf6d"
@@ -185,6 +193,9 @@ class ModelConfig:
     icp_max_distance: tuple[float, float] = (0.05, 0.005)
     icp_trim: float = 0.9
     icp_num_points: int = 0
+    icp_starts: str = "none"
+    icp_verify_distance: float = 0.01
+    icp_start_margin: float = 0.1
     zero_init_residual: bool | str = False
     seg_background_logit_bias: float | None = None
 
@@ -246,6 +257,12 @@ class ModelConfig:
             raise bad("icp_trim", "must be in (0, 1]")
         if self.icp_num_points < 0:
             raise bad("icp_num_points", "must be ≥ 0 (0: the network's num_points)")
+        if self.icp_starts not in START_SETS:
+            raise bad("icp_starts", f"must be one of {', '.join(START_SETS)}")
+        if self.icp_verify_distance <= 0:
+            raise bad("icp_verify_distance", "must be > 0 (metres)")
+        if not 0 <= self.icp_start_margin < 2:
+            raise bad("icp_start_margin", "must be in [0, 2) (a share of the model points)")
         if self.refine_iters_train < 0 or self.refine_iters_eval < 0:
             raise ConfigError("model.refine_iters_*: must be ≥ 0")
         if self.crop_margin < 0:

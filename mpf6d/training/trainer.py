@@ -40,7 +40,8 @@ from mpf6d.data.augment import SensorNoise
 from mpf6d.data.batch import FrameBatch
 from mpf6d.data.loader import worker_context
 from mpf6d.errors import ConfigError, DataError, Mpf6dError
-from mpf6d.geometry.icp import class_point_table, icp_refine
+from mpf6d.geometry.icp import class_point_table
+from mpf6d.geometry.multi_start_icp import multi_start_icp, start_rotations
 from mpf6d.training.distributed import (
     DistContext,
     all_min,
@@ -75,7 +76,7 @@ RESUME_MUTABLE = ("train.epochs", "train.max_steps", "train.workers", "train.pre
                   "train.val_every_steps", "train.cache_frames",
                   # only the validation's depth-refinement figures depend on these
                   "model.icp_iters", "model.icp_max_distance", "model.icp_trim",
-                  "model.icp_num_points",
+                  "model.icp_num_points", "model.icp_starts", "model.icp_verify_distance", "model.icp_start_margin",
                   # only the validation's figures (inference's segmentation; training never flips)
                   "model.seg_test_flip")
 #: schedule events a resumed run may be given (a decision taken on the run's learning curves, e.g. starting
@@ -810,14 +811,16 @@ class Trainer:
         """The poses of the batch's instances after ``model.icp_iters`` iterations of depth refinement of
         this validation's final poses (refined with its own refiner iterations), to the model points the
         checkpoint carries, from ``model.icp_num_points`` observed points drawn with ``generator`` (0: the
-        network's), as inference registers them."""
+        network's), as inference registers them — from ``model.icp_starts``' rotations, as inference does."""
         m = self.cfg.model
         if self._icp_points is None:
             self._icp_points = class_point_table([i.points for i in self.object_infos])[0].to(self.device)
         R, tt = self._final_pose(out, refined)
         observed = icp_observed_points(out, batch.rgb, batch.depth, batch.K, batch.inst_frame, m, generator)
-        return icp_refine(observed.float(), self._icp_points[batch.inst_class], R.float(), tt.float(), m.icp_iters,
-                          tuple(m.icp_max_distance), m.icp_trim, out.valid)
+        return multi_start_icp(observed.float(), self._icp_points[batch.inst_class], R.float(), tt.float(),
+                               m.icp_iters, tuple(m.icp_max_distance), m.icp_trim, out.valid,
+                               starts=start_rotations(m.icp_starts), depth=batch.depth, K=batch.K,
+                               frame=batch.inst_frame, tolerance=m.icp_verify_distance, margin=m.icp_start_margin)
 
     def _pose_stats(self, out, batch, refined: bool, pose: tuple[torch.Tensor, torch.Tensor] | None = None
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
