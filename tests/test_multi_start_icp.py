@@ -141,6 +141,33 @@ def test_multi_start_icp_recovers_a_rotation_that_plain_icp_keeps(scene):
     assert err < 3.0
     assert float((t2 - t_true).norm()) < 0.004
 
+    # the cheaper search: every start 10 iterations, then the network's and the best other finish
+    R3, t3 = multi_start_icp(*args, starts=start_rotations("turns"), depth=depth, K=K.float()[None], frame=frame,
+                             tolerance=0.01, margin=0.1, search_iters=10)
+    assert float(torch.rad2deg(rotation_angle_rad(R3, R_true))[0]) < 3.0
+    assert float((t3 - t_true).norm()) < 0.004
+
+
+def test_a_split_icp_run_repeats_the_whole_schedule(scene):
+    """The search's two halves keep ICP's threshold schedule: 10 + 30 iterations give the 40-iteration
+    run (to float rounding), and a search as long as the run is the plain multi-start."""
+    model = torch.from_numpy(scene["model"]).float()[None]
+    cloud = torch.from_numpy(scene["cloud"]).float()[None]
+    R0 = torch.from_numpy(scene["R"]).float()[None] @ axis_rotation(0, 20.0)[None]
+    t0 = torch.from_numpy(scene["t"]).float()[None] + 0.01
+    first, last, iters = 0.05, 0.005, 40
+    whole = icp_refine(cloud, model, R0, t0, iters, (first, last), 0.9)
+    step = (last - first) / (iters - 1)
+    half = icp_refine(cloud, model, R0, t0, 10, (first, first + 9 * step), 0.9)
+    split = icp_refine(cloud, model, *half, iters - 10, (first + 10 * step, last), 0.9)
+    torch.testing.assert_close(split[0], whole[0], atol=1e-5, rtol=0)
+    torch.testing.assert_close(split[1], whole[1], atol=1e-5, rtol=0)
+    common = dict(starts=start_rotations("flips"), depth=torch.from_numpy(scene["depth"]).float()[None],
+                  K=K.float()[None], frame=torch.zeros(1, dtype=torch.long), tolerance=0.01)
+    a = multi_start_icp(cloud, model, R0, t0, iters, (first, last), 0.9, None, **common)
+    b = multi_start_icp(cloud, model, R0, t0, iters, (first, last), 0.9, None, search_iters=iters, **common)
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+
 
 def test_multi_start_icp_keeps_the_networks_start_when_right_or_left_out(scene):
     depth = torch.from_numpy(scene["depth"]).float()[None]
@@ -169,7 +196,8 @@ def test_multi_start_icp_keeps_the_networks_start_when_right_or_left_out(scene):
 
 @pytest.mark.parametrize(("key", "value", "match"), [("icp_starts", "sphere", "icp_starts"),
                                                       ("icp_verify_distance", 0.0, "icp_verify_distance"),
-                                                      ("icp_start_margin", -0.1, "icp_start_margin")])
+                                                      ("icp_start_margin", -0.1, "icp_start_margin"),
+                                                      ("icp_start_search_iters", -1, "icp_start_search_iters")])
 def test_config_refuses_bad_start_settings(key, value, match):
     with pytest.raises(ConfigError, match=match):
         ModelConfig(**{key: value})

@@ -103,7 +103,7 @@ def depth_agreement(depth: Tensor, K: Tensor, frame: Tensor, model_points: Tenso
 def multi_start_icp(points: Tensor, model_points: Tensor, R: Tensor, t: Tensor, iters: int,
                     max_distance: tuple[float, float], trim: float, active: Tensor | None, *, starts: Tensor,
                     depth: Tensor, K: Tensor, frame: Tensor, tolerance: float = 0.01,
-                    margin: float = 0.0) -> tuple[Tensor, Tensor]:
+                    margin: float = 0.0, search_iters: int = 0) -> tuple[Tensor, Tensor]:
     """ICP (:func:`~mpf6d.geometry.icp.icp_refine`) from each start, the refined pose the depth agrees with.
 
     Args:
@@ -115,20 +115,41 @@ def multi_start_icp(points: Tensor, model_points: Tensor, R: Tensor, t: Tensor, 
         tolerance: :func:`depth_agreement`'s, metres.
         margin: another start replaces the network's only when its agreement is higher by more than this
             share of the model points (0: the best agreement wins; ties keep the network's).
+        search_iters: 0 < s < ``iters``: every start runs only the first s iterations (the same threshold
+            schedule), then only the network's start and the other start the depth agrees with best run
+            the remaining ``iters`` − s and the choice is made between those two — about
+            (K·s + 2·(iters − s)) / (K·iters) of the cost; 0 (or ≥ ``iters``): every start all ``iters``.
     Returns:
         R ``(I, 3, 3)``, t ``(I, 3)`` (``R`` / ``t``'s dtypes); instances not ``active`` keep their pose.
     """
     I, Kn = R.shape[0], starts.shape[0]
     if I == 0 or iters <= 0 or Kn == 1:
         return icp_refine(points, model_points, R, t, iters, max_distance, trim, active)
-    rep = lambda a: a.repeat_interleave(Kn, 0)  # noqa: E731  (I, ...) → (I·K, ...), an instance's starts together
+
+    def rep(a: Tensor | None, n: int) -> Tensor | None:  # (I, ...) → (I·n, ...), an instance's copies together
+        return None if a is None else a.repeat_interleave(n, 0)
+
+    first, last = max_distance
+    s = search_iters if 0 < search_iters < iters else iters
+
+    def threshold(k: int) -> float:  # icp_refine's schedule over all iters: a run split in two repeats it
+        return first + (last - first) * (k / (iters - 1) if iters > 1 else 0.0)
+
     R0 = (R.to(starts.dtype)[:, None] @ starts.to(R.device)[None]).reshape(-1, 3, 3).to(R.dtype)
-    X = rep(model_points)
-    Rk, tk = icp_refine(rep(points), X, R0, rep(t), iters, max_distance, trim,
-                        None if active is None else rep(active))
-    score = depth_agreement(depth, K, rep(frame), X, Rk.double(), tk.double(), tolerance).view(I, Kn)
-    best = score.argmax(1)  # the first maximum: ties keep the network's start
+    Rk, tk = icp_refine(rep(points, Kn), rep(model_points, Kn), R0, rep(t, Kn), s, (first, threshold(s - 1)), trim,
+                        rep(active, Kn))
     ar = torch.arange(I, device=R.device)
+    if s < iters:  # the network's start and the best other go on
+        score = depth_agreement(depth, K, rep(frame, Kn), rep(model_points, Kn), Rk.double(), tk.double(),
+                                tolerance).view(I, Kn)
+        other = score[:, 1:].argmax(1) + 1
+        keep = torch.stack([ar * Kn, ar * Kn + other], 1).reshape(-1)
+        Kn = 2
+        Rk, tk = icp_refine(rep(points, Kn), rep(model_points, Kn), Rk[keep], tk[keep], iters - s,
+                            (threshold(s), last), trim, rep(active, Kn))
+    score = depth_agreement(depth, K, rep(frame, Kn), rep(model_points, Kn), Rk.double(), tk.double(),
+                            tolerance).view(I, Kn)
+    best = score.argmax(1)  # the first maximum: ties keep the network's start
     switch = score[ar, best] > score[:, 0] + margin
     if active is not None:
         switch &= active.bool()  # an instance left out keeps the network's pose, not a turned start

@@ -422,7 +422,8 @@ class Estimator:
         _, depth, K = frames
         return multi_start_icp(observed.float(), points[cls], R.float(), t.float(), iters, tuple(m.icp_max_distance),
                                m.icp_trim, known[cls], starts=start_rotations(self.icp_starts), depth=depth, K=K,
-                               frame=props.inst_frame, tolerance=m.icp_verify_distance, margin=m.icp_start_margin)
+                               frame=props.inst_frame, tolerance=m.icp_verify_distance, margin=m.icp_start_margin,
+                               search_iters=m.icp_start_search_iters)
 
     def _model_points(self) -> tuple[Tensor, Tensor]:
         """Model points per class ``(C+1, P, 3)`` metres and which classes have them ``(C+1,)``

@@ -131,6 +131,10 @@ class ModelConfig:
             it of the observed depth, contradicted when the observed surface lies farther behind it.
         icp_start_margin: another start replaces the network's only when the depth agrees with it better
             by more than this share of the model points (0: the best agreement wins).
+        icp_start_search_iters: with ``icp_starts``, every start runs only this many of the ``icp_iters``
+            iterations; then the network's start and the best other (by the depth's agreement) finish
+            (:func:`~mpf6d.geometry.multi_start_icp.multi_start_icp`'s ``search_iters``); 0: every start
+            runs all ``icp_iters``.
     """
 
     architecture: str = "mpf6d"
@@ -196,6 +200,7 @@ class ModelConfig:
     icp_starts: str = "none"
     icp_verify_distance: float = 0.01
     icp_start_margin: float = 0.1
+    icp_start_search_iters: int = 0
     zero_init_residual: bool | str = False
     seg_background_logit_bias: float | None = None
 
@@ -263,6 +268,8 @@ class ModelConfig:
             raise bad("icp_verify_distance", "must be > 0 (metres)")
         if not 0 <= self.icp_start_margin < 2:
             raise bad("icp_start_margin", "must be in [0, 2) (a share of the model points)")
+        if self.icp_start_search_iters < 0:
+            raise bad("icp_start_search_iters", "must be ≥ 0 (0: every start runs all icp_iters)")
         if self.refine_iters_train < 0 or self.refine_iters_eval < 0:
             raise ConfigError("model.refine_iters_*: must be ≥ 0")
         if self.crop_margin < 0:

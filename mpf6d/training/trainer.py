@@ -77,6 +77,7 @@ RESUME_MUTABLE = ("train.epochs", "train.max_steps", "train.workers", "train.pre
                   # only the validation's depth-refinement figures depend on these
                   "model.icp_iters", "model.icp_max_distance", "model.icp_trim",
                   "model.icp_num_points", "model.icp_starts", "model.icp_verify_distance", "model.icp_start_margin",
+                  "model.icp_start_search_iters",
                   # only the validation's figures (inference's segmentation; training never flips)
                   "model.seg_test_flip")
 #: schedule events a resumed run may be given (a decision taken on the run's learning curves, e.g. starting
@@ -820,7 +821,8 @@ class Trainer:
         return multi_start_icp(observed.float(), self._icp_points[batch.inst_class], R.float(), tt.float(),
                                m.icp_iters, tuple(m.icp_max_distance), m.icp_trim, out.valid,
                                starts=start_rotations(m.icp_starts), depth=batch.depth, K=batch.K,
-                               frame=batch.inst_frame, tolerance=m.icp_verify_distance, margin=m.icp_start_margin)
+                               frame=batch.inst_frame, tolerance=m.icp_verify_distance, margin=m.icp_start_margin,
+                               search_iters=m.icp_start_search_iters)
 
     def _pose_stats(self, out, batch, refined: bool, pose: tuple[torch.Tensor, torch.Tensor] | None = None
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
