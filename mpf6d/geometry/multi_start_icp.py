@@ -17,6 +17,7 @@ post-refinement, in the spirit of the hypothesis verification of RGB-D pose pipe
 """
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 
@@ -57,7 +58,13 @@ def cube_rotations() -> Tensor:
 
 
 def start_rotations(name: str) -> Tensor:
-    """Object-frame rotations ``(K, 3, 3)`` float32 of start set ``name`` (:data:`START_SETS`), the identity first."""
+    """Object-frame rotations ``(K, 3, 3)`` float32 of start set ``name`` (:data:`START_SETS`), the identity first
+    (a fresh copy: built once per set, as inference asks for it every frame)."""
+    return _start_rotations(name).clone()
+
+
+@functools.lru_cache(maxsize=None)
+def _start_rotations(name: str) -> Tensor:
     eye = torch.eye(3)[None]
     if name == "none":
         return eye

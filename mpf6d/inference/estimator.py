@@ -37,13 +37,14 @@ from mpf6d.checkpoint import refiner_trained
 from mpf6d.data.names import default_name
 from mpf6d.errors import ConfigError, Mpf6dError
 from mpf6d.geometry.icp import class_point_table
-from mpf6d.geometry.multi_start_icp import START_SETS, multi_start_icp, start_rotations
+from mpf6d.geometry.multi_start_icp import START_SETS
 from mpf6d.inference.backends import BACKENDS, OnnxBackend, TorchBackend
 from mpf6d.inference.frames import InputFrame, iter_frames
 from mpf6d.inference.inputs import PreparedFrame, prepare_frame
 from mpf6d.inference.network import load_network, model_config_of
 from mpf6d.inference.stages import STAGES, Glue
 from mpf6d.models.config import ModelConfig
+from mpf6d.models.mpf6d import depth_refine
 
 log = logging.getLogger(__name__)
 
@@ -418,12 +419,9 @@ class Estimator:
         cls = props.inst_class
         n = self.icp_num_points
         observed = self._glue.depth_points(props, *frames, n, generator) if n > 0 else props.points
-        m = self.model_config
         _, depth, K = frames
-        return multi_start_icp(observed.float(), points[cls], R.float(), t.float(), iters, tuple(m.icp_max_distance),
-                               m.icp_trim, known[cls], starts=start_rotations(self.icp_starts), depth=depth, K=K,
-                               frame=props.inst_frame, tolerance=m.icp_verify_distance, margin=m.icp_start_margin,
-                               search_iters=m.icp_start_search_iters)
+        return depth_refine(self.model_config, observed, points[cls], R, t, known[cls], depth, K, props.inst_frame,
+                            iters=iters, starts=self.icp_starts)
 
     def _model_points(self) -> tuple[Tensor, Tensor]:
         """Model points per class ``(C+1, P, 3)`` metres and which classes have them ``(C+1,)``

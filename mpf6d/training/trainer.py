@@ -41,7 +41,6 @@ from mpf6d.data.batch import FrameBatch
 from mpf6d.data.loader import worker_context
 from mpf6d.errors import ConfigError, DataError, Mpf6dError
 from mpf6d.geometry.icp import class_point_table
-from mpf6d.geometry.multi_start_icp import multi_start_icp, start_rotations
 from mpf6d.training.distributed import (
     DistContext,
     all_min,
@@ -52,7 +51,7 @@ from mpf6d.training.distributed import (
     teardown_distributed,
 )
 from mpf6d.models.mask_postprocess import mask_boxes
-from mpf6d.models.mpf6d import icp_observed_points, instance_mask_iou
+from mpf6d.models.mpf6d import depth_refine, icp_observed_points, instance_mask_iou
 from mpf6d.training.losses import (
     ObjectTable,
     add_distance,
@@ -818,11 +817,8 @@ class Trainer:
             self._icp_points = class_point_table([i.points for i in self.object_infos])[0].to(self.device)
         R, tt = self._final_pose(out, refined)
         observed = icp_observed_points(out, batch.rgb, batch.depth, batch.K, batch.inst_frame, m, generator)
-        return multi_start_icp(observed.float(), self._icp_points[batch.inst_class], R.float(), tt.float(),
-                               m.icp_iters, tuple(m.icp_max_distance), m.icp_trim, out.valid,
-                               starts=start_rotations(m.icp_starts), depth=batch.depth, K=batch.K,
-                               frame=batch.inst_frame, tolerance=m.icp_verify_distance, margin=m.icp_start_margin,
-                               search_iters=m.icp_start_search_iters)
+        return depth_refine(m, observed, self._icp_points[batch.inst_class], R, tt, out.valid, batch.depth, batch.K,
+                            batch.inst_frame)
 
     def _pose_stats(self, out, batch, refined: bool, pose: tuple[torch.Tensor, torch.Tensor] | None = None
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
