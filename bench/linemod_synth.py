@@ -25,7 +25,10 @@ Steps, every one an ``mpf6d`` subcommand run as a subprocess (printed as it goes
 4. ``mpf6d bench`` of each evaluated checkpoint (inference time per 640×480 frame, all cores, one object
    and ``BENCH_OBJECTS[-1]`` objects per frame), into OUT/eval/<config>/seed<s>/bench_infer.json (skipped when
    it names the same checkpoint bytes and was timed on idle cores). Each timing runs alone: no training or
-   evaluation of the benchmark runs beside it.
+   evaluation of the benchmark runs beside it, and it waits (up to 4 min) for the load average to fall first.
+   ``--retime`` times every checkpoint again after all trainings, back to back, and also
+   ``TRAIN_TIMING_STEPS`` training steps of each config on the same frames (OUT/eval/<config>/seed0/
+   bench_train_step.json): a run's wall time counts whatever shared the cores with it, this does not.
 5. The table (ADD(-S) < 0.1 d, %, rows: objects + average, columns: configs; cells mean (std) over seeds
    and a best-of-N column for `small`; then mean ADD(-S), wall times and inference time per frame),
    the validation curves on the way (table, and OUT/validation.png), budget, seeds, data sizes and command:
@@ -39,6 +42,7 @@ import json
 import math
 import os
 import platform
+import re
 import shlex
 import shutil
 import statistics
@@ -70,6 +74,10 @@ EVAL_MARKER = "bench_eval.json"
 INFER_MARKER = "bench_infer.json"
 BENCH_OBJECTS = (1, 4)  # objects per timed frame: LineMOD's one target, and about the test frames' mean (3-6)
 BENCH_FRAMES = 20  # timed frames per figure (after 3 warm-up frames)
+TRAIN_STEP_MARKER = "bench_train_step.json"
+TRAIN_TIMING_STEPS = 40  # training steps timed per config with --retime (the trainer's mean step time after 2)
+IDLE_LOAD = 0.5  # 1-min load average below which the cores count as idle before a timing
+IDLE_WAIT_S = 240.0  # at most this long waited for it (a heavy job just ended: the average decays in ~1.5 min)
 CHECKPOINT_LIMIT_MB = 20  # the largest checkpoint the repository takes (issue 8)
 
 
@@ -105,6 +113,7 @@ class RunRecord:
     checkpoint_sha256: str | None = None  # of the evaluated checkpoint: its eval and timing markers name it
     metrics: dict | None = None
     inference: dict | None = None  # objects per frame (str) -> `mpf6d bench --json` figures
+    train_step: dict | None = None  # --retime: TRAIN_TIMING_STEPS training steps on idle cores (step_time_s, ...)
     validation: list[dict] = field(default_factory=list)  # the run's validations (training.curves.validation_points)
     notes: list[str] = field(default_factory=list)
 
@@ -302,11 +311,32 @@ def evaluate_one(r: RunRecord, a: argparse.Namespace, test_data: Path, out: Path
     r.status = "evaluated"
 
 
+def wait_for_idle(max_load: float = IDLE_LOAD, max_wait_s: float = IDLE_WAIT_S) -> float:
+    """Wait until the 1-min load average is at most ``max_load`` (or ``max_wait_s`` passed); returns it.
+
+    Right after a training the average still reads ~the thread count for a minute or two although the
+    cores are free; a timing started then would be reported at a load it did not run under. A load that
+    does not fall is another job's: the timing goes on and its figure carries the load it saw.
+    """
+    t0 = time.monotonic()
+    load = os.getloadavg()[0]
+    while load > max_load and time.monotonic() - t0 < max_wait_s:
+        time.sleep(5.0)
+        load = os.getloadavg()[0]
+    waited = time.monotonic() - t0
+    if waited > 1.0:
+        print(f"   waited {waited:.0f} s for idle cores: load average {load:.2f}"
+              + ("" if load <= max_load else f" (still above {max_load}: another job is running)"), flush=True)
+    return load
+
+
 def time_one(r: RunRecord, a: argparse.Namespace, out: Path) -> None:
-    """Inference time per frame of the evaluated checkpoint (``mpf6d bench``), BENCH_OBJECTS objects per frame."""
+    """Inference time per frame of the evaluated checkpoint (``mpf6d bench``), BENCH_OBJECTS objects per frame.
+
+    A timing stored for the same checkpoint bytes is reused, unless ``--retime``."""
     assert r.checkpoint is not None and r.checkpoint_sha256 is not None, "time_one follows evaluate_one"
     digest = r.checkpoint_sha256
-    marker = _read_json(r.eval_dir / INFER_MARKER)
+    marker = None if a.retime else _read_json(r.eval_dir / INFER_MARKER)
     threads = os.cpu_count() or 1
     if (marker is not None and marker.get("sha256") == digest and marker.get("frames") == BENCH_FRAMES
             and sorted(marker.get("figures", {})) == sorted(str(k) for k in BENCH_OBJECTS)
@@ -321,6 +351,7 @@ def time_one(r: RunRecord, a: argparse.Namespace, out: Path) -> None:
                      "--threads", str(threads), "--json")
         if a.device:
             cmd += ["--device", a.device]
+        wait_for_idle()
         _run(cmd, f"time '{r.config}' seed {r.seed} ({r.checkpoint.name}): {k} object(s) per frame", log, quiet=True)
         # the JSON line is the last one `mpf6d bench --json` printed into the log
         figures[str(k)] = json.loads(log.read_text().rstrip().splitlines()[-1])
@@ -332,6 +363,46 @@ def time_one(r: RunRecord, a: argparse.Namespace, out: Path) -> None:
     _write_json(r.eval_dir / INFER_MARKER, {"checkpoint": str(r.checkpoint), "sha256": digest,
                                             "frames": BENCH_FRAMES, "commands": shown, "figures": figures})
     r.inference = figures
+
+
+_STEP_LINE = re.compile(r"a step ([0-9.]+) s")
+
+
+def time_training_step(r: RunRecord, a: argparse.Namespace, train_data: Path, out: Path) -> None:
+    """``--retime``: TRAIN_TIMING_STEPS steps of the run's config on the same frames and overrides, on idle
+    cores, into a scratch folder; keeps the trainer's mean step time (steps after the first two,
+    validations and checkpoints excluded).
+
+    A run's wall time counts whatever shared the cores while it trained; this is the per-step cost of each
+    config measured back to back under the same conditions (the warm-up's first steps: GT masks, the
+    refiner not yet trained, frames decoded as the first epoch does). A step costs about the same later on
+    (the segmentation runs every step in both mask modes), so steps × this is a fair cost comparison.
+    """
+    marker_path = r.eval_dir / TRAIN_STEP_MARKER
+    overrides = [*a.extra_set, f"train.max_steps={TRAIN_TIMING_STEPS}", "train.epochs=1", "train.val_max_frames=1",
+                 "train.progress=false", f"train.log_every={TRAIN_TIMING_STEPS}",
+                 f"train.ckpt_every={10 * TRAIN_TIMING_STEPS}"]
+    if a.device:
+        overrides.append(f"train.device={a.device}")
+    if a.workers is not None:
+        overrides.append(f"train.workers={a.workers}")
+    scratch = out / "scratch" / f"train_step_{r.config}_seed{r.seed}"
+    shutil.rmtree(scratch, ignore_errors=True)
+    cmd = _mpf6d("train", "--config", r.config, "--data", str(train_data), "--val-split", "test",
+                 "--out", str(scratch), "--seed", str(r.seed), "--set", *overrides)
+    log = out / "logs" / f"train_step_{r.config}_seed{r.seed}.log"
+    load = wait_for_idle()
+    try:
+        _run(cmd, f"time {TRAIN_TIMING_STEPS} training steps of '{r.config}' seed {r.seed}", log, quiet=True)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    found = _STEP_LINE.findall(log.read_text())
+    if not found:
+        raise StepFailed(f"no step time in {log} (`mpf6d train` prints 'a step X s' at the end)")
+    r.train_step = {"steps": TRAIN_TIMING_STEPS, "step_time_s": float(found[-1]), "load_average": load,
+                    "command": _shown(cmd)}
+    _write_json(marker_path, r.train_step)
+    print(f"   {r.train_step['step_time_s']:.3f} s a step, load average {load:.2f} at the start", flush=True)
 
 
 # ----------------------------------------------------------------------------------------------------- table
@@ -546,6 +617,18 @@ def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], siz
                     + " | ".join(walls(c, "train_s") for c in configs) + " |")
     add_rows.append("| eval wall time per run (min) | " + " | ".join(walls(c, "eval_wall_s") for c in configs) + " |")
 
+    def step_cost(c: str, minutes: bool) -> str:
+        v = [r.train_step["step_time_s"] for r in records if r.config == c and r.train_step is not None]
+        if not v:
+            return "n/a"
+        return f"{statistics.fmean(v) * a.steps / 60:.1f}" if minutes else f"{statistics.fmean(v):.3f}"
+
+    if any(r.train_step for r in records):
+        add_rows.append(f"| training step on idle cores (s, mean of {TRAIN_TIMING_STEPS} steps, `--retime`) | "
+                        + " | ".join(step_cost(c, False) for c in configs) + " |")
+        add_rows.append(f"| {a.steps} steps at that rate (min) | "
+                        + " | ".join(step_cost(c, True) for c in configs) + " |")
+
     def infer(c: str, k: int) -> str:
         v = [r.inference[str(k)]["total_ms_median"] for r in records
              if r.config == c and r.inference is not None and str(k) in r.inference]
@@ -660,6 +743,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--copy-best-small", type=Path, default=None, metavar="PATH",
                    help="copy the best `small` checkpoint to PATH (e.g. checkpoints/linemod_synth_small.pt) and "
                         "its config to PATH with .yaml")
+    p.add_argument("--retime", action="store_true", help="time every evaluated checkpoint again (stored inference "
+                   "timings discarded) and the training step of each config, all after the trainings, back to "
+                   "back on idle cores: the cost rows of the table under one condition")
     p.add_argument("--quiet", action="store_true", help="train/eval output to the logs only")
     a = p.parse_args(argv)
     if a.data_seed == a.test_seed:
@@ -692,13 +778,30 @@ def main(argv: list[str] | None = None) -> int:
         try:
             train_one(r, a, train_data, out)
             evaluate_one(r, a, test_data, out)
-            time_one(r, a, out)
+            if not a.retime:
+                time_one(r, a, out)
             read_validation(r)
         except (StepFailed, Mpf6dError) as e:  # Mpf6dError: a config that does not load
             r.status = f"failed: {e}"
             print(f"linemod_synth: {e}", file=sys.stderr)
             if not a.keep_going:
                 return 2
+    if a.retime:  # every timing after all training and evaluation, back to back on idle cores
+        for r in records:
+            if r.status != "evaluated":
+                continue
+            try:
+                time_one(r, a, out)
+                if r.seed == 0:
+                    time_training_step(r, a, train_data, out)
+            except StepFailed as e:
+                r.status = f"failed: {e}"
+                print(f"linemod_synth: {e}", file=sys.stderr)
+                if not a.keep_going:
+                    return 2
+    else:  # the last --retime's training-step figures still describe these configs
+        for r in records:
+            r.train_step = _read_json(r.eval_dir / TRAIN_STEP_MARKER)
     agg = aggregate(records, a.configs)
     plot_validation(records, out / "validation.png")
     table = render_table(a, agg, records, sizes, command)
@@ -719,6 +822,7 @@ def main(argv: list[str] | None = None) -> int:
         "runs": [{"config": r.config, "seed": r.seed, "status": r.status, "run_dir": str(r.run_dir),
                   "checkpoint": str(r.checkpoint) if r.checkpoint else None, "train_wall_s": r.train_wall_s,
                   "train_s": r.train_s, "eval_wall_s": r.eval_wall_s, "notes": r.notes, "inference": r.inference,
+                  "train_step": r.train_step,
                   "validation": r.validation,
                   "metrics": None if r.metrics is None else {k: r.metrics[k] for k in ("objects", "all", "class_mean")}}
                  for r in records],

@@ -85,3 +85,57 @@ def test_the_validation_table_reads_each_runs_metrics_at_shared_steps(bench, tmp
     assert rows["validation, predicted masks + ICP (%), `small` seed 0"][-1] == "35.0"
     assert set(rows["validation, GT masks + ICP (%), `small` seed 0"]) == {"n/a"}  # never logged
     assert bench.plot_validation(records, tmp_path / "v.png").stat().st_size > 1000
+
+
+def test_retimed_training_steps_give_the_cost_rows(bench):
+    """``--retime``'s training-step figures: the mean step time per config and steps × it in minutes."""
+    records = [_record(bench, "small", 0, 0.5, 0.5, 100.0), _record(bench, "densefusion", 0, 0.5, 0.5, 90.0)]
+    records[0].train_step = {"steps": bench.TRAIN_TIMING_STEPS, "step_time_s": 0.75, "load_average": 0.2}
+    a = argparse.Namespace(configs=["small", "densefusion"], seeds=1, steps=6000, train_frames=1500, val_frames=60,
+                           test_frames=200, eval_checkpoint="last", data_seed=1, test_seed=2, extra_set=[],
+                           device=None)
+    agg = bench.aggregate(records, a.configs)
+    text = bench.render_table(a, agg, records, {"train": (1, 1), "val": (1, 1), "test": (1, 1)}, "CMD")
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
+            for line in text.splitlines() if line.startswith("| ")}
+    label = f"training step on idle cores (s, mean of {bench.TRAIN_TIMING_STEPS} steps, `--retime`)"
+    assert rows[label] == ["0.750", "n/a"]
+    assert rows["6000 steps at that rate (min)"] == ["75.0", "n/a"]  # 6000 × 0.75 s
+
+
+def test_training_step_timing_reads_the_trainers_step_time(bench, tmp_path, monkeypatch):
+    """The step time is the one `mpf6d train` prints; the command times the run's config with the budget's
+    extra overrides, into a scratch folder that is removed; a log without it is an error."""
+    shown = []
+
+    def fake_run(cmd, what, log, quiet):
+        shown.append(cmd)
+        log.parent.mkdir(parents=True, exist_ok=True)
+        log.write_text("throughput 10.0 frames/s, 40.0 instances/s, waiting for data 1.0% of step time; "
+                       "a step 0.812 s: forward 300 ms\n")
+        return 1.0
+
+    monkeypatch.setattr(bench, "_run", fake_run)
+    monkeypatch.setattr(bench, "wait_for_idle", lambda *a, **k: 0.3)
+    r = bench.RunRecord("small", 0, tmp_path / "run", tmp_path / "eval")
+    r.eval_dir.mkdir()
+    a = argparse.Namespace(extra_set=["train.cache_frames=true"], device=None, workers=None)
+    bench.time_training_step(r, a, tmp_path / "data", tmp_path)
+    assert r.train_step["step_time_s"] == pytest.approx(0.812) and r.train_step["load_average"] == 0.3
+    cmd = shown[0]
+    assert "train.cache_frames=true" in cmd and f"train.max_steps={bench.TRAIN_TIMING_STEPS}" in cmd
+    assert not (tmp_path / "scratch" / "train_step_small_seed0").exists()
+    assert (r.eval_dir / bench.TRAIN_STEP_MARKER).is_file()
+
+    monkeypatch.setattr(bench, "_run", lambda cmd, what, log, quiet: log.write_text("stopped\n") or 1.0)
+    with pytest.raises(bench.StepFailed, match="no step time"):
+        bench.time_training_step(r, a, tmp_path / "data", tmp_path)
+
+
+def test_wait_for_idle_returns_at_once_on_idle_cores_and_gives_up_on_a_busy_machine(bench, monkeypatch):
+    loads = iter([3.0, 2.0, 0.4])
+    monkeypatch.setattr(bench.os, "getloadavg", lambda: (next(loads), 0.0, 0.0))
+    monkeypatch.setattr(bench.time, "sleep", lambda s: None)
+    assert bench.wait_for_idle(0.5, 100.0) == 0.4  # fell below the bound on the third look
+    monkeypatch.setattr(bench.os, "getloadavg", lambda: (2.0, 0.0, 0.0))
+    assert bench.wait_for_idle(0.5, 0.0) == 2.0  # no time to wait: the load it saw

@@ -29,7 +29,7 @@ from mpf6d import __version__
 from mpf6d.checkpoint import refiner_trained
 from mpf6d.errors import Mpf6dError
 from mpf6d.inference.network import load_network
-from mpf6d.inference.stages import NETWORK_STAGES, FeatureStage, HeadsStage, RefinerStage
+from mpf6d.inference.stages import NETWORK_STAGES, FeatureStage, HeadsStage, RefinerStage, SegmentationStage
 from mpf6d.models.config import ModelConfig
 
 log = logging.getLogger(__name__)
@@ -42,18 +42,6 @@ EXPORTERS = ("auto", "torchscript", "dynamo")
 DEFAULT_TOLERANCE = 1e-4
 _MAX_DYNAMIC = 4096
 _MIN_SIDE_PX = 32
-
-
-class _SegmentationExport(nn.Module):
-    """The segmentation stage with its logits as a second output (for the export check)."""
-
-    def __init__(self, model: nn.Module) -> None:
-        super().__init__()
-        self.model = model
-
-    def forward(self, rgb: Tensor) -> tuple[Tensor, Tensor]:
-        logits = self.model.label_logits(self.model.segment(rgb, self.model.cfg.seg_test_flip))
-        return logits, logits.argmax(dim=1)
 
 
 @dataclass
@@ -188,7 +176,7 @@ def export_onnx(model: nn.Module, out: str | Path, *, config: dict, obj_ids: lis
     H, W = image_size or tuple(cfg.image_size)
     manifest, files = bundle_paths(out)
     ex = sample_inputs(cfg, C, frames=1, instances=2, image_size=(H, W), seed=0)
-    seg = _SegmentationExport(model).eval()
+    seg = SegmentationStage(model, with_logits=True).eval()  # logits too: the export check compares them
     feat, heads, ref = FeatureStage(model).eval(), HeadsStage(model).eval(), RefinerStage(model).eval()
     with torch.no_grad():
         features = feat(*ex["features"])
@@ -254,7 +242,7 @@ def check_against_torch(model: nn.Module, files: dict[str, Path], image_size: tu
 
     feat, heads, ref = FeatureStage(model), HeadsStage(model), RefinerStage(model)
     with torch.inference_mode():
-        seg_t = _SegmentationExport(model)(ex["segmentation"][0])
+        seg_t = SegmentationStage(model, with_logits=True)(ex["segmentation"][0])
         rgb, mask, points, choose = ex["features"]
         f_t = feat(rgb, mask, points, choose)
         inst_class = ex["inst_class"][0]

@@ -44,15 +44,20 @@ NETWORK_STAGES = ("segmentation", "features", "fusion_heads", "refinement")
 class SegmentationStage(nn.Module):
     """RGB ``(B, 3, H, W)`` in [0, 1] → label map ``(B, h, w)`` int64 on the segmentation grid.
 
-    ``test_flip``: average with the mirrored frame's logits (default: the config's ``seg_test_flip``)."""
+    ``test_flip``: average with the mirrored frame's logits (default: the config's ``seg_test_flip``).
+    ``with_logits``: return ``(logits (B, C, h, w), labels)`` instead (the ONNX export checks both)."""
 
-    def __init__(self, model: nn.Module, test_flip: bool | None = None) -> None:
+    def __init__(self, model: nn.Module, test_flip: bool | None = None, with_logits: bool = False) -> None:
         super().__init__()
         self.model = model
         self.test_flip = bool(model.cfg.seg_test_flip if test_flip is None else test_flip)
+        self.with_logits = with_logits
 
-    def forward(self, rgb: Tensor) -> Tensor:
-        return self.model.label_logits(self.model.segment(rgb, self.test_flip)).argmax(dim=1)
+    def forward(self, rgb: Tensor) -> Tensor | tuple[Tensor, Tensor]:
+        # the labels are taken where the background logit bias applies (label_logits), never from raw logits
+        logits = self.model.label_logits(self.model.segment(rgb, self.test_flip))
+        labels = logits.argmax(dim=1)
+        return (logits, labels) if self.with_logits else labels
 
 
 class FeatureStage(nn.Module):
