@@ -26,10 +26,17 @@ Steps, every one an ``mpf6d`` subcommand run as a subprocess (printed as it goes
    and ``BENCH_OBJECTS[-1]`` objects per frame), into OUT/eval/<config>/seed<s>/bench_infer.json (skipped when
    it names the same checkpoint bytes and was timed on idle cores). Each timing runs alone: no training or
    evaluation of the benchmark runs beside it, and it waits (up to 4 min) for the load average to fall first.
-   ``--retime`` times every checkpoint again after all trainings, back to back, and also
-   ``TRAIN_TIMING_STEPS`` training steps of each config on the same frames (OUT/eval/<config>/seed0/
-   bench_train_step.json): a run's wall time counts whatever shared the cores with it, this does not.
-5. The table (ADD(-S) < 0.1 d, %, rows: objects + average, columns: configs; cells mean (std) over seeds
+   ``--retime`` measures what each config costs after all trainings, back to back on idle cores, into
+   OUT/costs/<config>.json: ``mpf6d bench --config`` (random weights, the same work: the segmentation's
+   output is replaced by K object masks and the refinement runs fixed iterations) and ``TRAIN_TIMING_STEPS``
+   training steps on the same frames. A run's wall time counts whatever shared the cores with it; these do
+   not, and they need no checkpoint, so they also cover configs trained in an earlier sitting.
+5. ``--results-from FILE...``: evaluated runs of earlier sittings (their ``results.json``, e.g. the ones
+   committed in docs/results/) join the table when their budget and data are this sitting's (seeds, synth
+   scene, frames and instances of every split, steps, overrides; refused otherwise). A run evaluated in
+   OUT wins over an imported one; an imported one is not trained again. For a table whose runs do not fit
+   one sitting and whose run folders do not outlive it.
+6. The table (ADD(-S) < 0.1 d, %, rows: objects + average, columns: configs; cells mean (std) over seeds
    and a best-of-N column for `small`; then mean ADD(-S), wall times and inference time per frame),
    the validation curves on the way (table, and OUT/validation.png), budget, seeds, data sizes and command:
    printed, written to OUT/table.md, all numbers in OUT/results.json.
@@ -74,7 +81,6 @@ EVAL_MARKER = "bench_eval.json"
 INFER_MARKER = "bench_infer.json"
 BENCH_OBJECTS = (1, 4)  # objects per timed frame: LineMOD's one target, and about the test frames' mean (3-6)
 BENCH_FRAMES = 20  # timed frames per figure (after 3 warm-up frames)
-TRAIN_STEP_MARKER = "bench_train_step.json"
 TRAIN_TIMING_STEPS = 40  # training steps timed per config with --retime (the trainer's mean step time after 2)
 IDLE_LOAD = 0.5  # 1-min load average below which the cores count as idle before a timing
 IDLE_WAIT_S = 240.0  # at most this long waited for it (a heavy job just ended: the average decays in ~1.5 min)
@@ -113,7 +119,7 @@ class RunRecord:
     checkpoint_sha256: str | None = None  # of the evaluated checkpoint: its eval and timing markers name it
     metrics: dict | None = None
     inference: dict | None = None  # objects per frame (str) -> `mpf6d bench --json` figures
-    train_step: dict | None = None  # --retime: TRAIN_TIMING_STEPS training steps on idle cores (step_time_s, ...)
+    source: str | None = None  # the results.json it was imported from (--results-from); None: this sitting's
     validation: list[dict] = field(default_factory=list)  # the run's validations (training.curves.validation_points)
     notes: list[str] = field(default_factory=list)
 
@@ -333,10 +339,11 @@ def wait_for_idle(max_load: float = IDLE_LOAD, max_wait_s: float = IDLE_WAIT_S) 
 def time_one(r: RunRecord, a: argparse.Namespace, out: Path) -> None:
     """Inference time per frame of the evaluated checkpoint (``mpf6d bench``), BENCH_OBJECTS objects per frame.
 
-    A timing stored for the same checkpoint bytes is reused, unless ``--retime``."""
+    A timing stored for the same checkpoint bytes on idle cores is reused (``--retime`` times every config
+    again, after all trainings: :func:`measure_costs`)."""
     assert r.checkpoint is not None and r.checkpoint_sha256 is not None, "time_one follows evaluate_one"
     digest = r.checkpoint_sha256
-    marker = None if a.retime else _read_json(r.eval_dir / INFER_MARKER)
+    marker = _read_json(r.eval_dir / INFER_MARKER)
     threads = os.cpu_count() or 1
     if (marker is not None and marker.get("sha256") == digest and marker.get("frames") == BENCH_FRAMES
             and sorted(marker.get("figures", {})) == sorted(str(k) for k in BENCH_OBJECTS)
@@ -368,17 +375,36 @@ def time_one(r: RunRecord, a: argparse.Namespace, out: Path) -> None:
 _STEP_LINE = re.compile(r"a step ([0-9.]+) s")
 
 
-def time_training_step(r: RunRecord, a: argparse.Namespace, train_data: Path, out: Path) -> None:
-    """``--retime``: TRAIN_TIMING_STEPS steps of the run's config on the same frames and overrides, on idle
-    cores, into a scratch folder; keeps the trainer's mean step time (steps after the first two,
-    validations and checkpoints excluded).
+def measure_costs(config: str, a: argparse.Namespace, train_data: Path, out: Path) -> dict:
+    """``--retime``: what one config costs on idle cores, into OUT/costs/<config>.json; returns it.
 
-    A run's wall time counts whatever shared the cores while it trained; this is the per-step cost of each
-    config measured back to back under the same conditions (the warm-up's first steps: GT masks, the
-    refiner not yet trained, frames decoded as the first epoch does). A step costs about the same later on
-    (the segmentation runs every step in both mask modes), so steps × this is a fair cost comparison.
+    * ``inference``: objects per frame (str) -> ``mpf6d bench --config CONFIG --json`` figures. Random
+      weights do the trained network's work: the bench replaces the segmentation's output by K object
+      masks and every refinement runs its fixed iterations, so no checkpoint is needed.
+    * ``train_step``: TRAIN_TIMING_STEPS steps of the config on the same frames and overrides (training
+      seed 0), into a scratch folder that is removed; the trainer's mean step time (steps after the first
+      two, validations and checkpoints excluded). The warm-up's first steps (GT masks, the refiner not
+      yet trained, frames decoded as the first epoch does); a step costs about the same later on (the
+      segmentation runs every step in both mask modes), so steps × this is a fair cost comparison.
     """
-    marker_path = r.eval_dir / TRAIN_STEP_MARKER
+    threads = os.cpu_count() or 1
+    log = out / "logs" / f"costs_{config}.log"
+    inference, shown = {}, []
+    for k in BENCH_OBJECTS:
+        cmd = _mpf6d("bench", "--config", config, "--frames", str(BENCH_FRAMES), "--objects", str(k),
+                     "--threads", str(threads), "--json")
+        if a.extra_set:
+            cmd += ["--set", *a.extra_set]
+        if a.device:
+            cmd += ["--device", a.device]
+        wait_for_idle()
+        _run(cmd, f"time '{config}' (random weights, the same work): {k} object(s) per frame", log, quiet=True)
+        inference[str(k)] = json.loads(log.read_text().rstrip().splitlines()[-1])  # `--json`: the last line
+        shown.append(_shown(cmd))
+        f = inference[str(k)]
+        print(f"   {f['total_ms_median']:.0f} ms per frame (median, p90 {f['total_ms_p90']:.0f}), load average "
+              f"{f['load_average'][0]:.2f}", flush=True)
+
     overrides = [*a.extra_set, f"train.max_steps={TRAIN_TIMING_STEPS}", "train.epochs=1", "train.val_max_frames=1",
                  "train.progress=false", f"train.log_every={TRAIN_TIMING_STEPS}",
                  f"train.ckpt_every={10 * TRAIN_TIMING_STEPS}"]
@@ -386,23 +412,80 @@ def time_training_step(r: RunRecord, a: argparse.Namespace, train_data: Path, ou
         overrides.append(f"train.device={a.device}")
     if a.workers is not None:
         overrides.append(f"train.workers={a.workers}")
-    scratch = out / "scratch" / f"train_step_{r.config}_seed{r.seed}"
+    scratch = out / "scratch" / f"train_step_{config}"
     shutil.rmtree(scratch, ignore_errors=True)
-    cmd = _mpf6d("train", "--config", r.config, "--data", str(train_data), "--val-split", "test",
-                 "--out", str(scratch), "--seed", str(r.seed), "--set", *overrides)
-    log = out / "logs" / f"train_step_{r.config}_seed{r.seed}.log"
+    cmd = _mpf6d("train", "--config", config, "--data", str(train_data), "--val-split", "test",
+                 "--out", str(scratch), "--seed", "0", "--set", *overrides)
+    train_log = out / "logs" / f"train_step_{config}.log"
+    train_log.unlink(missing_ok=True)
     load = wait_for_idle()
     try:
-        _run(cmd, f"time {TRAIN_TIMING_STEPS} training steps of '{r.config}' seed {r.seed}", log, quiet=True)
+        _run(cmd, f"time {TRAIN_TIMING_STEPS} training steps of '{config}'", train_log, quiet=True)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
-    found = _STEP_LINE.findall(log.read_text())
+    found = _STEP_LINE.findall(train_log.read_text())
     if not found:
-        raise StepFailed(f"no step time in {log} (`mpf6d train` prints 'a step X s' at the end)")
-    r.train_step = {"steps": TRAIN_TIMING_STEPS, "step_time_s": float(found[-1]), "load_average": load,
-                    "command": _shown(cmd)}
-    _write_json(marker_path, r.train_step)
-    print(f"   {r.train_step['step_time_s']:.3f} s a step, load average {load:.2f} at the start", flush=True)
+        raise StepFailed(f"no step time in {train_log} (`mpf6d train` prints 'a step X s' at the end)")
+    costs = {"inference": inference, "inference_commands": shown,
+             "train_step": {"steps": TRAIN_TIMING_STEPS, "step_time_s": float(found[-1]), "load_average": load,
+                            "command": _shown(cmd)},
+             "measured": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+    (out / "costs").mkdir(parents=True, exist_ok=True)
+    _write_json(out / "costs" / f"{config}.json", costs)
+    print(f"   {costs['train_step']['step_time_s']:.3f} s a training step, load average {load:.2f} at the start",
+          flush=True)
+    return costs
+
+
+# ------------------------------------------------------------------------------------------ earlier sittings
+#: results.json keys that must equal this sitting's for its runs to share a table with them
+_SAME_KEYS = (("budget", "steps"), ("budget", "eval_checkpoint"), ("budget", "extra_overrides"), ("data", "synth"),
+              ("data", "train_seed"), ("data", "test_seed"))
+
+
+def _this_sitting(a: argparse.Namespace, sizes: dict) -> dict:
+    return {"budget": {"steps": a.steps, "eval_checkpoint": a.eval_checkpoint, "extra_overrides": list(a.extra_set)},
+            "data": {"synth": SYNTH_SCENE, "train_seed": a.data_seed, "test_seed": a.test_seed,
+                     **{k: {"frames": sizes[k][0], "instances": sizes[k][1]} for k in ("train", "val", "test")}}}
+
+
+def load_earlier(paths: list[Path], a: argparse.Namespace, sizes: dict) -> tuple[dict, dict]:
+    """``--results-from``: ({(config, seed): run dict}, {config: costs}) of earlier sittings' results.json.
+
+    Refused (StepFailed, saying what differs) unless each file's budget and data are this sitting's: the same
+    seeds and scene (so, by seed, the same frames), the same frames and instances in every split, the same
+    steps, evaluated checkpoint and overrides. A later file's run replaces an earlier one's."""
+    now = _this_sitting(a, sizes)
+    runs: dict[tuple[str, int], dict] = {}
+    costs: dict[str, dict] = {}
+    for path in paths:
+        doc = _read_json(path)
+        if doc is None or "runs" not in doc:
+            raise StepFailed(f"--results-from {path}: not a results.json of this benchmark")
+        differs = [f"{sec}.{key} {doc.get(sec, {}).get(key)!r} (now {now[sec][key]!r})" for sec, key in _SAME_KEYS
+                   if doc.get(sec, {}).get(key) != now[sec][key]]
+        for split in ("train", "val", "test"):
+            theirs = {k: doc.get("data", {}).get(split, {}).get(k) for k in ("frames", "instances")}
+            if theirs != now["data"][split]:
+                differs.append(f"{split} split {theirs} (now {now['data'][split]})")
+        if differs:
+            raise StepFailed(f"--results-from {path} was run with another budget or data: " + "; ".join(differs))
+        for run in doc["runs"]:
+            if run.get("status") == "evaluated" and run.get("metrics"):
+                runs[(run["config"], int(run["seed"]))] = run | {"source": str(path)}
+        for config, c in (doc.get("costs") or {}).items():
+            costs[config] = c | {"source": str(path)}
+    return runs, costs
+
+
+def import_run(r: RunRecord, run: dict) -> None:
+    """Fill a record from an earlier sitting's results.json run (its checkpoint is not looked at)."""
+    r.status, r.source = "evaluated", run["source"]
+    r.train_wall_s, r.train_s, r.eval_wall_s = run.get("train_wall_s"), run.get("train_s"), run.get("eval_wall_s")
+    r.checkpoint = Path(run["checkpoint"]) if run.get("checkpoint") else None
+    r.metrics, r.inference = run["metrics"], run.get("inference")
+    r.validation, r.notes = list(run.get("validation") or []), list(run.get("notes") or [])
+    print(f"\n== {r.config} seed {r.seed}: evaluated in an earlier sitting ({r.source}), imported")
 
 
 # ----------------------------------------------------------------------------------------------------- table
@@ -535,7 +618,10 @@ def _machine(device: str | None) -> str:
     return f"{desc}, torch {tv}, Python {platform.python_version()}"
 
 
-def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], sizes: dict, command: str) -> str:
+def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], sizes: dict, command: str,
+                 costs: dict | None = None) -> str:
+    """The markdown table and its notes; ``costs``: config -> :func:`measure_costs`'s figures (``--retime``)."""
+    costs = costs or {}
     configs = [c for c in a.configs]
     objs = agg["objects"]
     n_small = len(agg["configs"].get("small", {}).get("seeds", []))
@@ -617,18 +703,6 @@ def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], siz
                     + " | ".join(walls(c, "train_s") for c in configs) + " |")
     add_rows.append("| eval wall time per run (min) | " + " | ".join(walls(c, "eval_wall_s") for c in configs) + " |")
 
-    def step_cost(c: str, minutes: bool) -> str:
-        v = [r.train_step["step_time_s"] for r in records if r.config == c and r.train_step is not None]
-        if not v:
-            return "n/a"
-        return f"{statistics.fmean(v) * a.steps / 60:.1f}" if minutes else f"{statistics.fmean(v):.3f}"
-
-    if any(r.train_step for r in records):
-        add_rows.append(f"| training step on idle cores (s, mean of {TRAIN_TIMING_STEPS} steps, `--retime`) | "
-                        + " | ".join(step_cost(c, False) for c in configs) + " |")
-        add_rows.append(f"| {a.steps} steps at that rate (min) | "
-                        + " | ".join(step_cost(c, True) for c in configs) + " |")
-
     def infer(c: str, k: int) -> str:
         v = [r.inference[str(k)]["total_ms_median"] for r in records
              if r.config == c and r.inference is not None and str(k) in r.inference]
@@ -637,6 +711,25 @@ def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], siz
     for k in BENCH_OBJECTS:
         add_rows.append(f"| inference per frame, {k} object{'s' if k > 1 else ''} (ms, median) | "
                         + " | ".join(infer(c, k) for c in configs) + " |")
+
+    def cost(c: str, what: str) -> str:
+        g = costs.get(c)
+        if g is None:
+            return "n/a"
+        if what == "step":
+            return f"{g['train_step']['step_time_s']:.3f}"
+        if what == "steps":
+            return f"{g['train_step']['step_time_s'] * a.steps / 60:.1f}"
+        return f"{g['inference'][what]['total_ms_median']:.0f}" if what in g["inference"] else "n/a"
+
+    if costs:
+        add_rows.append(f"| training step, idle cores (s, mean of {TRAIN_TIMING_STEPS} steps; `--retime`) | "
+                        + " | ".join(cost(c, "step") for c in configs) + " |")
+        add_rows.append(f"| {a.steps:,} steps at that rate (min) | " + " | ".join(cost(c, "steps") for c in configs)
+                        + " |")
+        for k in BENCH_OBJECTS:
+            add_rows.append(f"| inference per frame, {k} object{'s' if k > 1 else ''}, idle cores (ms, median; "
+                            f"`--retime`) | " + " | ".join(cost(c, str(k)) for c in configs) + " |")
     timed = [f for r in records for f in (r.inference or {}).values()]
 
     seeds_txt = ", ".join(str(s) for s in range(a.seeds))
@@ -673,8 +766,24 @@ def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], siz
          f"accuracies were scored with), one timing at a time; load average at the start "
          f"{min(f['load_average'][0] for f in timed):.2f}–{max(f['load_average'][0] for f in timed):.2f}."
          if timed else "- Inference: not timed."),
-        f"- Command: `{command}`",
     ]
+    if costs:
+        c_loads = [f["load_average"][0] for g in costs.values() for f in g["inference"].values()]
+        c_loads += [g["train_step"]["load_average"] for g in costs.values()]
+        body.append(f"- Costs (`--retime`, rows marked so): per config, back to back after the trainings, on idle "
+                    f"cores (load average at the start {min(c_loads):.2f}–{max(c_loads):.2f}): `mpf6d bench --config "
+                    f"CONFIG --frames {BENCH_FRAMES} --objects K --json` (random weights, the same work) and "
+                    f"{TRAIN_TIMING_STEPS} training steps of `mpf6d train --config CONFIG` on the same frames.")
+    body.append(f"- Command: `{command}`")
+    imported = sorted({r.source for r in records if r.source} | {g["source"] for g in costs.values() if "source" in g})
+    if imported:
+        body.append("- From earlier sittings (`--results-from`, same budget and data): "
+                    + "; ".join(f"`{src}`: " + ", ".join(f"`{r.config}` seed {r.seed}" for r in records
+                                                         if r.source == src)
+                                + (" (costs of " + ", ".join(f"`{c}`" for c, g in costs.items()
+                                                             if g.get("source") == src) + ")"
+                                   if any(g.get("source") == src for g in costs.values()) else "")
+                                for src in imported))
     failed = [r for r in records if r.status.startswith("failed")]
     if failed:
         body.append("- Failed: " + "; ".join(f"`{r.config}` seed {r.seed}: {r.status}" for r in failed))
@@ -743,9 +852,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--copy-best-small", type=Path, default=None, metavar="PATH",
                    help="copy the best `small` checkpoint to PATH (e.g. checkpoints/linemod_synth_small.pt) and "
                         "its config to PATH with .yaml")
-    p.add_argument("--retime", action="store_true", help="time every evaluated checkpoint again (stored inference "
-                   "timings discarded) and the training step of each config, all after the trainings, back to "
-                   "back on idle cores: the cost rows of the table under one condition")
+    p.add_argument("--retime", action="store_true", help="after the trainings, time each config's inference "
+                   "(`mpf6d bench --config`, random weights, the same work) and training step, back to back on "
+                   "idle cores, into OUT/costs/: the table's cost rows under one condition, no checkpoint needed")
+    p.add_argument("--results-from", nargs="+", type=Path, default=[], metavar="RESULTS_JSON",
+                   help="earlier sittings' results.json (e.g. docs/results/...): their evaluated runs and costs "
+                        "join the table when budget and data match (refused otherwise), and are not trained again")
+    p.add_argument("--no-train", action="store_true", help="start or continue no training: the table of what is "
+                   "trained (in OUT, or --results-from), the rest reported missing; with --retime, costs of all")
     p.add_argument("--quiet", action="store_true", help="train/eval output to the logs only")
     a = p.parse_args(argv)
     if a.data_seed == a.test_seed:
@@ -772,39 +886,49 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     sizes = {"train": split_sizes(train_data, "train"), "val": split_sizes(train_data, "test"),
              "test": split_sizes(test_data, "test")}
+    try:
+        earlier, earlier_costs = load_earlier(a.results_from, a, sizes)
+    except StepFailed as e:
+        print(f"linemod_synth: {e}", file=sys.stderr)
+        return 2
     records = [RunRecord(c, s, out / "runs" / c / f"seed{s}", out / "eval" / c / f"seed{s}")
                for c in a.configs for s in range(a.seeds)]
     for r in records:
+        # a run begun or evaluated in OUT is this sitting's; otherwise an earlier sitting's stands for it
+        if (r.config, r.seed) in earlier and not ((r.eval_dir / EVAL_MARKER).is_file()
+                                                  or (r.run_dir / "last.pt").is_file()):
+            import_run(r, earlier[(r.config, r.seed)])
+            continue
+        if a.no_train and (_read_json(r.run_dir / TRAIN_MARKER) or {}).get("steps") != a.steps:
+            r.status = "not run (--no-train)"
+            print(f"\n== {r.config} seed {r.seed}: not trained for {a.steps} steps in {out}, left out (--no-train)")
+            continue
         try:
             train_one(r, a, train_data, out)
             evaluate_one(r, a, test_data, out)
-            if not a.retime:
-                time_one(r, a, out)
+            time_one(r, a, out)
             read_validation(r)
         except (StepFailed, Mpf6dError) as e:  # Mpf6dError: a config that does not load
             r.status = f"failed: {e}"
             print(f"linemod_synth: {e}", file=sys.stderr)
             if not a.keep_going:
                 return 2
-    if a.retime:  # every timing after all training and evaluation, back to back on idle cores
-        for r in records:
-            if r.status != "evaluated":
-                continue
+    costs: dict[str, dict] = {}
+    for c in a.configs:
+        if a.retime:  # after all training and evaluation, back to back on idle cores
             try:
-                time_one(r, a, out)
-                if r.seed == 0:
-                    time_training_step(r, a, train_data, out)
-            except StepFailed as e:
-                r.status = f"failed: {e}"
+                costs[c] = measure_costs(c, a, train_data, out)
+            except (StepFailed, Mpf6dError) as e:
                 print(f"linemod_synth: {e}", file=sys.stderr)
                 if not a.keep_going:
                     return 2
-    else:  # the last --retime's training-step figures still describe these configs
-        for r in records:
-            r.train_step = _read_json(r.eval_dir / TRAIN_STEP_MARKER)
+        elif (stored := _read_json(out / "costs" / f"{c}.json")) is not None:
+            costs[c] = stored  # the last --retime in OUT
+        elif c in earlier_costs:
+            costs[c] = earlier_costs[c]
     agg = aggregate(records, a.configs)
     plot_validation(records, out / "validation.png")
-    table = render_table(a, agg, records, sizes, command)
+    table = render_table(a, agg, records, sizes, command, costs)
     print("\n" + table)
     (out / "table.md").write_text("# Synthetic-LineMOD ablation benchmark\n\n" + table)
     _write_json(out / "results.json", {
@@ -822,15 +946,21 @@ def main(argv: list[str] | None = None) -> int:
         "runs": [{"config": r.config, "seed": r.seed, "status": r.status, "run_dir": str(r.run_dir),
                   "checkpoint": str(r.checkpoint) if r.checkpoint else None, "train_wall_s": r.train_wall_s,
                   "train_s": r.train_s, "eval_wall_s": r.eval_wall_s, "notes": r.notes, "inference": r.inference,
-                  "train_step": r.train_step,
-                  "validation": r.validation,
-                  "metrics": None if r.metrics is None else {k: r.metrics[k] for k in ("objects", "all", "class_mean")}}
+                  "source": r.source, "validation": r.validation,
+                  "metrics": None if r.metrics is None else {k: r.metrics[k] for k in ("objects", "all", "class_mean")
+                                                             if k in r.metrics}}
                  for r in records],
+        "costs": costs,
     })
     print(f"wrote {out / 'table.md'} and {out / 'results.json'}")
     if a.copy_best_small is not None:
         if agg["configs"]["small"]["best_seed"] is None:
             print("linemod_synth: no evaluated `small` run to copy", file=sys.stderr)
+            return 1
+        best = next(r for r in records if r.config == "small" and r.seed == agg["configs"]["small"]["best_seed"])
+        if best.source:
+            print(f"linemod_synth: the best `small` run (seed {best.seed}) is from {best.source}: its checkpoint "
+                  f"is not in {out}, nothing copied", file=sys.stderr)
             return 1
         copy_best_small(agg, records, a.copy_best_small, command, test_data)
     return 1 if any(r.status.startswith("failed") for r in records) else 0

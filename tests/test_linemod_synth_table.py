@@ -87,49 +87,113 @@ def test_the_validation_table_reads_each_runs_metrics_at_shared_steps(bench, tmp
     assert bench.plot_validation(records, tmp_path / "v.png").stat().st_size > 1000
 
 
-def test_retimed_training_steps_give_the_cost_rows(bench):
-    """``--retime``'s training-step figures: the mean step time per config and steps × it in minutes."""
-    records = [_record(bench, "small", 0, 0.5, 0.5, 100.0), _record(bench, "densefusion", 0, 0.5, 0.5, 90.0)]
-    records[0].train_step = {"steps": bench.TRAIN_TIMING_STEPS, "step_time_s": 0.75, "load_average": 0.2}
-    a = argparse.Namespace(configs=["small", "densefusion"], seeds=1, steps=6000, train_frames=1500, val_frames=60,
-                           test_frames=200, eval_checkpoint="last", data_seed=1, test_seed=2, extra_set=[],
-                           device=None)
-    agg = bench.aggregate(records, a.configs)
-    text = bench.render_table(a, agg, records, {"train": (1, 1), "val": (1, 1), "test": (1, 1)}, "CMD")
-    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
+def _costs(bench, step_s: float, ms1: float) -> dict:
+    return {"inference": {str(k): {"total_ms_median": ms1 * k, "total_ms_p90": ms1 * k, "threads": 2,
+                                   "device": "cpu", "load_average": [0.2, 0.1, 0.1]} for k in bench.BENCH_OBJECTS},
+            "train_step": {"steps": bench.TRAIN_TIMING_STEPS, "step_time_s": step_s, "load_average": 0.3}}
+
+
+def _rows(text: str) -> dict:
+    return {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
             for line in text.splitlines() if line.startswith("| ")}
-    label = f"training step on idle cores (s, mean of {bench.TRAIN_TIMING_STEPS} steps, `--retime`)"
-    assert rows[label] == ["0.750", "n/a"]
-    assert rows["6000 steps at that rate (min)"] == ["75.0", "n/a"]  # 6000 × 0.75 s
 
 
-def test_training_step_timing_reads_the_trainers_step_time(bench, tmp_path, monkeypatch):
-    """The step time is the one `mpf6d train` prints; the command times the run's config with the budget's
-    extra overrides, into a scratch folder that is removed; a log without it is an error."""
+def _namespace(configs: list[str], **kw) -> argparse.Namespace:
+    base = dict(configs=configs, seeds=1, steps=6000, train_frames=1500, val_frames=60, test_frames=200,
+                eval_checkpoint="last", data_seed=1, test_seed=2, extra_set=["train.cache_frames=true"], device=None,
+                workers=None)
+    return argparse.Namespace(**(base | kw))
+
+
+def test_retimed_costs_give_the_cost_rows(bench):
+    """``--retime``'s per-config costs: the step time, steps × it in minutes, the idle-core inference medians;
+    a config without them says n/a, and the rows are absent when nothing was retimed."""
+    records = [_record(bench, "small", 0, 0.5, 0.5, 100.0), _record(bench, "densefusion", 0, 0.5, 0.5, 90.0)]
+    a = _namespace(["small", "densefusion"])
+    agg = bench.aggregate(records, a.configs)
+    sizes = {"train": (1, 1), "val": (1, 1), "test": (1, 1)}
+    rows = _rows(bench.render_table(a, agg, records, sizes, "CMD", {"small": _costs(bench, 0.75, 95.0)}))
+    assert rows[f"training step, idle cores (s, mean of {bench.TRAIN_TIMING_STEPS} steps; `--retime`)"] == \
+        ["0.750", "n/a"]
+    assert rows["6,000 steps at that rate (min)"] == ["75.0", "n/a"]  # 6000 × 0.75 s
+    assert rows["inference per frame, 1 object, idle cores (ms, median; `--retime`)"] == ["95", "n/a"]
+    assert rows["inference per frame, 1 object (ms, median)"] == ["100", "90"]  # the runs' own timings stay
+    assert not any("`--retime`" in k for k in _rows(bench.render_table(a, agg, records, sizes, "CMD")))
+
+
+def test_measure_costs_times_the_config_and_its_training_step(bench, tmp_path, monkeypatch):
+    """Inference by ``mpf6d bench --config`` (no checkpoint) with the budget's overrides, the step time that
+    `mpf6d train` prints, a scratch folder that is removed, OUT/costs/<config>.json; a train log without the
+    step time is an error."""
     shown = []
 
     def fake_run(cmd, what, log, quiet):
         shown.append(cmd)
         log.parent.mkdir(parents=True, exist_ok=True)
-        log.write_text("throughput 10.0 frames/s, 40.0 instances/s, waiting for data 1.0% of step time; "
-                       "a step 0.812 s: forward 300 ms\n")
+        with open(log, "a") as f:
+            if "bench" in cmd:
+                k = int(cmd[cmd.index("--objects") + 1])
+                f.write('{"total_ms_median": %d, "total_ms_p90": 1, "threads": 2, "device": "cpu", '
+                        '"load_average": [0.1, 0.1, 0.1]}\n' % (50 * k))
+            else:
+                f.write("throughput 10.0 frames/s, 40.0 instances/s, waiting for data 1.0% of step time; "
+                        "a step 0.812 s: forward 300 ms\n")
         return 1.0
 
     monkeypatch.setattr(bench, "_run", fake_run)
     monkeypatch.setattr(bench, "wait_for_idle", lambda *a, **k: 0.3)
-    r = bench.RunRecord("small", 0, tmp_path / "run", tmp_path / "eval")
-    r.eval_dir.mkdir()
-    a = argparse.Namespace(extra_set=["train.cache_frames=true"], device=None, workers=None)
-    bench.time_training_step(r, a, tmp_path / "data", tmp_path)
-    assert r.train_step["step_time_s"] == pytest.approx(0.812) and r.train_step["load_average"] == 0.3
-    cmd = shown[0]
-    assert "train.cache_frames=true" in cmd and f"train.max_steps={bench.TRAIN_TIMING_STEPS}" in cmd
-    assert not (tmp_path / "scratch" / "train_step_small_seed0").exists()
-    assert (r.eval_dir / bench.TRAIN_STEP_MARKER).is_file()
+    costs = bench.measure_costs("small", _namespace(["small"]), tmp_path / "data", tmp_path)
+    assert costs["train_step"]["step_time_s"] == pytest.approx(0.812) and costs["train_step"]["load_average"] == 0.3
+    assert {k: f["total_ms_median"] for k, f in costs["inference"].items()} == \
+        {str(k): 50 * k for k in bench.BENCH_OBJECTS}
+    bench_cmd, train_cmd = shown[0], shown[-1]
+    assert "--config" in bench_cmd and "--checkpoint" not in bench_cmd and "train.cache_frames=true" in bench_cmd
+    assert "train.cache_frames=true" in train_cmd and f"train.max_steps={bench.TRAIN_TIMING_STEPS}" in train_cmd
+    assert not (tmp_path / "scratch" / "train_step_small").exists()
+    assert bench._read_json(tmp_path / "costs" / "small.json")["train_step"]["step_time_s"] == pytest.approx(0.812)
 
-    monkeypatch.setattr(bench, "_run", lambda cmd, what, log, quiet: log.write_text("stopped\n") or 1.0)
+    monkeypatch.setattr(bench, "_run", lambda cmd, what, log, quiet: (log.open("a").write(
+        '{"total_ms_median": 1, "total_ms_p90": 1, "load_average": [0, 0, 0]}\n' if "bench" in cmd else "stopped\n"),
+        1.0)[1])
     with pytest.raises(bench.StepFailed, match="no step time"):
-        bench.time_training_step(r, a, tmp_path / "data", tmp_path)
+        bench.measure_costs("small", _namespace(["small"]), tmp_path / "data", tmp_path)
+
+
+def _results_json(bench, path: Path, a: argparse.Namespace, sizes: dict, runs: list, costs: dict) -> Path:
+    now = bench._this_sitting(a, sizes)
+    doc = {"budget": now["budget"] | {"seeds": [0]}, "data": now["data"], "costs": costs,
+           "runs": [{"config": r.config, "seed": r.seed, "status": r.status, "checkpoint": "/gone/last.pt",
+                     "train_wall_s": r.train_wall_s, "train_s": r.train_s, "eval_wall_s": r.eval_wall_s,
+                     "notes": [], "inference": r.inference, "validation": [], "metrics": r.metrics} for r in runs]}
+    path.write_text(bench.json.dumps(doc))
+    return path
+
+
+def test_earlier_sittings_join_the_table_only_with_the_same_budget_and_data(bench, tmp_path):
+    """--results-from: an earlier sitting's evaluated run and costs come back with their figures and their
+    source named in the table; another step budget or another test split is refused, saying what differs."""
+    a = _namespace(["small", "densefusion"])
+    sizes = {"train": (1500, 6715), "val": (60, 269), "test": (200, 902)}
+    earlier = _results_json(bench, tmp_path / "small.json", a, sizes, [_record(bench, "small", 0, 0.40, 0.80, 100.0)],
+                            {"small": _costs(bench, 0.7, 90.0)})
+    runs, costs = bench.load_earlier([earlier], a, sizes)
+    assert set(runs) == {("small", 0)} and costs["small"]["source"] == str(earlier)
+    r = bench.RunRecord("small", 0, tmp_path / "r", tmp_path / "e")
+    bench.import_run(r, runs[("small", 0)])
+    assert r.status == "evaluated" and r.source == str(earlier)
+    records = [r, _record(bench, "densefusion", 0, 0.10, 0.30, 90.0)]
+    text = bench.render_table(a, bench.aggregate(records, a.configs), records, sizes, "CMD", costs)
+    rows = _rows(text)
+    assert rows["**Average**"] == ["60.0", "60.0", "20.0"]  # small (0.40 + 0.80) / 2, its best-of-1, densefusion
+    assert f"`{earlier}`: `small` seed 0 (costs of `small`)" in text
+
+    with pytest.raises(bench.StepFailed, match="budget.steps 6000 .now 3000."):
+        bench.load_earlier([earlier], _namespace(["small"], steps=3000), sizes)
+    with pytest.raises(bench.StepFailed, match="test split"):
+        bench.load_earlier([earlier], a, sizes | {"test": (200, 901)})
+    (tmp_path / "other.json").write_text("{}")
+    with pytest.raises(bench.StepFailed, match="not a results.json"):
+        bench.load_earlier([tmp_path / "other.json"], a, sizes)
 
 
 def test_wait_for_idle_returns_at_once_on_idle_cores_and_gives_up_on_a_busy_machine(bench, monkeypatch):
@@ -139,3 +203,31 @@ def test_wait_for_idle_returns_at_once_on_idle_cores_and_gives_up_on_a_busy_mach
     assert bench.wait_for_idle(0.5, 100.0) == 0.4  # fell below the bound on the third look
     monkeypatch.setattr(bench.os, "getloadavg", lambda: (2.0, 0.0, 0.0))
     assert bench.wait_for_idle(0.5, 0.0) == 2.0  # no time to wait: the load it saw
+
+
+def test_a_table_only_sitting_imports_earlier_runs_and_trains_nothing(bench, tmp_path, monkeypatch):
+    """`--no-train --results-from`: the earlier `small` joins the table and results.json with its source; the
+    config trained nowhere is reported missing, and no `mpf6d` subcommand runs."""
+    sizes = {"train": (1500, 6715), "val": (60, 269), "test": (200, 902)}
+    a = _namespace(["small", "densefusion"])
+    earlier = _results_json(bench, tmp_path / "small.json", a, sizes, [_record(bench, "small", 0, 0.40, 0.80, 100.0)],
+                            {})
+    models = tmp_path / "models"
+    models.mkdir()
+    (models / "models_info.json").write_text("{}")
+    monkeypatch.setattr(bench, "render_data", lambda a, out: (out / "data" / "train", out / "data" / "test"))
+    monkeypatch.setattr(bench, "split_sizes", lambda path, split: sizes["train" if path.name == "train" and
+                                                                        split == "train" else
+                                                                        "val" if path.name == "train" else "test"])
+    monkeypatch.setattr(bench, "_run", lambda *args, **kw: pytest.fail("--no-train ran a subcommand"))
+    out = tmp_path / "out"
+    rc = bench.main(["--out", str(out), "--models", str(models), "--train-frames", "1500", "--val-frames", "60",
+                     "--test-frames", "200", "--steps", "6000", "--seeds", "1", "--configs", "small", "densefusion",
+                     "--set", "train.cache_frames=true", "--results-from", str(earlier), "--no-train"])
+    assert rc == 0
+    res = bench._read_json(out / "results.json")
+    runs = {r["config"]: r for r in res["runs"]}
+    assert runs["small"]["source"] == str(earlier) and runs["small"]["status"] == "evaluated"
+    assert runs["densefusion"]["status"] == "not run (--no-train)"
+    assert res["aggregate"]["configs"]["small"]["average"]["mean"] == pytest.approx(0.60)
+    assert "**Missing runs**" in (out / "table.md").read_text() and "`densefusion` 0/1" in (out / "table.md").read_text()
