@@ -27,10 +27,10 @@ Steps, every one an ``mpf6d`` subcommand run as a subprocess (printed as it goes
    it names the same checkpoint bytes and was timed on idle cores). Each timing runs alone: no training or
    evaluation of the benchmark runs beside it, and it waits (up to 4 min) for the load average to fall first.
    ``--retime`` measures what each config costs after all trainings, back to back on idle cores, into
-   OUT/costs/<config>.json: ``mpf6d bench --config`` (random weights, the same work: the segmentation's
-   output is replaced by K object masks and the refinement runs fixed iterations) and ``TRAIN_TIMING_STEPS``
-   training steps on the same frames. A run's wall time counts whatever shared the cores with it; these do
-   not, and they need no checkpoint, so they also cover configs trained in an earlier sitting.
+   OUT/costs/<config>.json: ``TRAIN_TIMING_STEPS`` training steps on the same frames (no checkpoint needed,
+   so configs trained in an earlier sitting are covered too), and ``mpf6d bench`` of the evaluated
+   checkpoint where this sitting has it. A run's wall time counts whatever shared the cores with it; these
+   figures do not.
 5. ``--results-from FILE...``: evaluated runs of earlier sittings (their ``results.json``, e.g. the ones
    committed in docs/results/) join the table when their budget and data are this sitting's (seeds, synth
    scene, frames and instances of every split, steps, overrides; refused otherwise). A run evaluated in
@@ -375,12 +375,14 @@ def time_one(r: RunRecord, a: argparse.Namespace, out: Path) -> None:
 _STEP_LINE = re.compile(r"a step ([0-9.]+) s")
 
 
-def measure_costs(config: str, a: argparse.Namespace, train_data: Path, out: Path) -> dict:
+def measure_costs(config: str, a: argparse.Namespace, train_data: Path, out: Path,
+                  checkpoint: Path | None) -> dict:
     """``--retime``: what one config costs on idle cores, into OUT/costs/<config>.json; returns it.
 
-    * ``inference``: objects per frame (str) -> ``mpf6d bench --config CONFIG --json`` figures. Random
-      weights do the trained network's work: the bench replaces the segmentation's output by K object
-      masks and every refinement runs its fixed iterations, so no checkpoint is needed.
+    * ``inference``: objects per frame (str) -> ``mpf6d bench --checkpoint CKPT --json`` figures of the run's
+      evaluated checkpoint; None without one (a run of an earlier sitting). Not ``--config``: random
+      weights do not do a trained network's work (the trainer's checkpoint turns an untrained refiner off,
+      and ICP from a random pose cost 56 against 102 ms for 4 objects in one measurement).
     * ``train_step``: TRAIN_TIMING_STEPS steps of the config on the same frames and overrides (training
       seed 0), into a scratch folder that is removed; the trainer's mean step time (steps after the first
       two, validations and checkpoints excluded). The warm-up's first steps (GT masks, the refiner not
@@ -389,16 +391,15 @@ def measure_costs(config: str, a: argparse.Namespace, train_data: Path, out: Pat
     """
     threads = os.cpu_count() or 1
     log = out / "logs" / f"costs_{config}.log"
-    inference, shown = {}, []
-    for k in BENCH_OBJECTS:
-        cmd = _mpf6d("bench", "--config", config, "--frames", str(BENCH_FRAMES), "--objects", str(k),
+    inference: dict | None = {} if checkpoint is not None else None
+    shown = []
+    for k in BENCH_OBJECTS if checkpoint is not None else ():
+        cmd = _mpf6d("bench", "--checkpoint", str(checkpoint), "--frames", str(BENCH_FRAMES), "--objects", str(k),
                      "--threads", str(threads), "--json")
-        if a.extra_set:
-            cmd += ["--set", *a.extra_set]
         if a.device:
             cmd += ["--device", a.device]
         wait_for_idle()
-        _run(cmd, f"time '{config}' (random weights, the same work): {k} object(s) per frame", log, quiet=True)
+        _run(cmd, f"time '{config}' ({checkpoint.name}): {k} object(s) per frame", log, quiet=True)
         inference[str(k)] = json.loads(log.read_text().rstrip().splitlines()[-1])  # `--json`: the last line
         shown.append(_shown(cmd))
         f = inference[str(k)]
@@ -472,9 +473,10 @@ def load_earlier(paths: list[Path], a: argparse.Namespace, sizes: dict) -> tuple
             raise StepFailed(f"--results-from {path} was run with another budget or data: " + "; ".join(differs))
         for run in doc["runs"]:
             if run.get("status") == "evaluated" and run.get("metrics"):
-                runs[(run["config"], int(run["seed"]))] = run | {"source": str(path)}
+                # a run imported into that file keeps the file it was first written to as its source
+                runs[(run["config"], int(run["seed"]))] = run | {"source": run.get("source") or str(path)}
         for config, c in (doc.get("costs") or {}).items():
-            costs[config] = c | {"source": str(path)}
+            costs[config] = c | {"source": c.get("source") or str(path)}
     return runs, costs
 
 
@@ -720,7 +722,7 @@ def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], siz
             return f"{g['train_step']['step_time_s']:.3f}"
         if what == "steps":
             return f"{g['train_step']['step_time_s'] * a.steps / 60:.1f}"
-        return f"{g['inference'][what]['total_ms_median']:.0f}" if what in g["inference"] else "n/a"
+        return f"{g['inference'][what]['total_ms_median']:.0f}" if what in (g.get("inference") or {}) else "n/a"
 
     if costs:
         add_rows.append(f"| training step, idle cores (s, mean of {TRAIN_TIMING_STEPS} steps; `--retime`) | "
@@ -768,12 +770,13 @@ def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], siz
          if timed else "- Inference: not timed."),
     ]
     if costs:
-        c_loads = [f["load_average"][0] for g in costs.values() for f in g["inference"].values()]
+        c_loads = [f["load_average"][0] for g in costs.values() for f in (g.get("inference") or {}).values()]
         c_loads += [g["train_step"]["load_average"] for g in costs.values()]
         body.append(f"- Costs (`--retime`, rows marked so): per config, back to back after the trainings, on idle "
-                    f"cores (load average at the start {min(c_loads):.2f}–{max(c_loads):.2f}): `mpf6d bench --config "
-                    f"CONFIG --frames {BENCH_FRAMES} --objects K --json` (random weights, the same work) and "
-                    f"{TRAIN_TIMING_STEPS} training steps of `mpf6d train --config CONFIG` on the same frames.")
+                    f"cores (load average at the start {min(c_loads):.2f}–{max(c_loads):.2f}): "
+                    f"{TRAIN_TIMING_STEPS} training steps of `mpf6d train --config CONFIG` on the same frames, and "
+                    f"`mpf6d bench --checkpoint CKPT --frames {BENCH_FRAMES} --objects K --json` of each config "
+                    f"whose evaluated checkpoint is in this sitting (n/a: trained in an earlier one).")
     body.append(f"- Command: `{command}`")
     imported = sorted({r.source for r in records if r.source} | {g["source"] for g in costs.values() if "source" in g})
     if imported:
@@ -852,9 +855,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--copy-best-small", type=Path, default=None, metavar="PATH",
                    help="copy the best `small` checkpoint to PATH (e.g. checkpoints/linemod_synth_small.pt) and "
                         "its config to PATH with .yaml")
-    p.add_argument("--retime", action="store_true", help="after the trainings, time each config's inference "
-                   "(`mpf6d bench --config`, random weights, the same work) and training step, back to back on "
-                   "idle cores, into OUT/costs/: the table's cost rows under one condition, no checkpoint needed")
+    p.add_argument("--retime", action="store_true", help="after the trainings, time each config's training "
+                   "step and (where this sitting has its evaluated checkpoint) its inference, back to back on "
+                   "idle cores, into OUT/costs/: the table's cost rows under one condition")
     p.add_argument("--results-from", nargs="+", type=Path, default=[], metavar="RESULTS_JSON",
                    help="earlier sittings' results.json (e.g. docs/results/...): their evaluated runs and costs "
                         "join the table when budget and data match (refused otherwise), and are not trained again")
@@ -917,7 +920,9 @@ def main(argv: list[str] | None = None) -> int:
     for c in a.configs:
         if a.retime:  # after all training and evaluation, back to back on idle cores
             try:
-                costs[c] = measure_costs(c, a, train_data, out)
+                here = next((r.checkpoint for r in records if r.config == c and r.status == "evaluated"
+                             and r.source is None and r.checkpoint is not None and r.checkpoint.is_file()), None)
+                costs[c] = measure_costs(c, a, train_data, out, here)
             except (StepFailed, Mpf6dError) as e:
                 print(f"linemod_synth: {e}", file=sys.stderr)
                 if not a.keep_going:

@@ -122,9 +122,9 @@ def test_retimed_costs_give_the_cost_rows(bench):
 
 
 def test_measure_costs_times_the_config_and_its_training_step(bench, tmp_path, monkeypatch):
-    """Inference by ``mpf6d bench --config`` (no checkpoint) with the budget's overrides, the step time that
-    `mpf6d train` prints, a scratch folder that is removed, OUT/costs/<config>.json; a train log without the
-    step time is an error."""
+    """Inference by ``mpf6d bench --checkpoint`` of the evaluated checkpoint (none without one), the step time
+    that `mpf6d train` prints with the budget's overrides, a scratch folder that is removed,
+    OUT/costs/<config>.json; a train log without the step time is an error."""
     shown = []
 
     def fake_run(cmd, what, log, quiet):
@@ -142,21 +142,24 @@ def test_measure_costs_times_the_config_and_its_training_step(bench, tmp_path, m
 
     monkeypatch.setattr(bench, "_run", fake_run)
     monkeypatch.setattr(bench, "wait_for_idle", lambda *a, **k: 0.3)
-    costs = bench.measure_costs("small", _namespace(["small"]), tmp_path / "data", tmp_path)
+    costs = bench.measure_costs("small", _namespace(["small"]), tmp_path / "data", tmp_path, tmp_path / "last.pt")
     assert costs["train_step"]["step_time_s"] == pytest.approx(0.812) and costs["train_step"]["load_average"] == 0.3
     assert {k: f["total_ms_median"] for k, f in costs["inference"].items()} == \
         {str(k): 50 * k for k in bench.BENCH_OBJECTS}
     bench_cmd, train_cmd = shown[0], shown[-1]
-    assert "--config" in bench_cmd and "--checkpoint" not in bench_cmd and "train.cache_frames=true" in bench_cmd
+    assert bench_cmd[bench_cmd.index("--checkpoint") + 1] == str(tmp_path / "last.pt")
     assert "train.cache_frames=true" in train_cmd and f"train.max_steps={bench.TRAIN_TIMING_STEPS}" in train_cmd
     assert not (tmp_path / "scratch" / "train_step_small").exists()
     assert bench._read_json(tmp_path / "costs" / "small.json")["train_step"]["step_time_s"] == pytest.approx(0.812)
+    shown.clear()  # a config trained in an earlier sitting: its training step only
+    costs = bench.measure_costs("small", _namespace(["small"]), tmp_path / "data", tmp_path, None)
+    assert costs["inference"] is None and len(shown) == 1 and "train" in shown[0]
 
     monkeypatch.setattr(bench, "_run", lambda cmd, what, log, quiet: (log.open("a").write(
         '{"total_ms_median": 1, "total_ms_p90": 1, "load_average": [0, 0, 0]}\n' if "bench" in cmd else "stopped\n"),
         1.0)[1])
     with pytest.raises(bench.StepFailed, match="no step time"):
-        bench.measure_costs("small", _namespace(["small"]), tmp_path / "data", tmp_path)
+        bench.measure_costs("small", _namespace(["small"]), tmp_path / "data", tmp_path, None)
 
 
 def _results_json(bench, path: Path, a: argparse.Namespace, sizes: dict, runs: list, costs: dict) -> Path:
@@ -191,6 +194,12 @@ def test_earlier_sittings_join_the_table_only_with_the_same_budget_and_data(benc
         bench.load_earlier([earlier], _namespace(["small"], steps=3000), sizes)
     with pytest.raises(bench.StepFailed, match="test split"):
         bench.load_earlier([earlier], a, sizes | {"test": (200, 901)})
+    # a file that itself imported the run (a later sitting's results.json) names the first source
+    doc = bench.json.loads(earlier.read_text())
+    doc["runs"][0]["source"] = "docs/results/first.json"
+    (tmp_path / "later.json").write_text(bench.json.dumps(doc))
+    assert bench.load_earlier([tmp_path / "later.json"], a, sizes)[0][("small", 0)]["source"] == \
+        "docs/results/first.json"
     (tmp_path / "other.json").write_text("{}")
     with pytest.raises(bench.StepFailed, match="not a results.json"):
         bench.load_earlier([tmp_path / "other.json"], a, sizes)
