@@ -336,6 +336,28 @@ def wait_for_idle(max_load: float = IDLE_LOAD, max_wait_s: float = IDLE_WAIT_S) 
     return load
 
 
+def bench_checkpoint(checkpoint: Path, who: str, a: argparse.Namespace, log: Path) -> tuple[dict, list[str]]:
+    """``mpf6d bench --checkpoint`` with BENCH_OBJECTS objects per frame, all cores, each timing after
+    :func:`wait_for_idle`: (objects per frame (str) -> its ``--json`` figures, the commands as shown)."""
+    threads = os.cpu_count() or 1
+    figures, shown = {}, []
+    for k in BENCH_OBJECTS:
+        cmd = _mpf6d("bench", "--checkpoint", str(checkpoint), "--frames", str(BENCH_FRAMES), "--objects", str(k),
+                     "--threads", str(threads), "--json")
+        if a.device:
+            cmd += ["--device", a.device]
+        wait_for_idle()
+        _run(cmd, f"time {who} ({checkpoint.name}): {k} object(s) per frame", log, quiet=True)
+        # the JSON line is the last one `mpf6d bench --json` printed into the log
+        figures[str(k)] = json.loads(log.read_text().rstrip().splitlines()[-1])
+        shown.append(_shown(cmd))
+        f = figures[str(k)]
+        print(f"   {f['total_ms_median']:.0f} ms per frame (median, p90 {f['total_ms_p90']:.0f}), load average "
+              f"{f['load_average'][0]:.2f}" + (" — above the thread count: not an idle-core figure"
+                                               if f["load_average"][0] > f["threads"] else ""), flush=True)
+    return figures, shown
+
+
 def time_one(r: RunRecord, a: argparse.Namespace, out: Path) -> None:
     """Inference time per frame of the evaluated checkpoint (``mpf6d bench``), BENCH_OBJECTS objects per frame.
 
@@ -344,29 +366,14 @@ def time_one(r: RunRecord, a: argparse.Namespace, out: Path) -> None:
     assert r.checkpoint is not None and r.checkpoint_sha256 is not None, "time_one follows evaluate_one"
     digest = r.checkpoint_sha256
     marker = _read_json(r.eval_dir / INFER_MARKER)
-    threads = os.cpu_count() or 1
     if (marker is not None and marker.get("sha256") == digest and marker.get("frames") == BENCH_FRAMES
             and sorted(marker.get("figures", {})) == sorted(str(k) for k in BENCH_OBJECTS)
             and all(f["load_average"][0] <= f["threads"] for f in marker["figures"].values())):
         print(f"\n== {r.config} seed {r.seed}: inference timed ({r.checkpoint.name}), skipped")
         r.inference = marker["figures"]
         return
-    figures, shown = {}, []
-    log = out / "logs" / f"bench_{r.config}_seed{r.seed}.log"
-    for k in BENCH_OBJECTS:
-        cmd = _mpf6d("bench", "--checkpoint", str(r.checkpoint), "--frames", str(BENCH_FRAMES), "--objects", str(k),
-                     "--threads", str(threads), "--json")
-        if a.device:
-            cmd += ["--device", a.device]
-        wait_for_idle()
-        _run(cmd, f"time '{r.config}' seed {r.seed} ({r.checkpoint.name}): {k} object(s) per frame", log, quiet=True)
-        # the JSON line is the last one `mpf6d bench --json` printed into the log
-        figures[str(k)] = json.loads(log.read_text().rstrip().splitlines()[-1])
-        shown.append(_shown(cmd))
-        f = figures[str(k)]
-        print(f"   {f['total_ms_median']:.0f} ms per frame (median, p90 {f['total_ms_p90']:.0f}), load average "
-              f"{f['load_average'][0]:.2f}" + (" — above the thread count: not an idle-core figure"
-                                               if f["load_average"][0] > f["threads"] else ""))
+    figures, shown = bench_checkpoint(r.checkpoint, f"'{r.config}' seed {r.seed}", a,
+                                      out / "logs" / f"bench_{r.config}_seed{r.seed}.log")
     _write_json(r.eval_dir / INFER_MARKER, {"checkpoint": str(r.checkpoint), "sha256": digest,
                                             "frames": BENCH_FRAMES, "commands": shown, "figures": figures})
     r.inference = figures
@@ -389,22 +396,8 @@ def measure_costs(config: str, a: argparse.Namespace, train_data: Path, out: Pat
       yet trained, frames decoded as the first epoch does); a step costs about the same later on (the
       segmentation runs every step in both mask modes), so steps × this is a fair cost comparison.
     """
-    threads = os.cpu_count() or 1
-    log = out / "logs" / f"costs_{config}.log"
-    inference: dict | None = {} if checkpoint is not None else None
-    shown = []
-    for k in BENCH_OBJECTS if checkpoint is not None else ():
-        cmd = _mpf6d("bench", "--checkpoint", str(checkpoint), "--frames", str(BENCH_FRAMES), "--objects", str(k),
-                     "--threads", str(threads), "--json")
-        if a.device:
-            cmd += ["--device", a.device]
-        wait_for_idle()
-        _run(cmd, f"time '{config}' ({checkpoint.name}): {k} object(s) per frame", log, quiet=True)
-        inference[str(k)] = json.loads(log.read_text().rstrip().splitlines()[-1])  # `--json`: the last line
-        shown.append(_shown(cmd))
-        f = inference[str(k)]
-        print(f"   {f['total_ms_median']:.0f} ms per frame (median, p90 {f['total_ms_p90']:.0f}), load average "
-              f"{f['load_average'][0]:.2f}", flush=True)
+    inference, shown = (bench_checkpoint(checkpoint, f"'{config}'", a, out / "logs" / f"costs_{config}.log")
+                        if checkpoint is not None else (None, []))
 
     overrides = [*a.extra_set, f"train.max_steps={TRAIN_TIMING_STEPS}", "train.epochs=1", "train.val_max_frames=1",
                  "train.progress=false", f"train.log_every={TRAIN_TIMING_STEPS}",
