@@ -29,7 +29,8 @@ Steps, every one an ``mpf6d`` subcommand run as a subprocess (printed as it goes
    ``--retime`` measures what each config costs after all trainings, back to back on idle cores, into
    OUT/costs/<config>.json: ``TRAIN_TIMING_STEPS`` training steps on the same frames (no checkpoint needed,
    so configs trained in an earlier sitting are covered too), and ``mpf6d bench`` of the evaluated
-   checkpoint where this sitting has it. A run's wall time counts whatever shared the cores with it; these
+   checkpoint where this sitting has it (elsewhere that config's last inference figures, from OUT/costs or
+   ``--results-from``, are kept with their date). A run's wall time counts whatever shared the cores with it; these
    figures do not.
 5. ``--results-from FILE...``: evaluated runs of earlier sittings (their ``results.json``, e.g. the ones
    committed in docs/results/) join the table when their budget and data are this sitting's (seeds, synth
@@ -383,11 +384,13 @@ _STEP_LINE = re.compile(r"a step ([0-9.]+) s")
 
 
 def measure_costs(config: str, a: argparse.Namespace, train_data: Path, out: Path,
-                  checkpoint: Path | None) -> dict:
+                  checkpoint: Path | None, earlier: dict | None = None) -> dict:
     """``--retime``: what one config costs on idle cores, into OUT/costs/<config>.json; returns it.
 
     * ``inference``: objects per frame (str) -> ``mpf6d bench --checkpoint CKPT --json`` figures of the run's
-      evaluated checkpoint; None without one (a run of an earlier sitting). Not ``--config``: random
+      evaluated checkpoint. Without one (a run of an earlier sitting), ``earlier``'s figures (that config's
+      costs as last stored: OUT/costs or ``--results-from``) are kept, with their ``inference_measured``
+      date, rather than dropped; None if it has none. Not ``--config``: random
       weights do not do a trained network's work (the trainer's checkpoint turns an untrained refiner off,
       and ICP from a random pose cost 56 against 102 ms for 4 objects in one measurement).
     * ``train_step``: TRAIN_TIMING_STEPS steps of the config on the same frames and overrides (training
@@ -396,8 +399,18 @@ def measure_costs(config: str, a: argparse.Namespace, train_data: Path, out: Pat
       yet trained, frames decoded as the first epoch does); a step costs about the same later on (the
       segmentation runs every step in both mask modes), so steps × this is a fair cost comparison.
     """
-    inference, shown = (bench_checkpoint(checkpoint, f"'{config}'", a, out / "logs" / f"costs_{config}.log")
-                        if checkpoint is not None else (None, []))
+    kept: dict = {}
+    if checkpoint is not None:
+        inference, shown = bench_checkpoint(checkpoint, f"'{config}'", a, out / "logs" / f"costs_{config}.log")
+        measured_inference = None  # now, with the rest
+    elif earlier is not None and earlier.get("inference"):
+        inference, shown = earlier["inference"], earlier.get("inference_commands", [])
+        measured_inference = earlier.get("inference_measured") or earlier.get("measured")
+        kept = {"inference_source": earlier.get("source") or "OUT/costs (an earlier --retime)"}
+        print(f"   no checkpoint of '{config}' in this sitting: its inference figures of {measured_inference} kept",
+              flush=True)
+    else:
+        inference, shown, measured_inference = None, [], None
 
     overrides = [*a.extra_set, f"train.max_steps={TRAIN_TIMING_STEPS}", "train.epochs=1", "train.val_max_frames=1",
                  "train.progress=false", f"train.log_every={TRAIN_TIMING_STEPS}",
@@ -420,10 +433,12 @@ def measure_costs(config: str, a: argparse.Namespace, train_data: Path, out: Pat
     found = _STEP_LINE.findall(train_log.read_text())
     if not found:
         raise StepFailed(f"no step time in {train_log} (`mpf6d train` prints 'a step X s' at the end)")
+    now = datetime.now(timezone.utc).isoformat(timespec="seconds")
     costs = {"inference": inference, "inference_commands": shown,
+             "inference_measured": (measured_inference or now) if inference is not None else None, **kept,
              "train_step": {"steps": TRAIN_TIMING_STEPS, "step_time_s": float(found[-1]), "load_average": load,
                             "command": _shown(cmd)},
-             "measured": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+             "measured": now}
     (out / "costs").mkdir(parents=True, exist_ok=True)
     _write_json(out / "costs" / f"{config}.json", costs)
     print(f"   {costs['train_step']['step_time_s']:.3f} s a training step, load average {load:.2f} at the start",
@@ -915,7 +930,10 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 here = next((r.checkpoint for r in records if r.config == c and r.status == "evaluated"
                              and r.source is None and r.checkpoint is not None and r.checkpoint.is_file()), None)
-                costs[c] = measure_costs(c, a, train_data, out, here)
+                # the figures to keep where this sitting lacks the checkpoint: OUT's last --retime first
+                before = next((g for g in (_read_json(out / "costs" / f"{c}.json"), earlier_costs.get(c))
+                               if g is not None and g.get("inference")), None)
+                costs[c] = measure_costs(c, a, train_data, out, here, before)
             except (StepFailed, Mpf6dError) as e:
                 print(f"linemod_synth: {e}", file=sys.stderr)
                 if not a.keep_going:

@@ -154,6 +154,14 @@ def test_measure_costs_times_the_config_and_its_training_step(bench, tmp_path, m
     shown.clear()  # a config trained in an earlier sitting: its training step only
     costs = bench.measure_costs("small", _namespace(["small"]), tmp_path / "data", tmp_path, None)
     assert costs["inference"] is None and len(shown) == 1 and "train" in shown[0]
+    shown.clear()  # ... whose inference was timed before (an earlier --retime): those figures are kept, dated
+    earlier = {"inference": {"1": {"total_ms_median": 77}}, "inference_commands": ["mpf6d bench ..."],
+               "measured": "2026-12-18T14:00:00+00:00", "source": "docs/results/x.json"}
+    costs = bench.measure_costs("small", _namespace(["small"]), tmp_path / "data", tmp_path, None, earlier)
+    assert costs["inference"] == earlier["inference"] and len(shown) == 1 and "train" in shown[0]
+    assert costs["inference_measured"] == "2026-12-18T14:00:00+00:00" != costs["measured"]
+    assert costs["inference_source"] == "docs/results/x.json"
+    assert costs["train_step"]["step_time_s"] == pytest.approx(0.812)
 
     monkeypatch.setattr(bench, "_run", lambda cmd, what, log, quiet: (log.open("a").write(
         '{"total_ms_median": 1, "total_ms_p90": 1, "load_average": [0, 0, 0]}\n' if "bench" in cmd else "stopped\n"),
