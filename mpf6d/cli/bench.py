@@ -11,7 +11,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Time the inference pipeline (segmentation, mask post-processing + crop, feature extraction, "
         "fusion + heads, refinement, total) on a synthetic RGB-D frame with K objects, after warm-up. With "
         "--config the network has random weights; the segmentation output is replaced by K object masks so the "
-        "pose branch always does K objects' work (also with --checkpoint). See docs/benchmarks.md.",
+        "pose branch always does K objects' work (also with --checkpoint). Random weights time the network, "
+        "not a trained model's ICP and refiner (ICP from a random pose, and a refiner that a trained checkpoint "
+        "may turn off): time a model with --checkpoint. See docs/benchmarks.md.",
     )
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--config", help="shipped config name or YAML (random weights)")
