@@ -37,6 +37,7 @@ Steps, every one an ``mpf6d`` subcommand run as a subprocess (printed as it goes
    scene, frames and instances of every split, steps, overrides; refused otherwise). A run evaluated in
    OUT wins over an imported one; an imported one is not trained again. For a table whose runs do not fit
    one sitting and whose run folders do not outlive it.
+   ``--seeds-of CONFIG=N`` gives some configs more (or fewer) training seeds than ``--seeds``.
 6. The table (ADD(-S) < 0.1 d, %, rows: objects + average, columns: configs; cells mean (std) over seeds
    and a best-of-N column for `small`; then mean ADD(-S), wall times and inference time per frame),
    the validation curves on the way (table, and OUT/validation.png), budget, seeds, data sizes and command:
@@ -452,6 +453,11 @@ _SAME_KEYS = (("budget", "steps"), ("budget", "eval_checkpoint"), ("budget", "ex
               ("data", "train_seed"), ("data", "test_seed"))
 
 
+def seeds_of(a: argparse.Namespace, config: str) -> int:
+    """Training seeds 0..N-1 of ``config``: ``--seeds``, or its ``--seeds-of CONFIG=N``."""
+    return (getattr(a, "seeds_of", None) or {}).get(config, a.seeds)
+
+
 def _this_sitting(a: argparse.Namespace, sizes: dict) -> dict:
     return {"budget": {"steps": a.steps, "eval_checkpoint": a.eval_checkpoint, "extra_overrides": list(a.extra_set)},
             "data": {"synth": SYNTH_SCENE, "train_seed": a.data_seed, "test_seed": a.test_seed,
@@ -663,14 +669,16 @@ def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], siz
     # honesty: seeds, budget, failures, and whether `small` is ahead
     notes = []
     seeds_done = {c: len(agg["configs"][c]["seeds"]) for c in configs}
-    if a.seeds < 3:
-        notes.append(f"**Fewer seeds than the paper's three: {a.seeds}.**" +
-                     (" With one seed there is no std and the best-of column equals the mean column." if a.seeds == 1
-                      else ""))
-    short = {c: n for c, n in seeds_done.items() if n < a.seeds}
+    wanted = {c: seeds_of(a, c) for c in configs}
+    if min(wanted.values()) < 3:
+        few = ", ".join(f"`{c}` {n}" for c, n in wanted.items() if n < 3)
+        notes.append(f"**Fewer seeds than the paper's three: {few}.**" +
+                     (" With one seed there is no std (and `small`'s best-of column equals its mean column)."
+                      if min(wanted.values()) == 1 else ""))
+    short = {c: n for c, n in seeds_done.items() if n < wanted[c]}
     if short:
         notes.append("**Missing runs** (failed or not evaluated; cells average the evaluated seeds only): " +
-                     ", ".join(f"`{c}` {n}/{a.seeds}" for c, n in short.items()) + ".")
+                     ", ".join(f"`{c}` {n}/{wanted[c]}" for c, n in short.items()) + ".")
     reduced = [f"{k.replace('_', ' ')} {getattr(a, k)} (full: {getattr(FULL, k)})"
                for k in ("train_frames", "val_frames", "test_frames", "steps") if getattr(a, k) < getattr(FULL, k)]
     if reduced:
@@ -743,6 +751,9 @@ def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], siz
     timed = [f for r in records for f in (r.inference or {}).values()]
 
     seeds_txt = ", ".join(str(s) for s in range(a.seeds))
+    if any(seeds_of(a, c) != a.seeds for c in configs):
+        seeds_txt += " (" + ", ".join(f"`{c}`: 0–{seeds_of(a, c) - 1}" if seeds_of(a, c) > 1 else f"`{c}`: 0"
+                                      for c in configs if seeds_of(a, c) != a.seeds) + ")"
     best_seed = agg["configs"].get("small", {}).get("best_seed")
     body = [
         "ADD(-S) < 0.1 d accuracy (%) on the held-out synthetic-LineMOD test split, LineMOD protocol "
@@ -845,6 +856,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--steps", type=int, default=FULL.steps, help=f"optimiser steps per run (full: {FULL.steps})")
     p.add_argument("--seeds", type=int, default=FULL.seeds,
                    help=f"training seeds 0..N-1 per config (full: {FULL.seeds})")
+    p.add_argument("--seeds-of", nargs="+", default=[], metavar="CONFIG=N",
+                   help="another seed count for some configs (e.g. small=3 with --seeds 1: three seeds of `small`, "
+                        "one of the others); the table says which have fewer than three")
     p.add_argument("--configs", nargs="+", default=list(CONFIGS), help="configs (default: small, the three "
                    "ablations, densefusion)")
     p.add_argument("--data-seed", type=int, default=1, help="master seed of the training/validation frames (default 1)")
@@ -877,6 +891,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         p.error("--data-seed and --test-seed must differ: the test frames' seed must never train")
     if min(a.train_frames, a.val_frames, a.test_frames, a.steps, a.seeds) < 1:
         p.error("--train-frames, --val-frames, --test-frames, --steps and --seeds must be >= 1")
+    seeds = {}
+    for item in a.seeds_of:
+        config, _, n = item.partition("=")
+        if config not in a.configs or not n.isdigit() or int(n) < 1:
+            p.error(f"--seeds-of {item!r}: CONFIG=N with CONFIG one of --configs and N >= 1")
+        seeds[config] = int(n)
+    a.seeds_of = seeds
     if a.copy_best_small is not None and "small" not in a.configs:
         p.error("--copy-best-small needs 'small' in --configs")
     if not (a.models / "models_info.json").is_file():
@@ -903,7 +924,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"linemod_synth: {e}", file=sys.stderr)
         return 2
     records = [RunRecord(c, s, out / "runs" / c / f"seed{s}", out / "eval" / c / f"seed{s}")
-               for c in a.configs for s in range(a.seeds)]
+               for c in a.configs for s in range(seeds_of(a, c))]
     for r in records:
         # a run begun or evaluated in OUT is this sitting's; otherwise an earlier sitting's stands for it
         if (r.config, r.seed) in earlier and not ((r.eval_dir / EVAL_MARKER).is_file()
@@ -949,7 +970,8 @@ def main(argv: list[str] | None = None) -> int:
     (out / "table.md").write_text("# Synthetic-LineMOD ablation benchmark\n\n" + table)
     _write_json(out / "results.json", {
         "command": command, "machine": _machine(a.device),
-        "budget": {"steps": a.steps, "seeds": list(range(a.seeds)), "eval_checkpoint": a.eval_checkpoint,
+        "budget": {"steps": a.steps, "seeds": list(range(a.seeds)),
+                   "seeds_of": {c: list(range(seeds_of(a, c))) for c in a.configs}, "eval_checkpoint": a.eval_checkpoint,
                    "extra_overrides": a.extra_set, "device": a.device, "full": FULL.__dict__},
         "data": {"models": str(a.models), "synth": SYNTH_SCENE, "train_seed": a.data_seed, "test_seed": a.test_seed,
                  "train": {"path": str(train_data), "split": "train", "frames": sizes["train"][0],

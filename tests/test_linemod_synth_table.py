@@ -248,3 +248,35 @@ def test_a_table_only_sitting_imports_earlier_runs_and_trains_nothing(bench, tmp
     assert runs["densefusion"]["status"] == "not run (--no-train)"
     assert res["aggregate"]["configs"]["small"]["average"]["mean"] == pytest.approx(0.60)
     assert "**Missing runs**" in (out / "table.md").read_text() and "`densefusion` 0/1" in (out / "table.md").read_text()
+
+
+def test_seeds_of_asks_more_seeds_of_one_config_and_the_table_counts_them(bench, tmp_path, monkeypatch):
+    """`--seeds 1 --seeds-of small=3`: `small`'s seeds 1 and 2 are expected (missing here), densefusion's one
+    seed is not missing; the seeds line names the exception; a config not in --configs is refused."""
+    sizes = {"train": (1500, 6715), "val": (60, 269), "test": (200, 902)}
+    a = _namespace(["small", "densefusion"])
+    earlier = _results_json(bench, tmp_path / "e.json", a, sizes, [_record(bench, "small", 0, 0.40, 0.80, 100.0),
+                                                                   _record(bench, "densefusion", 0, 0.2, 0.2, 90.0)],
+                            {})
+    models = tmp_path / "models"
+    models.mkdir()
+    (models / "models_info.json").write_text("{}")
+    monkeypatch.setattr(bench, "render_data", lambda a, out: (out / "data" / "train", out / "data" / "test"))
+    monkeypatch.setattr(bench, "split_sizes", lambda path, split: sizes["train" if path.name == "train" and
+                                                                        split == "train" else
+                                                                        "val" if path.name == "train" else "test"])
+    monkeypatch.setattr(bench, "_run", lambda *args, **kw: pytest.fail("--no-train ran a subcommand"))
+    argv = ["--out", str(tmp_path / "out"), "--models", str(models), "--train-frames", "1500", "--val-frames", "60",
+            "--test-frames", "200", "--steps", "6000", "--seeds", "1", "--configs", "small", "densefusion",
+            "--set", "train.cache_frames=true", "--results-from", str(earlier), "--no-train"]
+    assert bench.main(argv + ["--seeds-of", "small=3"]) == 0
+    res = bench._read_json(tmp_path / "out" / "results.json")
+    assert sorted((r["config"], r["seed"], r["status"]) for r in res["runs"]) == [
+        ("densefusion", 0, "evaluated"), ("small", 0, "evaluated"), ("small", 1, "not run (--no-train)"),
+        ("small", 2, "not run (--no-train)")]
+    assert res["budget"]["seeds_of"] == {"small": [0, 1, 2], "densefusion": [0]}
+    table = (tmp_path / "out" / "table.md").read_text()
+    assert "`small` 1/3" in table and "`densefusion` 0/1" not in table and "`densefusion` 1" in table
+    assert "Training seeds (`train.seed`): 0 (`small`: 0–2)" in table
+    with pytest.raises(SystemExit):
+        bench.parse_args(argv + ["--seeds-of", "ablation1_no_pyramid_resnet=3"])
