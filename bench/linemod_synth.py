@@ -21,7 +21,10 @@ Steps, every one an ``mpf6d`` subcommand run as a subprocess (printed as it goes
    ``--steps`` extends a finished run with ``--resume``.
 3. ``mpf6d eval --protocol linemod`` of each run's ``last.pt`` (``--eval-checkpoint best``: the lowest
    validation ADD(-S)) on the held-out test split, into OUT/eval/<config>/seed<s>/ (skipped when its
-   ``bench_eval.json`` names the same checkpoint bytes).
+   ``bench_eval.json`` names the same checkpoint bytes), with the checkpoint's own inference settings (depth
+   refinement included): the table. Then again with ``--icp-iters 0`` into OUT/eval/<config>/seed<s>/network_only/:
+   the network's own poses, the setting of the paper's tables (its refiner is part of the network; ICP is
+   what other methods add), a second table under the first.
 4. ``mpf6d bench`` of each evaluated checkpoint (inference time per 640×480 frame, all cores, one object
    and ``BENCH_OBJECTS[-1]`` objects per frame), into OUT/eval/<config>/seed<s>/bench_infer.json (skipped when
    it names the same checkpoint bytes and was timed on idle cores). Each timing runs alone: no training or
@@ -81,6 +84,9 @@ ACC_KEY = "accuracy_add_s_0.1d"
 TRAIN_MARKER = "bench_train.json"
 EVAL_MARKER = "bench_eval.json"
 INFER_MARKER = "bench_infer.json"
+#: the network's own poses (``mpf6d eval --icp-iters 0``): no depth refinement, as the paper's tables score
+#: MPF6D (its refiner is a network; ICP is what other methods add). Into OUT/eval/<config>/seed<s>/<this>/.
+NETWORK_ONLY = "network_only"
 BENCH_OBJECTS = (1, 4)  # objects per timed frame: LineMOD's one target, and about the test frames' mean (3-6)
 BENCH_FRAMES = 20  # timed frames per figure (after 3 warm-up frames)
 TRAIN_TIMING_STEPS = 40  # training steps timed per config with --retime (the trainer's mean step time after 2)
@@ -119,7 +125,8 @@ class RunRecord:
     eval_wall_s: float | None = None
     checkpoint: Path | None = None
     checkpoint_sha256: str | None = None  # of the evaluated checkpoint: its eval and timing markers name it
-    metrics: dict | None = None
+    metrics: dict | None = None  # the checkpoint's own inference settings (depth refinement included)
+    metrics_network: dict | None = None  # the network's own poses, no depth refinement (NETWORK_ONLY)
     inference: dict | None = None  # objects per frame (str) -> `mpf6d bench --json` figures
     source: str | None = None  # the results.json it was imported from (--results-from); None: this sitting's
     validation: list[dict] = field(default_factory=list)  # the run's validations (training.curves.validation_points)
@@ -291,31 +298,43 @@ def train_one(r: RunRecord, a: argparse.Namespace, train_data: Path, out: Path) 
     r.status = "trained"
 
 
+def _evaluate(ckpt: Path, digest: str, eval_dir: Path, extra: list[str], what: str, a: argparse.Namespace,
+              test_data: Path, log: Path) -> tuple[dict, float | None]:
+    """``mpf6d eval`` of ``ckpt`` on the held-out split into ``eval_dir`` (skipped when its marker names the
+    same checkpoint bytes and frames): (metrics.json, wall seconds)."""
+    marker = _read_json(eval_dir / EVAL_MARKER)
+    metrics_path = eval_dir / "metrics.json"
+    if (marker is not None and marker.get("sha256") == digest and marker.get("test_frames") == a.test_frames
+            and metrics_path.is_file()):
+        print(f"\n== {what}: evaluated, skipped")
+        wall = marker.get("wall_s")
+    else:
+        cmd = _mpf6d("eval", "--checkpoint", str(ckpt), "--data", str(test_data), "--split", "test",
+                     "--protocol", "linemod", "--out", str(eval_dir), *extra)
+        if a.device:
+            cmd += ["--device", a.device]
+        wall = _run(cmd, what, log, quiet=a.quiet)
+        _write_json(eval_dir / EVAL_MARKER, {"checkpoint": str(ckpt), "sha256": digest, "test_frames": a.test_frames,
+                                             "command": _shown(cmd), "wall_s": wall})
+    return json.loads(metrics_path.read_text()), wall
+
+
 def evaluate_one(r: RunRecord, a: argparse.Namespace, test_data: Path, out: Path) -> None:
+    """The evaluated checkpoint on the held-out split, twice: with its own inference settings (the table) and
+    the network's own poses (``--icp-iters 0``, NETWORK_ONLY: the paper's setting, a minute more)."""
     ckpt = r.run_dir / ("best.pt" if a.eval_checkpoint == "best" else "last.pt")
     if not ckpt.is_file():
         if a.eval_checkpoint == "best":
             r.notes.append("no best.pt (no validation finished): evaluated last.pt")
         ckpt = r.run_dir / "last.pt"
     digest = _sha256(ckpt)
-    marker = _read_json(r.eval_dir / EVAL_MARKER)
-    metrics_path = r.eval_dir / "metrics.json"
-    if (marker is not None and marker.get("sha256") == digest and marker.get("test_frames") == a.test_frames
-            and metrics_path.is_file()):
-        print(f"\n== {r.config} seed {r.seed}: evaluated ({ckpt.name}), skipped")
-        r.eval_wall_s = marker.get("wall_s")
-    else:
-        cmd = _mpf6d("eval", "--checkpoint", str(ckpt), "--data", str(test_data), "--split", "test",
-                     "--protocol", "linemod", "--out", str(r.eval_dir), "--overlays", "2")
-        if a.device:
-            cmd += ["--device", a.device]
-        r.eval_wall_s = _run(cmd, f"evaluate '{r.config}' seed {r.seed} ({ckpt.name}) on the held-out test split",
-                             out / "logs" / f"eval_{r.config}_seed{r.seed}.log", quiet=a.quiet)
-        _write_json(r.eval_dir / EVAL_MARKER, {"checkpoint": str(ckpt), "sha256": digest, "test_frames": a.test_frames,
-                                               "command": _shown(cmd),
-                                               "wall_s": r.eval_wall_s})
+    who = f"'{r.config}' seed {r.seed} ({ckpt.name}) on the held-out test split"
+    r.metrics, r.eval_wall_s = _evaluate(ckpt, digest, r.eval_dir, ["--overlays", "2"], f"evaluate {who}", a,
+                                         test_data, out / "logs" / f"eval_{r.config}_seed{r.seed}.log")
+    r.metrics_network, _ = _evaluate(ckpt, digest, r.eval_dir / NETWORK_ONLY, ["--overlays", "0", "--icp-iters", "0"],
+                                     f"evaluate {who}, network only (--icp-iters 0)", a, test_data,
+                                     out / "logs" / f"eval_{r.config}_seed{r.seed}_{NETWORK_ONLY}.log")
     r.checkpoint, r.checkpoint_sha256 = ckpt, digest
-    r.metrics = json.loads(metrics_path.read_text())
     r.status = "evaluated"
 
 
@@ -499,7 +518,7 @@ def import_run(r: RunRecord, run: dict) -> None:
     r.status, r.source = "evaluated", run["source"]
     r.train_wall_s, r.train_s, r.eval_wall_s = run.get("train_wall_s"), run.get("train_s"), run.get("eval_wall_s")
     r.checkpoint = Path(run["checkpoint"]) if run.get("checkpoint") else None
-    r.metrics, r.inference = run["metrics"], run.get("inference")
+    r.metrics, r.metrics_network, r.inference = run["metrics"], run.get("metrics_network"), run.get("inference")
     r.validation, r.notes = list(run.get("validation") or []), list(run.get("notes") or [])
     print(f"\n== {r.config} seed {r.seed}: evaluated in an earlier sitting ({r.source}), imported")
 
@@ -589,33 +608,39 @@ def _cell(values: list[float]) -> str:
     return f"{m * 100:.1f} ({s * 100:.1f})" if s is not None else f"{m * 100:.1f}"
 
 
-def aggregate(records: list[RunRecord], configs: list[str]) -> dict:
-    """Per config: per object and average (class mean) accuracies of every evaluated seed, mean and std."""
+def aggregate(records: list[RunRecord], configs: list[str], which: str = "metrics") -> dict:
+    """Per config: per object and average (class mean) accuracies of every evaluated seed, mean and std.
+    ``which``: the record's ``metrics`` (the table) or ``metrics_network`` (the network's own poses)."""
     objects: dict[str, dict] = {}
     for r in records:
-        for oid, o in (r.metrics or {}).get("objects", {}).items():
+        for oid, o in (getattr(r, which) or {}).get("objects", {}).items():
             objects.setdefault(oid, {"name": display_name(int(oid), o.get("name", oid)),
                                      "symmetric": bool(o.get("symmetric")), "n": o.get("n")})
     agg: dict[str, dict] = {}
     for c in configs:
-        runs = [r for r in records if r.config == c and r.metrics is not None]
-        per_obj = {oid: [r.metrics["objects"][oid][ACC_KEY] for r in runs if oid in r.metrics["objects"]]
-                   for oid in objects}
-        avg = [r.metrics["class_mean"][ACC_KEY] for r in runs]
-        add = [r.metrics["class_mean"].get("add_s") for r in runs]
-        best = max(runs, key=lambda r: r.metrics["class_mean"][ACC_KEY]) if runs else None
+        runs = [(r, getattr(r, which)) for r in records if r.config == c and getattr(r, which) is not None]
+        per_obj = {oid: [m["objects"][oid][ACC_KEY] for _, m in runs if oid in m["objects"]] for oid in objects}
+        avg = [m["class_mean"][ACC_KEY] for _, m in runs]
+        add = [m["class_mean"].get("add_s") for _, m in runs]
+        best_run = max(runs, key=lambda rm: rm[1]["class_mean"][ACC_KEY]) if runs else None
+        best, best_m = best_run if best_run else (None, None)
         agg[c] = {
-            "seeds": [r.seed for r in runs],
+            "seeds": [r.seed for r, _ in runs],
             "objects": {oid: {"values": v, "mean": _mean_std(v)[0], "std": _mean_std(v)[1]}
                         for oid, v in per_obj.items()},
             "average": {"values": avg, "mean": _mean_std(avg)[0], "std": _mean_std(avg)[1]},
             "class_mean_add_s_m": {"values": add, "mean": _mean_std([x for x in add if x is not None])[0],
                                    "std": _mean_std([x for x in add if x is not None])[1]},
             "best_seed": best.seed if best else None,
-            "best": ({oid: best.metrics["objects"].get(oid, {}).get(ACC_KEY) for oid in objects}
-                     | {"average": best.metrics["class_mean"][ACC_KEY]}) if best else None,
+            "best": ({oid: best_m["objects"].get(oid, {}).get(ACC_KEY) for oid in objects}
+                     | {"average": best_m["class_mean"][ACC_KEY]}) if best_m else None,
         }
     return {"objects": objects, "configs": agg}
+
+
+def _kept_metrics(m: dict | None) -> dict | None:
+    """What results.json keeps of an evaluation's metrics.json."""
+    return None if m is None else {k: m[k] for k in ("objects", "all", "class_mean") if k in m}
 
 
 def _machine(device: str | None) -> str:
@@ -634,14 +659,11 @@ def _machine(device: str | None) -> str:
     return f"{desc}, torch {tv}, Python {platform.python_version()}"
 
 
-def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], sizes: dict, command: str,
-                 costs: dict | None = None) -> str:
-    """The markdown table and its notes; ``costs``: config -> :func:`measure_costs`'s figures (``--retime``)."""
-    costs = costs or {}
-    configs = [c for c in a.configs]
+def accuracy_table(agg: dict, configs: list[str]) -> str:
+    """Rows: objects (symmetric ones in italics) + **Average**; a column per config (mean (std) over its
+    seeds), and `small`'s best-of-N beside its own."""
     objs = agg["objects"]
     n_small = len(agg["configs"].get("small", {}).get("seeds", []))
-    has_small = "small" in configs
     cols = []
     for c in configs:
         cols.append(COLUMN_NAMES.get(c, f"`{c}`"))
@@ -664,7 +686,19 @@ def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], siz
         name = display_name(int(oid), objs[oid]["name"])
         lines.append(row(f"*{name}*" if objs[oid]["symmetric"] else name, oid))
     lines.append(row("**Average**", None))
-    table = "\n".join(lines)
+    return "\n".join(lines)
+
+
+def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], sizes: dict, command: str,
+                 costs: dict | None = None) -> str:
+    """The markdown table and its notes; ``costs``: config -> :func:`measure_costs`'s figures (``--retime``)."""
+    costs = costs or {}
+    configs = [c for c in a.configs]
+    has_small = "small" in configs
+    table = accuracy_table(agg, configs)
+    agg_net = aggregate(records, configs, "metrics_network")
+    net_table = (accuracy_table(agg_net, configs)
+                 if any(agg_net["configs"][c]["average"]["values"] for c in configs) else None)
 
     # honesty: seeds, budget, failures, and whether `small` is ahead
     notes = []
@@ -768,6 +802,9 @@ def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], siz
         "",
         "\n".join(add_rows),
         "",
+        *(["The network's own poses (`mpf6d eval ... --icp-iters 0`: no depth refinement, as the paper scores "
+           "MPF6D; the same checkpoints, frames and protocol; a run imported without it says n/a):", "", net_table, ""]
+          if net_table else []),
         *(["Validation on the way (the training seed's held-out frames, `metrics.csv` of each run; "
             "`validation.png` draws every validation):", "", vt, ""] if (vt := validation_table(records, configs))
           else []),
@@ -981,12 +1018,12 @@ def main(argv: list[str] | None = None) -> int:
                  "test": {"path": str(test_data), "split": "test", "frames": sizes["test"][0],
                           "instances": sizes["test"][1]}},
         "aggregate": agg,
+        "aggregate_network": aggregate(records, a.configs, "metrics_network"),
         "runs": [{"config": r.config, "seed": r.seed, "status": r.status, "run_dir": str(r.run_dir),
                   "checkpoint": str(r.checkpoint) if r.checkpoint else None, "train_wall_s": r.train_wall_s,
                   "train_s": r.train_s, "eval_wall_s": r.eval_wall_s, "notes": r.notes, "inference": r.inference,
                   "source": r.source, "validation": r.validation,
-                  "metrics": None if r.metrics is None else {k: r.metrics[k] for k in ("objects", "all", "class_mean")
-                                                             if k in r.metrics}}
+                  "metrics": _kept_metrics(r.metrics), "metrics_network": _kept_metrics(r.metrics_network)}
                  for r in records],
         "costs": costs,
     })

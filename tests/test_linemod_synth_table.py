@@ -175,7 +175,8 @@ def _results_json(bench, path: Path, a: argparse.Namespace, sizes: dict, runs: l
     doc = {"budget": now["budget"] | {"seeds": [0]}, "data": now["data"], "costs": costs,
            "runs": [{"config": r.config, "seed": r.seed, "status": r.status, "checkpoint": "/gone/last.pt",
                      "train_wall_s": r.train_wall_s, "train_s": r.train_s, "eval_wall_s": r.eval_wall_s,
-                     "notes": [], "inference": r.inference, "validation": [], "metrics": r.metrics} for r in runs]}
+                     "notes": [], "inference": r.inference, "validation": [], "metrics": r.metrics,
+                      "metrics_network": r.metrics_network} for r in runs]}
     path.write_text(bench.json.dumps(doc))
     return path
 
@@ -255,7 +256,9 @@ def test_seeds_of_asks_more_seeds_of_one_config_and_the_table_counts_them(bench,
     seed is not missing; the seeds line names the exception; a config not in --configs is refused."""
     sizes = {"train": (1500, 6715), "val": (60, 269), "test": (200, 902)}
     a = _namespace(["small", "densefusion"])
-    earlier = _results_json(bench, tmp_path / "e.json", a, sizes, [_record(bench, "small", 0, 0.40, 0.80, 100.0),
+    small = _record(bench, "small", 0, 0.40, 0.80, 100.0)
+    small.metrics_network = _record(bench, "small", 0, 0.20, 0.30, None).metrics
+    earlier = _results_json(bench, tmp_path / "e.json", a, sizes, [small,
                                                                    _record(bench, "densefusion", 0, 0.2, 0.2, 90.0)],
                             {})
     models = tmp_path / "models"
@@ -275,8 +278,49 @@ def test_seeds_of_asks_more_seeds_of_one_config_and_the_table_counts_them(bench,
         ("densefusion", 0, "evaluated"), ("small", 0, "evaluated"), ("small", 1, "not run (--no-train)"),
         ("small", 2, "not run (--no-train)")]
     assert res["budget"]["seeds_of"] == {"small": [0, 1, 2], "densefusion": [0]}
+    # an imported run keeps its network-only metrics: they make the second table
+    assert res["aggregate_network"]["configs"]["small"]["average"]["mean"] == pytest.approx(0.25)
+    assert res["aggregate_network"]["configs"]["densefusion"]["average"]["mean"] is None
     table = (tmp_path / "out" / "table.md").read_text()
     assert "`small` 1/3" in table and "`densefusion` 0/1" not in table and "`densefusion` 1" in table
     assert "Training seeds (`train.seed`): 0 (`small`: 0–2)" in table
     with pytest.raises(SystemExit):
         bench.parse_args(argv + ["--seeds-of", "ablation1_no_pyramid_resnet=3"])
+
+
+def test_each_checkpoint_is_evaluated_twice_and_the_network_only_table_shows_its_own_cells(bench, tmp_path,
+                                                                                          monkeypatch):
+    """evaluate_one: the checkpoint's own settings into eval_dir, then `--icp-iters 0` into eval_dir/network_only,
+    each skipped the next time (same bytes); the network-only table reads metrics_network, n/a where a run has
+    none (imported without it), and results.json's runs keep it."""
+    run, ev = tmp_path / "run", tmp_path / "eval"
+    run.mkdir()
+    (run / "last.pt").write_bytes(b"weights")
+    shown = []
+
+    def fake_run(cmd, what, log, quiet):
+        shown.append(cmd)
+        dest = Path(cmd[cmd.index("--out") + 1])
+        dest.mkdir(parents=True, exist_ok=True)
+        acc = 0.3 if "--icp-iters" in cmd else 0.6
+        (dest / "metrics.json").write_text(bench.json.dumps(
+            {"objects": {"1": {"name": "obj_000001", bench.ACC_KEY: acc, "symmetric": False, "n": 10}},
+             "class_mean": {bench.ACC_KEY: acc, "add_s": 0.02}}))
+        return 5.0
+
+    monkeypatch.setattr(bench, "_run", fake_run)
+    a = _namespace(["small", "densefusion"], quiet=True)
+    r = bench.RunRecord("small", 0, run, ev)
+    bench.evaluate_one(r, a, tmp_path / "test", tmp_path)
+    assert len(shown) == 2 and "--icp-iters" not in shown[0]
+    assert shown[1][shown[1].index("--icp-iters") + 1] == "0"
+    assert shown[1][shown[1].index("--out") + 1] == str(ev / bench.NETWORK_ONLY)
+    assert r.metrics["class_mean"][bench.ACC_KEY] == 0.6 and r.metrics_network["class_mean"][bench.ACC_KEY] == 0.3
+    bench.evaluate_one(r, a, tmp_path / "test", tmp_path)
+    assert len(shown) == 2  # both skipped: same checkpoint bytes
+    other = _record(bench, "densefusion", 0, 0.5, 0.5, None)  # e.g. imported from a file without it
+    sizes = {"train": (1500, 6715), "val": (60, 269), "test": (200, 902)}
+    text = bench.render_table(a, bench.aggregate([r, other], a.configs), [r, other], sizes, "CMD")
+    main_table, net_table = text.split("--icp-iters 0")[0], text.split("--icp-iters 0")[1]
+    assert _rows(main_table)["**Average**"] == ["60.0", "60.0", "50.0"]
+    assert _rows(net_table)["**Average**"] == ["30.0", "30.0", "n/a"]
