@@ -526,7 +526,8 @@ def import_run(r: RunRecord, run: dict) -> None:
 # ----------------------------------------------------------------------------------------------------- table
 #: (key of a validation point, row label) of the validation table, in its order
 VAL_ROWS = (("miou", "validation mIoU"), ("acc_pred_icp", "validation, predicted masks + ICP (%)"),
-            ("acc_gt_icp", "validation, GT masks + ICP (%)"))
+            ("acc_gt_icp", "validation, GT masks + ICP (%)"),
+            ("acc_pred", "validation, predicted masks, network only (%)"))
 VAL_COLUMNS = 6  # validations shown per row, evenly spaced, the last one always
 
 

@@ -84,6 +84,7 @@ def test_the_validation_table_reads_each_runs_metrics_at_shared_steps(bench, tmp
     assert rows["validation mIoU, `densefusion` seed 0"][-1] == "0.800"  # 0.1 * 7 + 0.1
     assert rows["validation, predicted masks + ICP (%), `small` seed 0"][-1] == "35.0"
     assert set(rows["validation, GT masks + ICP (%), `small` seed 0"]) == {"n/a"}  # never logged
+    assert set(rows["validation, predicted masks, network only (%), `densefusion` seed 0"]) == {"n/a"}
     assert bench.plot_validation(records, tmp_path / "v.png").stat().st_size > 1000
 
 
