@@ -123,6 +123,7 @@ class RunRecord:
     train_wall_s: float | None = None
     train_s: float | None = None  # training seconds without validations, all sittings (the trainer's elapsed_s)
     eval_wall_s: float | None = None
+    eval_network_wall_s: float | None = None  # the second, network-only evaluation
     checkpoint: Path | None = None
     checkpoint_sha256: str | None = None  # of the evaluated checkpoint: its eval and timing markers name it
     metrics: dict | None = None  # the checkpoint's own inference settings (depth refinement included)
@@ -304,8 +305,10 @@ def _evaluate(ckpt: Path, digest: str, eval_dir: Path, extra: list[str], what: s
     same checkpoint bytes and frames): (metrics.json, wall seconds)."""
     marker = _read_json(eval_dir / EVAL_MARKER)
     metrics_path = eval_dir / "metrics.json"
+    # the arguments that change the scores (not --overlays): a marker of other ones does not stand for this
+    scoring = [x for i, x in enumerate(extra) if x != "--overlays" and (i == 0 or extra[i - 1] != "--overlays")]
     if (marker is not None and marker.get("sha256") == digest and marker.get("test_frames") == a.test_frames
-            and metrics_path.is_file()):
+            and marker.get("scoring", []) == scoring and metrics_path.is_file()):
         print(f"\n== {what}: evaluated, skipped")
         wall = marker.get("wall_s")
     else:
@@ -315,7 +318,7 @@ def _evaluate(ckpt: Path, digest: str, eval_dir: Path, extra: list[str], what: s
             cmd += ["--device", a.device]
         wall = _run(cmd, what, log, quiet=a.quiet)
         _write_json(eval_dir / EVAL_MARKER, {"checkpoint": str(ckpt), "sha256": digest, "test_frames": a.test_frames,
-                                             "command": _shown(cmd), "wall_s": wall})
+                                             "scoring": scoring, "command": _shown(cmd), "wall_s": wall})
     return json.loads(metrics_path.read_text()), wall
 
 
@@ -331,7 +334,7 @@ def evaluate_one(r: RunRecord, a: argparse.Namespace, test_data: Path, out: Path
     who = f"'{r.config}' seed {r.seed} ({ckpt.name}) on the held-out test split"
     r.metrics, r.eval_wall_s = _evaluate(ckpt, digest, r.eval_dir, ["--overlays", "2"], f"evaluate {who}", a,
                                          test_data, out / "logs" / f"eval_{r.config}_seed{r.seed}.log")
-    r.metrics_network, _ = _evaluate(ckpt, digest, r.eval_dir / NETWORK_ONLY, ["--overlays", "0", "--icp-iters", "0"],
+    r.metrics_network, r.eval_network_wall_s = _evaluate(ckpt, digest, r.eval_dir / NETWORK_ONLY, ["--overlays", "0", "--icp-iters", "0"],
                                      f"evaluate {who}, network only (--icp-iters 0)", a, test_data,
                                      out / "logs" / f"eval_{r.config}_seed{r.seed}_{NETWORK_ONLY}.log")
     r.checkpoint, r.checkpoint_sha256 = ckpt, digest
@@ -403,6 +406,16 @@ def time_one(r: RunRecord, a: argparse.Namespace, out: Path) -> None:
 _STEP_LINE = re.compile(r"a step ([0-9.]+) s")
 
 
+def keepable_inference(costs: dict | None) -> bool:
+    """Whether ``costs`` (OUT/costs or ``--results-from``) holds inference figures of a trained checkpoint
+    (``mpf6d bench --checkpoint``), which a ``--retime`` without that checkpoint keeps; figures of random
+    weights (``--config``, an early ``--retime``) are not a trained model's and are not kept."""
+    if costs is None or not costs.get("inference"):
+        return False
+    commands = costs.get("inference_commands") or []
+    return bool(commands) and all("--checkpoint" in c for c in commands)
+
+
 def measure_costs(config: str, a: argparse.Namespace, train_data: Path, out: Path,
                   checkpoint: Path | None, earlier: dict | None = None) -> dict:
     """``--retime``: what one config costs on idle cores, into OUT/costs/<config>.json; returns it.
@@ -423,10 +436,11 @@ def measure_costs(config: str, a: argparse.Namespace, train_data: Path, out: Pat
     if checkpoint is not None:
         inference, shown = bench_checkpoint(checkpoint, f"'{config}'", a, out / "logs" / f"costs_{config}.log")
         measured_inference = None  # now, with the rest
-    elif earlier is not None and earlier.get("inference"):
+    elif keepable_inference(earlier):
         inference, shown = earlier["inference"], earlier.get("inference_commands", [])
         measured_inference = earlier.get("inference_measured") or earlier.get("measured")
-        kept = {"inference_source": earlier.get("source") or "OUT/costs (an earlier --retime)"}
+        kept = {"inference_source": (earlier.get("inference_source") or earlier.get("source")
+                                     or "OUT/costs (an earlier --retime)")}
         print(f"   no checkpoint of '{config}' in this sitting: its inference figures of {measured_inference} kept",
               flush=True)
     else:
@@ -455,7 +469,8 @@ def measure_costs(config: str, a: argparse.Namespace, train_data: Path, out: Pat
         raise StepFailed(f"no step time in {train_log} (`mpf6d train` prints 'a step X s' at the end)")
     now = datetime.now(timezone.utc).isoformat(timespec="seconds")
     costs = {"inference": inference, "inference_commands": shown,
-             "inference_measured": (measured_inference or now) if inference is not None else None, **kept,
+             "inference_measured": (measured_inference if kept else now) if inference is not None else None,
+             **kept,
              "train_step": {"steps": TRAIN_TIMING_STEPS, "step_time_s": float(found[-1]), "load_average": load,
                             "command": _shown(cmd)},
              "measured": now}
@@ -487,7 +502,7 @@ def load_earlier(paths: list[Path], a: argparse.Namespace, sizes: dict) -> tuple
     """``--results-from``: ({(config, seed): run dict}, {config: costs}) of earlier sittings' results.json.
 
     Refused (StepFailed, saying what differs) unless each file's budget and data are this sitting's: the same
-    seeds and scene (so, by seed, the same frames), the same frames and instances in every split, the same
+    master seeds and scene (so, by seed, the same frames), the same frames and instances in every split, the same
     steps, evaluated checkpoint and overrides. A later file's run replaces an earlier one's."""
     now = _this_sitting(a, sizes)
     runs: dict[tuple[str, int], dict] = {}
@@ -517,6 +532,7 @@ def import_run(r: RunRecord, run: dict) -> None:
     """Fill a record from an earlier sitting's results.json run (its checkpoint is not looked at)."""
     r.status, r.source = "evaluated", run["source"]
     r.train_wall_s, r.train_s, r.eval_wall_s = run.get("train_wall_s"), run.get("train_s"), run.get("eval_wall_s")
+    r.eval_network_wall_s = run.get("eval_network_wall_s")
     r.checkpoint = Path(run["checkpoint"]) if run.get("checkpoint") else None
     r.metrics, r.metrics_network, r.inference = run["metrics"], run.get("metrics_network"), run.get("inference")
     r.validation, r.notes = list(run.get("validation") or []), list(run.get("notes") or [])
@@ -708,7 +724,8 @@ def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], siz
     if min(wanted.values()) < 3:
         few = ", ".join(f"`{c}` {n}" for c, n in wanted.items() if n < 3)
         notes.append(f"**Fewer seeds than the paper's three: {few}.**" +
-                     (" With one seed there is no std (and `small`'s best-of column equals its mean column)."
+                     (" With one seed there is no std" + (" and `small`'s best-of column equals its mean column"
+                                                          if wanted.get("small") == 1 else "") + "."
                       if min(wanted.values()) == 1 else ""))
     short = {c: n for c, n in seeds_done.items() if n < wanted[c]}
     if short:
@@ -755,6 +772,9 @@ def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], siz
     add_rows.append("| training time per run, validations excluded (min) | "
                     + " | ".join(walls(c, "train_s") for c in configs) + " |")
     add_rows.append("| eval wall time per run (min) | " + " | ".join(walls(c, "eval_wall_s") for c in configs) + " |")
+    if any(r.eval_network_wall_s is not None for r in records):
+        add_rows.append("| eval wall time per run, network only (min) | "
+                        + " | ".join(walls(c, "eval_network_wall_s") for c in configs) + " |")
 
     def infer(c: str, k: int) -> str:
         v = [r.inference[str(k)]["total_ms_median"] for r in records
@@ -804,8 +824,14 @@ def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], siz
         "\n".join(add_rows),
         "",
         *(["The network's own poses (`mpf6d eval ... --icp-iters 0`: no depth refinement, as the paper scores "
-           "MPF6D; the same checkpoints, frames and protocol; a run imported without it says n/a):", "", net_table, ""]
-          if net_table else []),
+           "MPF6D; the same checkpoints, frames and protocol; a run imported without it says n/a)."
+           + (f" Best of N: seed {agg_net['configs']['small']['best_seed']}."
+              if has_small and agg_net["configs"]["small"]["best_seed"] is not None else "")
+           + (" Fewer runs scored so than above (cells average those): " + ", ".join(
+               f"`{c}` {len(agg_net['configs'][c]['seeds'])}/{len(agg['configs'][c]['seeds'])}" for c in configs
+               if len(agg_net["configs"][c]["seeds"]) < len(agg["configs"][c]["seeds"])) + "."
+              if any(len(agg_net["configs"][c]["seeds"]) < len(agg["configs"][c]["seeds"]) for c in configs) else ""),
+           "", net_table, ""] if net_table else []),
         *(["Validation on the way (the training seed's held-out frames, `metrics.csv` of each run; "
             "`validation.png` draws every validation):", "", vt, ""] if (vt := validation_table(records, configs))
           else []),
@@ -833,16 +859,23 @@ def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], siz
                     f"cores (load average at the start {min(c_loads):.2f}–{max(c_loads):.2f}): "
                     f"{TRAIN_TIMING_STEPS} training steps of `mpf6d train --config CONFIG` on the same frames, and "
                     f"`mpf6d bench --checkpoint CKPT --frames {BENCH_FRAMES} --objects K --json` of each config "
-                    f"whose evaluated checkpoint is in this sitting (n/a: trained in an earlier one).")
+                    f"whose evaluated checkpoint is in this sitting (n/a: trained in an earlier one"
+                    + (", except where that config's last figures were kept: "
+                       + "; ".join(f"`{c}` of {g.get('inference_measured') or 'an undated sitting'} "
+                                   f"({g['inference_source']})" for c, g in costs.items() if g.get("inference_source"))
+                       if any(g.get("inference_source") for g in costs.values()) else "") + ").")
     body.append(f"- Command: `{command}`")
-    imported = sorted({r.source for r in records if r.source} | {g["source"] for g in costs.values() if "source" in g})
+    imported = sorted({r.source for r in records if r.source} | {g["source"] for g in costs.values() if "source" in g}
+                      | {g["inference_source"] for g in costs.values()
+                         if str(g.get("inference_source", "")).endswith(".json")})
     if imported:
         body.append("- From earlier sittings (`--results-from`, same budget and data): "
                     + "; ".join(f"`{src}`: " + ", ".join(f"`{r.config}` seed {r.seed}" for r in records
                                                          if r.source == src)
                                 + (" (costs of " + ", ".join(f"`{c}`" for c, g in costs.items()
-                                                             if g.get("source") == src) + ")"
-                                   if any(g.get("source") == src for g in costs.values()) else "")
+                                                             if src in (g.get("source"), g.get("inference_source")))
+                                   + ")" if any(src in (g.get("source"), g.get("inference_source"))
+                                                for g in costs.values()) else "")
                                 for src in imported))
     failed = [r for r in records if r.status.startswith("failed")]
     if failed:
@@ -991,7 +1024,7 @@ def main(argv: list[str] | None = None) -> int:
                              and r.source is None and r.checkpoint is not None and r.checkpoint.is_file()), None)
                 # the figures to keep where this sitting lacks the checkpoint: OUT's last --retime first
                 before = next((g for g in (_read_json(out / "costs" / f"{c}.json"), earlier_costs.get(c))
-                               if g is not None and g.get("inference")), None)
+                               if keepable_inference(g)), None)
                 costs[c] = measure_costs(c, a, train_data, out, here, before)
             except (StepFailed, Mpf6dError) as e:
                 print(f"linemod_synth: {e}", file=sys.stderr)
@@ -1022,7 +1055,8 @@ def main(argv: list[str] | None = None) -> int:
         "aggregate_network": aggregate(records, a.configs, "metrics_network"),
         "runs": [{"config": r.config, "seed": r.seed, "status": r.status, "run_dir": str(r.run_dir),
                   "checkpoint": str(r.checkpoint) if r.checkpoint else None, "train_wall_s": r.train_wall_s,
-                  "train_s": r.train_s, "eval_wall_s": r.eval_wall_s, "notes": r.notes, "inference": r.inference,
+                  "train_s": r.train_s, "eval_wall_s": r.eval_wall_s,
+                  "eval_network_wall_s": r.eval_network_wall_s, "notes": r.notes, "inference": r.inference,
                   "source": r.source, "validation": r.validation,
                   "metrics": _kept_metrics(r.metrics), "metrics_network": _kept_metrics(r.metrics_network)}
                  for r in records],

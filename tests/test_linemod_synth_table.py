@@ -156,13 +156,19 @@ def test_measure_costs_times_the_config_and_its_training_step(bench, tmp_path, m
     costs = bench.measure_costs("small", _namespace(["small"]), tmp_path / "data", tmp_path, None)
     assert costs["inference"] is None and len(shown) == 1 and "train" in shown[0]
     shown.clear()  # ... whose inference was timed before (an earlier --retime): those figures are kept, dated
-    earlier = {"inference": {"1": {"total_ms_median": 77}}, "inference_commands": ["mpf6d bench ..."],
+    earlier = {"inference": {"1": {"total_ms_median": 77}}, "inference_commands": ["mpf6d bench --checkpoint x.pt"],
                "measured": "2026-12-18T14:00:00+00:00", "source": "docs/results/x.json"}
     costs = bench.measure_costs("small", _namespace(["small"]), tmp_path / "data", tmp_path, None, earlier)
     assert costs["inference"] == earlier["inference"] and len(shown) == 1 and "train" in shown[0]
     assert costs["inference_measured"] == "2026-12-18T14:00:00+00:00" != costs["measured"]
     assert costs["inference_source"] == "docs/results/x.json"
     assert costs["train_step"]["step_time_s"] == pytest.approx(0.812)
+    # kept again from OUT/costs: the first source stays; random-weight figures (--config) are not kept
+    again = bench.measure_costs("small", _namespace(["small"]), tmp_path / "data", tmp_path, None, costs)
+    assert again["inference_source"] == "docs/results/x.json" and again["inference_measured"] == costs["inference_measured"]
+    random_weights = earlier | {"inference_commands": ["mpf6d bench --config small --objects 1"]}
+    assert bench.measure_costs("small", _namespace(["small"]), tmp_path / "data", tmp_path, None,
+                               random_weights)["inference"] is None
 
     monkeypatch.setattr(bench, "_run", lambda cmd, what, log, quiet: (log.open("a").write(
         '{"total_ms_median": 1, "total_ms_p90": 1, "load_average": [0, 0, 0]}\n' if "bench" in cmd else "stopped\n"),
@@ -180,6 +186,22 @@ def _results_json(bench, path: Path, a: argparse.Namespace, sizes: dict, runs: l
                       "metrics_network": r.metrics_network} for r in runs]}
     path.write_text(bench.json.dumps(doc))
     return path
+
+
+def test_a_results_json_without_the_network_only_scores_still_imports(bench, tmp_path):
+    """The committed results.json with the keys added since (metrics_network, eval_network_wall_s, seeds_of)
+    taken out, as files written before them are: it imports, its runs reading None there."""
+    doc = bench._read_json(REPO / "docs" / "results" / "linemod_synth_cpu_6000steps.json")
+    doc["budget"].pop("seeds_of", None)
+    doc["runs"] = [{k: v for k, v in run.items() if k not in ("metrics_network", "eval_network_wall_s")}
+                   for run in doc["runs"]]
+    path = tmp_path / "old.json"
+    path.write_text(bench.json.dumps(doc))
+    sizes = {k: (doc["data"][k]["frames"], doc["data"][k]["instances"]) for k in ("train", "val", "test")}
+    runs, _ = bench.load_earlier([path], _namespace(["small"]), sizes)
+    r = bench.RunRecord("small", 0, Path("/x"), Path("/e"))
+    bench.import_run(r, runs[("small", 0)])
+    assert r.metrics["class_mean"][bench.ACC_KEY] > 0.3 and r.metrics_network is None and r.eval_network_wall_s is None
 
 
 def test_earlier_sittings_join_the_table_only_with_the_same_budget_and_data(bench, tmp_path):
@@ -283,7 +305,10 @@ def test_seeds_of_asks_more_seeds_of_one_config_and_the_table_counts_them(bench,
     assert res["aggregate_network"]["configs"]["small"]["average"]["mean"] == pytest.approx(0.25)
     assert res["aggregate_network"]["configs"]["densefusion"]["average"]["mean"] is None
     table = (tmp_path / "out" / "table.md").read_text()
-    assert "`small` 1/3" in table and "`densefusion` 0/1" not in table and "`densefusion` 1" in table
+    missing = next(line for line in table.splitlines() if "**Missing runs**" in line)
+    assert "`small` 1/3" in missing and "densefusion" not in missing and "`densefusion` 1" in table
+    assert "Fewer runs scored so than above (cells average those): `densefusion` 0/1." in table
+    assert "best-of column equals" not in table  # small has three seeds here
     assert "Training seeds (`train.seed`): 0 (`small`: 0–2)" in table
     with pytest.raises(SystemExit):
         bench.parse_args(argv + ["--seeds-of", "ablation1_no_pyramid_resnet=3"])
@@ -319,6 +344,10 @@ def test_each_checkpoint_is_evaluated_twice_and_the_network_only_table_shows_its
     assert r.metrics["class_mean"][bench.ACC_KEY] == 0.6 and r.metrics_network["class_mean"][bench.ACC_KEY] == 0.3
     bench.evaluate_one(r, a, tmp_path / "test", tmp_path)
     assert len(shown) == 2  # both skipped: same checkpoint bytes
+    marker = ev / bench.NETWORK_ONLY / bench.EVAL_MARKER  # a marker of other scoring arguments does not stand
+    marker.write_text(bench.json.dumps(bench._read_json(marker) | {"scoring": []}))
+    bench.evaluate_one(r, a, tmp_path / "test", tmp_path)
+    assert len(shown) == 3 and "--icp-iters" in shown[2]
     other = _record(bench, "densefusion", 0, 0.5, 0.5, None)  # e.g. imported from a file without it
     sizes = {"train": (1500, 6715), "val": (60, 269), "test": (200, 902)}
     text = bench.render_table(a, bench.aggregate([r, other], a.configs), [r, other], sizes, "CMD")
