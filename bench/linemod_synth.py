@@ -268,6 +268,7 @@ def train_one(r: RunRecord, a: argparse.Namespace, train_data: Path, out: Path) 
             print(f"\n== {r.config} seed {r.seed}: trained ({a.steps} steps), skipped")
             r.train_wall_s = done.get("wall_s")
             r.train_s = done.get("train_s") or at_s
+            r.notes += [n for n in done.get("notes", []) if n not in r.notes]  # e.g. an interrupted part
             r.status = "trained"
             return
         if done["steps"] > a.steps:
@@ -295,6 +296,7 @@ def train_one(r: RunRecord, a: argparse.Namespace, train_data: Path, out: Path) 
     _write_json(marker, {"config": r.config, "seed": r.seed, "steps": a.steps, "epochs": epochs,
                          "train_frames": a.train_frames, "extra_set": list(a.extra_set),
                          "overrides": overrides, "command": _shown(cmd), "wall_s": r.train_wall_s, "train_s": r.train_s,
+                         "notes": list(r.notes),
                          "finished": datetime.now(timezone.utc).isoformat(timespec="seconds")})
     r.status = "trained"
 
@@ -954,6 +956,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--results-from", nargs="+", type=Path, default=[], metavar="RESULTS_JSON",
                    help="earlier sittings' results.json (e.g. docs/results/...): their evaluated runs and costs "
                         "join the table when budget and data match (refused otherwise), and are not trained again")
+    p.add_argument("--retrain", nargs="+", default=[], metavar="CONFIG",
+                   help="train these configs in OUT although --results-from has them (e.g. to score a run whose "
+                        "checkpoint went with its sitting in a way the file lacks); the new run replaces the import")
     p.add_argument("--no-train", action="store_true", help="start or continue no training: the table of what is "
                    "trained (in OUT, or --results-from), the rest reported missing; with --retime, costs of all")
     p.add_argument("--quiet", action="store_true", help="train/eval output to the logs only")
@@ -969,6 +974,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
             p.error(f"--seeds-of {item!r}: CONFIG=N with CONFIG one of --configs and N >= 1")
         seeds[config] = int(n)
     a.seeds_of = seeds
+    if unknown := [c for c in a.retrain if c not in a.configs]:
+        p.error(f"--retrain {' '.join(unknown)}: not in --configs")
     if a.copy_best_small is not None and "small" not in a.configs:
         p.error("--copy-best-small needs 'small' in --configs")
     if not (a.models / "models_info.json").is_file():
@@ -998,8 +1005,8 @@ def main(argv: list[str] | None = None) -> int:
                for c in a.configs for s in range(seeds_of(a, c))]
     for r in records:
         # a run begun or evaluated in OUT is this sitting's; otherwise an earlier sitting's stands for it
-        if (r.config, r.seed) in earlier and not ((r.eval_dir / EVAL_MARKER).is_file()
-                                                  or (r.run_dir / "last.pt").is_file()):
+        if ((r.config, r.seed) in earlier and r.config not in a.retrain
+                and not ((r.eval_dir / EVAL_MARKER).is_file() or (r.run_dir / "last.pt").is_file())):
             import_run(r, earlier[(r.config, r.seed)])
             continue
         if a.no_train and (_read_json(r.run_dir / TRAIN_MARKER) or {}).get("steps") != a.steps:

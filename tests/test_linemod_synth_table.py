@@ -312,6 +312,13 @@ def test_seeds_of_asks_more_seeds_of_one_config_and_the_table_counts_them(bench,
     assert "Training seeds (`train.seed`): 0 (`small`: 0–2)" in table
     with pytest.raises(SystemExit):
         bench.parse_args(argv + ["--seeds-of", "ablation1_no_pyramid_resnet=3"])
+    # --retrain: the imported run does not stand for it (here, with --no-train, it is then missing)
+    assert bench.main(argv + ["--retrain", "small"]) == 0
+    res = bench._read_json(tmp_path / "out" / "results.json")
+    assert {r["config"]: r["status"] for r in res["runs"]} == {"small": "not run (--no-train)",
+                                                                "densefusion": "evaluated"}
+    with pytest.raises(SystemExit):
+        bench.parse_args(argv + ["--retrain", "ablation1_no_pyramid_resnet"])
 
 
 def test_each_checkpoint_is_evaluated_twice_and_the_network_only_table_shows_its_own_cells(bench, tmp_path,
