@@ -246,6 +246,25 @@ def test_wait_for_idle_returns_at_once_on_idle_cores_and_gives_up_on_a_busy_mach
     assert bench.wait_for_idle(0.5, 0.0) == 2.0  # no time to wait: the load it saw
 
 
+_SIZES = {"train": (1500, 6715), "val": (60, 269), "test": (200, 902)}
+
+
+def _table_only_sitting(bench, tmp_path: Path, monkeypatch, earlier: Path, configs: list[str]) -> list[str]:
+    """argv of a `--no-train` sitting over ``earlier`` in tmp_path/out: no data rendered, the split sizes
+    :data:`_SIZES`, and any `mpf6d` subcommand a failure."""
+    models = tmp_path / "models"
+    models.mkdir()
+    (models / "models_info.json").write_text("{}")
+    monkeypatch.setattr(bench, "render_data", lambda a, out: (out / "data" / "train", out / "data" / "test"))
+    monkeypatch.setattr(bench, "split_sizes", lambda path, split: _SIZES["train" if path.name == "train" and
+                                                                         split == "train" else
+                                                                         "val" if path.name == "train" else "test"])
+    monkeypatch.setattr(bench, "_run", lambda *args, **kw: pytest.fail("--no-train ran a subcommand"))
+    return ["--out", str(tmp_path / "out"), "--models", str(models), "--train-frames", "1500", "--val-frames", "60",
+            "--test-frames", "200", "--steps", "6000", "--seeds", "1", "--configs", *configs,
+            "--set", "train.cache_frames=true", "--results-from", str(earlier), "--no-train"]
+
+
 def test_a_table_only_sitting_imports_earlier_runs_and_trains_nothing(bench, tmp_path, monkeypatch):
     """`--no-train --results-from`: the earlier `small` joins the table and results.json with its source; the
     config trained nowhere is reported missing, and no `mpf6d` subcommand runs."""
@@ -253,18 +272,8 @@ def test_a_table_only_sitting_imports_earlier_runs_and_trains_nothing(bench, tmp
     a = _namespace(["small", "densefusion"])
     earlier = _results_json(bench, tmp_path / "small.json", a, sizes, [_record(bench, "small", 0, 0.40, 0.80, 100.0)],
                             {})
-    models = tmp_path / "models"
-    models.mkdir()
-    (models / "models_info.json").write_text("{}")
-    monkeypatch.setattr(bench, "render_data", lambda a, out: (out / "data" / "train", out / "data" / "test"))
-    monkeypatch.setattr(bench, "split_sizes", lambda path, split: sizes["train" if path.name == "train" and
-                                                                        split == "train" else
-                                                                        "val" if path.name == "train" else "test"])
-    monkeypatch.setattr(bench, "_run", lambda *args, **kw: pytest.fail("--no-train ran a subcommand"))
     out = tmp_path / "out"
-    rc = bench.main(["--out", str(out), "--models", str(models), "--train-frames", "1500", "--val-frames", "60",
-                     "--test-frames", "200", "--steps", "6000", "--seeds", "1", "--configs", "small", "densefusion",
-                     "--set", "train.cache_frames=true", "--results-from", str(earlier), "--no-train"])
+    rc = bench.main(_table_only_sitting(bench, tmp_path, monkeypatch, earlier, ["small", "densefusion"]))
     assert rc == 0
     res = bench._read_json(out / "results.json")
     runs = {r["config"]: r for r in res["runs"]}
@@ -284,17 +293,7 @@ def test_seeds_of_asks_more_seeds_of_one_config_and_the_table_counts_them(bench,
     earlier = _results_json(bench, tmp_path / "e.json", a, sizes, [small,
                                                                    _record(bench, "densefusion", 0, 0.2, 0.2, 90.0)],
                             {})
-    models = tmp_path / "models"
-    models.mkdir()
-    (models / "models_info.json").write_text("{}")
-    monkeypatch.setattr(bench, "render_data", lambda a, out: (out / "data" / "train", out / "data" / "test"))
-    monkeypatch.setattr(bench, "split_sizes", lambda path, split: sizes["train" if path.name == "train" and
-                                                                        split == "train" else
-                                                                        "val" if path.name == "train" else "test"])
-    monkeypatch.setattr(bench, "_run", lambda *args, **kw: pytest.fail("--no-train ran a subcommand"))
-    argv = ["--out", str(tmp_path / "out"), "--models", str(models), "--train-frames", "1500", "--val-frames", "60",
-            "--test-frames", "200", "--steps", "6000", "--seeds", "1", "--configs", "small", "densefusion",
-            "--set", "train.cache_frames=true", "--results-from", str(earlier), "--no-train"]
+    argv = _table_only_sitting(bench, tmp_path, monkeypatch, earlier, ["small", "densefusion"])
     assert bench.main(argv + ["--seeds-of", "small=3"]) == 0
     res = bench._read_json(tmp_path / "out" / "results.json")
     assert sorted((r["config"], r["seed"], r["status"]) for r in res["runs"]) == [
