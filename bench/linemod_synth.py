@@ -683,10 +683,11 @@ def accuracy_table(agg: dict, configs: list[str]) -> str:
     seeds), and `small`'s best-of-N beside its own."""
     objs = agg["objects"]
     n_small = len(agg["configs"].get("small", {}).get("seeds", []))
+    best_col = n_small > 0  # no best-of column without a run of `small` to pick
     cols = []
     for c in configs:
         cols.append(COLUMN_NAMES.get(c, f"`{c}`"))
-        if c == "small":
+        if c == "small" and best_col:
             cols.append(f"`small`, best of {n_small}")
     lines = ["| Objects | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
 
@@ -696,7 +697,7 @@ def accuracy_table(agg: dict, configs: list[str]) -> str:
             g = agg["configs"][c]
             vals = g["average"]["values"] if key is None else g["objects"].get(key, {}).get("values", [])
             cells.append(_cell(vals))
-            if c == "small":
+            if c == "small" and best_col:
                 b = g["best"]
                 cells.append(_pct(None if b is None else b["average" if key is None else key]))
         return f"| {label} | " + " | ".join(cells) + " |"
