@@ -360,3 +360,29 @@ def test_each_checkpoint_is_evaluated_twice_and_the_network_only_table_shows_its
     main_table, net_table = text.split("--icp-iters 0")[0], text.split("--icp-iters 0")[1]
     assert _rows(main_table)["**Average**"] == ["60.0", "60.0", "50.0"]
     assert _rows(net_table)["**Average**"] == ["30.0", "30.0", "n/a"]
+
+
+def test_an_interrupted_runs_note_outlives_the_sitting_that_resumed_it(bench, tmp_path, monkeypatch):
+    """A run resumed from last.pt without a marker is noted (its wall time misses the interrupted part); the
+    note is kept in bench_train.json, so the next sitting, which skips the run, still reports it."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "last.pt").write_bytes(b"x")
+    steps = {"at": 3000}
+    monkeypatch.setattr(bench, "_progress", lambda path: (steps["at"], 1800.0 + steps["at"] / 10))
+    shown = []
+
+    def fake_run(cmd, what, log, quiet):
+        shown.append(cmd)
+        steps["at"] = 6000
+        return 900.0
+
+    monkeypatch.setattr(bench, "_run", fake_run)
+    a = _namespace(["small"], quiet=True)
+    r = bench.RunRecord("small", 0, run, tmp_path / "e")
+    bench.train_one(r, a, tmp_path / "data", tmp_path)
+    assert "--resume" in shown[0] and r.train_wall_s == 900.0 and r.train_s == pytest.approx(2400.0)
+    assert any("interrupted part" in n for n in r.notes)
+    again = bench.RunRecord("small", 0, run, tmp_path / "e")  # the next sitting: trained, skipped
+    bench.train_one(again, a, tmp_path / "data", tmp_path)
+    assert len(shown) == 1 and again.status == "trained" and again.notes == r.notes
