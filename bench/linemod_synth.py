@@ -719,6 +719,9 @@ def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], siz
     agg_net = aggregate(records, configs, "metrics_network")
     net_table = (accuracy_table(agg_net, configs)
                  if any(agg_net["configs"][c]["average"]["values"] for c in configs) else None)
+    # configs with fewer network-only scores than scores (runs imported from a file without them)
+    net_short = [f"`{c}` {len(agg_net['configs'][c]['seeds'])}/{len(agg['configs'][c]['seeds'])}" for c in configs
+                 if len(agg_net["configs"][c]["seeds"]) < len(agg["configs"][c]["seeds"])]
 
     # honesty: seeds, budget, failures, and whether `small` is ahead
     notes = []
@@ -830,10 +833,8 @@ def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], siz
            "MPF6D; the same checkpoints, frames and protocol; a run imported without it says n/a)."
            + (f" Best of N: seed {agg_net['configs']['small']['best_seed']}."
               if has_small and agg_net["configs"]["small"]["best_seed"] is not None else "")
-           + (" Fewer runs scored so than above (cells average those): " + ", ".join(
-               f"`{c}` {len(agg_net['configs'][c]['seeds'])}/{len(agg['configs'][c]['seeds'])}" for c in configs
-               if len(agg_net["configs"][c]["seeds"]) < len(agg["configs"][c]["seeds"])) + "."
-              if any(len(agg_net["configs"][c]["seeds"]) < len(agg["configs"][c]["seeds"]) for c in configs) else ""),
+           + (" Fewer runs scored so than above (cells average those): " + ", ".join(net_short) + "."
+              if net_short else ""),
            "", net_table, ""] if net_table else []),
         *(["Validation on the way (the training seed's held-out frames, `metrics.csv` of each run; "
             "`validation.png` draws every validation):", "", vt, ""] if (vt := validation_table(records, configs))
