@@ -301,21 +301,20 @@ def train_one(r: RunRecord, a: argparse.Namespace, train_data: Path, out: Path) 
     r.status = "trained"
 
 
-def _evaluate(ckpt: Path, digest: str, eval_dir: Path, extra: list[str], what: str, a: argparse.Namespace,
-              test_data: Path, log: Path) -> tuple[dict, float | None]:
-    """``mpf6d eval`` of ``ckpt`` on the held-out split into ``eval_dir`` (skipped when its marker names the
-    same checkpoint bytes and frames): (metrics.json, wall seconds)."""
+def _evaluate(ckpt: Path, digest: str, eval_dir: Path, scoring: list[str], overlays: int, what: str,
+              a: argparse.Namespace, test_data: Path, log: Path) -> tuple[dict, float | None]:
+    """``mpf6d eval`` of ``ckpt`` on the held-out split into ``eval_dir`` with the extra ``scoring`` arguments
+    (skipped when its marker names the same checkpoint bytes, frames and scoring arguments; ``overlays``
+    change no score): (metrics.json, wall seconds)."""
     marker = _read_json(eval_dir / EVAL_MARKER)
     metrics_path = eval_dir / "metrics.json"
-    # the arguments that change the scores (not --overlays): a marker of other ones does not stand for this
-    scoring = [x for i, x in enumerate(extra) if x != "--overlays" and (i == 0 or extra[i - 1] != "--overlays")]
     if (marker is not None and marker.get("sha256") == digest and marker.get("test_frames") == a.test_frames
             and marker.get("scoring", []) == scoring and metrics_path.is_file()):
         print(f"\n== {what}: evaluated, skipped")
         wall = marker.get("wall_s")
     else:
         cmd = _mpf6d("eval", "--checkpoint", str(ckpt), "--data", str(test_data), "--split", "test",
-                     "--protocol", "linemod", "--out", str(eval_dir), *extra)
+                     "--protocol", "linemod", "--out", str(eval_dir), "--overlays", str(overlays), *scoring)
         if a.device:
             cmd += ["--device", a.device]
         wall = _run(cmd, what, log, quiet=a.quiet)
@@ -334,11 +333,12 @@ def evaluate_one(r: RunRecord, a: argparse.Namespace, test_data: Path, out: Path
         ckpt = r.run_dir / "last.pt"
     digest = _sha256(ckpt)
     who = f"'{r.config}' seed {r.seed} ({ckpt.name}) on the held-out test split"
-    r.metrics, r.eval_wall_s = _evaluate(ckpt, digest, r.eval_dir, ["--overlays", "2"], f"evaluate {who}", a,
-                                         test_data, out / "logs" / f"eval_{r.config}_seed{r.seed}.log")
-    r.metrics_network, r.eval_network_wall_s = _evaluate(ckpt, digest, r.eval_dir / NETWORK_ONLY, ["--overlays", "0", "--icp-iters", "0"],
-                                     f"evaluate {who}, network only (--icp-iters 0)", a, test_data,
-                                     out / "logs" / f"eval_{r.config}_seed{r.seed}_{NETWORK_ONLY}.log")
+    logs = out / "logs"
+    r.metrics, r.eval_wall_s = _evaluate(ckpt, digest, r.eval_dir, [], 2, f"evaluate {who}", a, test_data,
+                                         logs / f"eval_{r.config}_seed{r.seed}.log")
+    r.metrics_network, r.eval_network_wall_s = _evaluate(
+        ckpt, digest, r.eval_dir / NETWORK_ONLY, ["--icp-iters", "0"], 0, f"evaluate {who}, network only", a,
+        test_data, logs / f"eval_{r.config}_seed{r.seed}_{NETWORK_ONLY}.log")
     r.checkpoint, r.checkpoint_sha256 = ckpt, digest
     r.status = "evaluated"
 
@@ -1051,7 +1051,8 @@ def main(argv: list[str] | None = None) -> int:
     _write_json(out / "results.json", {
         "command": command, "machine": _machine(a.device),
         "budget": {"steps": a.steps, "seeds": list(range(a.seeds)),
-                   "seeds_of": {c: list(range(seeds_of(a, c))) for c in a.configs}, "eval_checkpoint": a.eval_checkpoint,
+                   "seeds_of": {c: list(range(seeds_of(a, c))) for c in a.configs},
+                   "eval_checkpoint": a.eval_checkpoint,
                    "extra_overrides": a.extra_set, "device": a.device, "full": FULL.__dict__},
         "data": {"models": str(a.models), "synth": SYNTH_SCENE, "train_seed": a.data_seed, "test_seed": a.test_seed,
                  "train": {"path": str(train_data), "split": "train", "frames": sizes["train"][0],

@@ -165,7 +165,8 @@ def test_measure_costs_times_the_config_and_its_training_step(bench, tmp_path, m
     assert costs["train_step"]["step_time_s"] == pytest.approx(0.812)
     # kept again from OUT/costs: the first source stays; random-weight figures (--config) are not kept
     again = bench.measure_costs("small", _namespace(["small"]), tmp_path / "data", tmp_path, None, costs)
-    assert again["inference_source"] == "docs/results/x.json" and again["inference_measured"] == costs["inference_measured"]
+    assert again["inference_source"] == "docs/results/x.json"
+    assert again["inference_measured"] == costs["inference_measured"]
     random_weights = earlier | {"inference_commands": ["mpf6d bench --config small --objects 1"]}
     assert bench.measure_costs("small", _namespace(["small"]), tmp_path / "data", tmp_path, None,
                                random_weights)["inference"] is None
