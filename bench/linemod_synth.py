@@ -557,19 +557,19 @@ def read_validation(r: RunRecord) -> None:
 
 
 def validation_table(records: list[RunRecord], configs: list[str]) -> str:
-    """Markdown: per config (first seed) the :data:`VAL_ROWS` at up to :data:`VAL_COLUMNS` shared steps."""
-    firsts = [next((r for r in records if r.config == c and r.validation), None) for c in configs]
-    firsts = [r for r in firsts if r is not None]
-    if not firsts:
+    """Markdown: per run (every seed of every config, in ``configs`` order) the :data:`VAL_ROWS` at up to
+    :data:`VAL_COLUMNS` steps that all of them validated at."""
+    runs = [r for c in configs for r in sorted(records, key=lambda r: r.seed) if r.config == c and r.validation]
+    if not runs:
         return ""
-    shared = sorted(set.intersection(*({p["step"] for p in r.validation} for r in firsts)))
+    shared = sorted(set.intersection(*({p["step"] for p in r.validation} for r in runs)))
     if not shared:
         return ""
     idx = sorted({round(i * (len(shared) - 1) / max(1, VAL_COLUMNS - 1)) for i in range(VAL_COLUMNS)})
     steps = [shared[i] for i in idx]
     lines = ["| step | " + " | ".join(f"{s:,}" for s in steps) + " |", "|---|" + "---|" * len(steps)]
     for key, label in VAL_ROWS:
-        for r in firsts:
+        for r in runs:
             at = {p["step"]: p.get(key) for p in r.validation}
             cells = ["n/a" if at.get(s) is None else (f"{at[s]:.3f}" if key == "miou" else f"{at[s] * 100:.1f}")
                      for s in steps]

@@ -62,18 +62,19 @@ def test_the_table_has_known_cells_the_verdict_and_the_inference_rows(bench):
 
 
 def test_the_validation_table_reads_each_runs_metrics_at_shared_steps(bench, tmp_path):
-    """Two runs validated at steps 100..800 (one also at 900): the table shows the shared steps, evenly
-    spaced with the last always in, each run's figures at them, and the PNG is written."""
+    """Three runs validated at steps 100..800 (one also at 900): the table shows the shared steps, evenly
+    spaced with the last always in, every run's figures at them (each seed of `small`, the second one's
+    record given first), and the PNG is written."""
     records = []
-    for config, offset in (("small", 0.0), ("densefusion", 0.1)):
-        run = tmp_path / config
+    for config, seed, offset in (("small", 1, 0.2), ("small", 0, 0.0), ("densefusion", 0, 0.1)):
+        run = tmp_path / f"{config}{seed}"
         run.mkdir()
         rows = ["step,epoch,name,value,wall_time"]
         for i, step in enumerate(range(100, 1000 if config == "small" else 900, 100)):
             rows += [f"{step},{i},val/miou,{0.1 * i + offset},0", f"{step},{i},val/acc_pred_icp,{0.05 * i},0",
                      f"{step},{i},train/distance,1.0,0"]
         (run / "metrics.csv").write_text("\n".join(rows) + "\n")
-        r = bench.RunRecord(config, 0, run, tmp_path / "e")
+        r = bench.RunRecord(config, seed, run, tmp_path / "e")
         bench.read_validation(r)
         records.append(r)
     text = bench.validation_table(records, ["small", "densefusion"])
@@ -82,6 +83,10 @@ def test_the_validation_table_reads_each_runs_metrics_at_shared_steps(bench, tmp
     assert steps[0] == "100" and steps[-1] == "800" and len(steps) == bench.VAL_COLUMNS  # 900: small's only
     rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]] for line in lines[2:]}
     assert rows["validation mIoU, `densefusion` seed 0"][-1] == "0.800"  # 0.1 * 7 + 0.1
+    assert rows["validation mIoU, `small` seed 1"][-1] == "0.900"  # 0.1 * 7 + 0.2
+    labels = [line.split("|")[1].strip() for line in lines[2:]]
+    assert labels[:3] == ["validation mIoU, `small` seed 0", "validation mIoU, `small` seed 1",
+                          "validation mIoU, `densefusion` seed 0"]
     assert rows["validation, predicted masks + ICP (%), `small` seed 0"][-1] == "35.0"
     assert set(rows["validation, GT masks + ICP (%), `small` seed 0"]) == {"n/a"}  # never logged
     assert set(rows["validation, predicted masks, network only (%), `densefusion` seed 0"]) == {"n/a"}
