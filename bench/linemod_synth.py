@@ -559,7 +559,8 @@ def read_validation(r: RunRecord) -> None:
 def validation_table(records: list[RunRecord], configs: list[str]) -> str:
     """Markdown: per run (every seed of every config, in ``configs`` order) the :data:`VAL_ROWS` at up to
     :data:`VAL_COLUMNS` steps that all of them validated at."""
-    runs = [r for c in configs for r in sorted(records, key=lambda r: r.seed) if r.config == c and r.validation]
+    by_seed = sorted(records, key=lambda rec: rec.seed)
+    runs = [r for c in configs for r in by_seed if r.config == c and r.validation]
     if not runs:
         return ""
     shared = sorted(set.intersection(*({p["step"] for p in r.validation} for r in runs)))
