@@ -12,7 +12,7 @@ from mpf6d.errors import ConfigError
 from mpf6d.models import build_model
 from mpf6d.models.resnet import BasicBlock
 from mpf6d.training.curves import plot_learning_curve, validation_points
-from mpf6d.training.losses import segmentation_loss, soft_dice_loss
+from mpf6d.training.losses import instance_size_weights, segmentation_loss, soft_dice_loss
 from mpf6d.training.run_log import read_metrics
 from mpf6d.training.trainer import train
 from train_data import write_bop
@@ -46,6 +46,44 @@ def test_soft_dice_loss_counts_each_object_class_alike():
     # the cross-entropy of the miss is one pixel in 16, the Dice term a quarter: the small object counts
     ce = float(segmentation_loss(miss, label))
     assert float(segmentation_loss(miss, label, dice_weight=2.0)) == pytest.approx(ce + 2 * 0.25, abs=1e-5)
+
+
+def test_instance_size_weights_give_each_instance_the_same_total_at_power_one():
+    """Two instances of 1 and 4 pixels in one image, one of 2 pixels in another: at p = 1 each instance's
+    pixels sum to the same weight, the object pixels' total stays their count (7), background keeps its
+    weight; at p = 0 every pixel weighs 1 (the plain cross-entropy)."""
+    label = torch.zeros(2, 4, 4, dtype=torch.long)
+    label[0, 0, 0] = 1  # 1 px
+    label[0, 2:, 2:] = 2  # 4 px
+    label[1, 0, :2] = 1  # 2 px: the same class in another image is another instance
+    w = instance_size_weights(label, 1.0, background_weight=0.1)
+    totals = [float(w[0][label[0] == 1].sum()), float(w[0][label[0] == 2].sum()), float(w[1][label[1] == 1].sum())]
+    assert totals == pytest.approx([7 / 3] * 3)
+    assert float(w[label > 0].sum()) == pytest.approx(7.0)
+    assert torch.all(w[label == 0] == 0.1)
+    half = instance_size_weights(label, 0.5)
+    assert float(half[0, 0, 0]) / float(half[0, 2, 2]) == pytest.approx(2.0)  # (1 / 4)^-0.5
+    assert torch.equal(instance_size_weights(label, 0.0), torch.ones(2, 4, 4))
+
+
+def test_instance_size_power_weighs_a_missed_small_instance_up():
+    """A 1-pixel instance labelled background and a 4-pixel one predicted right: the plain loss counts the
+    miss as one object pixel in five, p = 1 as half of the object weight; p = 0 is the existing loss."""
+    label = torch.zeros(1, 4, 4, dtype=torch.long)
+    label[0, 0, 0] = 1
+    label[0, 2:, 2:] = 2
+    logits = torch.nn.functional.one_hot(label, 3).permute(0, 3, 1, 2).float() * 30.0
+    logits[0, :, 0, 0] = torch.tensor([0.0, 0.0, 0.0])  # the small one: uniform, CE = log 3
+    for bw in (1.0, 0.1):
+        plain = float(segmentation_loss(logits, label, background_weight=bw))
+        assert float(segmentation_loss(logits, label, background_weight=bw, instance_size_power=0.0)) == plain
+        n_bg = 11
+        assert plain == pytest.approx(math.log(3) / (5 + bw * n_bg), rel=1e-4)
+        # p = 1: the 1-px instance weighs 2.5 (half of the 5 object pixels' total)
+        weighted = float(segmentation_loss(logits, label, background_weight=bw, instance_size_power=1.0))
+        assert weighted == pytest.approx(2.5 * math.log(3) / (5 + bw * n_bg), rel=1e-4)
+    dice = float(segmentation_loss(logits, label, dice_weight=1.0, instance_size_power=1.0))
+    assert dice == pytest.approx(2.5 * math.log(3) / 16 + float(soft_dice_loss(logits, label)), rel=1e-4)
 
 
 def test_zero_init_residual_makes_every_block_an_identity_branch():
@@ -178,7 +216,7 @@ def test_step_validations_both_mask_sources_segmentation_only_and_time_budget(tm
     # segmentation only (pose_max_instances=0), validation every 2 steps, 3 steps per epoch
     cfg = load_config("small", FAST + ["train.epochs=2", "train.val_every_steps=2", "train.pose_max_instances=0",
                                        "train.val_holdout=0.25", "train.seg_background_weight=0.2",
-                                       "train.seg_dice_weight=1"])
+                                       "train.seg_dice_weight=1", "train.seg_instance_size_power=0.5"])
     res = train(cfg, data, tmp_path / "run", val_split="heldout")
     rows = read_metrics(tmp_path / "run")
     names = {r["name"] for r in rows}
@@ -204,6 +242,8 @@ def test_step_validations_both_mask_sources_segmentation_only_and_time_budget(tm
     assert res.step == 2 and [h["step"] for h in res.history] == [2.0]
     with pytest.raises(ConfigError, match="seg_dice_weight must be ≥ 0"):
         train(load_config("small", FAST + ["train.seg_dice_weight=-1"]), data, tmp_path / "bad")
+    with pytest.raises(ConfigError, match="seg_instance_size_power must be in"):
+        train(load_config("small", FAST + ["train.seg_instance_size_power=2"]), data, tmp_path / "bad")
 
 
 def test_unknown_schedule_is_an_error(tmp_path):

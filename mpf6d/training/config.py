@@ -120,6 +120,12 @@ class TrainConfig:
     """Weight of a soft Dice term added to the segmentation cross-entropy (nnU-Net's CE + Dice;
     ``mpf6d.training.losses.soft_dice_loss``): the mean over object classes of 1 − Dice, so each object
     class counts alike however few pixels it covers. 0: cross-entropy alone (the paper)."""
+    seg_instance_size_power: float = 0.0
+    """Weighs each object pixel of the segmentation's cross-entropy by n^-p, n its instance's pixels in
+    the image (``mpf6d.training.losses.instance_size_weights``; the object pixels' total weight kept):
+    p = 1 gives a 200-pixel, heavily occluded instance the weight of a 20,000-pixel one, where the
+    plain cross-entropy (p = 0, the paper) gives it 1 %. Aimed at the small and occluded instances
+    that the argmax misses (``bench/seg_recall.py``)."""
     pose_loss_weight: float = 1.0
     pose_max_instances: int | None = None
     """At most this many instances of each batch (the first ones, per chunk) go through the pose branch

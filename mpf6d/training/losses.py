@@ -268,12 +268,18 @@ def refiner_loss(refined: list[tuple[Tensor, Tensor]], valid: Tensor, R: Tensor,
 
 
 def segmentation_loss(seg_logits: Tensor, label: Tensor, full_resolution: bool = True,
-                      background_weight: float = 1.0, dice_weight: float = 0.0) -> Tensor:
+                      background_weight: float = 1.0, dice_weight: float = 0.0,
+                      instance_size_power: float = 0.0) -> Tensor:
     """Pixel-wise cross-entropy of logits ``(B, C+1, h, w)`` against labels ``(B, H, W)`` (int64, 0 =
     background). When the sizes differ: ``full_resolution`` resizes the logits bilinearly to the labels
     (DeepLab's training), else the labels are resized (nearest, cell centres) to the logits' grid.
     ``background_weight`` weighs class 0 (objects weigh 1); the mean is the weighted mean (PyTorch's).
-    ``dice_weight`` > 0 adds that multiple of :func:`soft_dice_loss` on the same logits and labels."""
+    ``dice_weight`` > 0 adds that multiple of :func:`soft_dice_loss` on the same logits and labels.
+    ``instance_size_power`` p > 0 weighs each object pixel by :func:`instance_size_weights` (an
+    instance of n pixels by n^-p, rescaled so the object pixels' weights still sum to their count)."""
+    if instance_size_power:
+        return _size_weighted_segmentation_loss(seg_logits, label, full_resolution, background_weight, dice_weight,
+                                                instance_size_power)
     weight = None
     if background_weight != 1.0:
         weight = torch.ones(seg_logits.shape[1], device=seg_logits.device, dtype=seg_logits.dtype)
@@ -288,6 +294,45 @@ def segmentation_loss(seg_logits: Tensor, label: Tensor, full_resolution: bool =
         return F.cross_entropy(logits, label, weight=weight)
     logp = F.log_softmax(logits.float(), 1)  # one softmax for both terms
     return F.nll_loss(logp, label, weight=weight) + dice_weight * soft_dice_loss(logp, label, log_probs=True)
+
+
+def instance_size_weights(label: Tensor, power: float, background_weight: float = 1.0) -> Tensor:
+    """Per-pixel weights ``(B, H, W)`` float32 of labels ``(B, H, W)`` (int64, 0 = background) that weigh
+    an instance by its count more than by its pixels.
+
+    An instance is a (image, class) pair (one instance of each object per image, as in LineMOD and the
+    generator's frames). Each of its n pixels weighs n^-p, and all object pixels are rescaled by one
+    factor so that their weights still sum to their number: p = 0 is the plain cross-entropy, p = 1
+    gives each instance the same total weight however few pixels it shows (a heavily occluded or far
+    object counts as much as a near one), p = 0.5 is between. Background pixels weigh
+    ``background_weight``."""
+    B, C1 = label.shape[0], int(label.max()) + 1 if label.numel() else 1
+    key = label + C1 * torch.arange(B, device=label.device).view(B, *([1] * (label.dim() - 1)))
+    counts = torch.bincount(key.reshape(-1), minlength=B * C1).float()
+    obj = label > 0
+    w = counts[key].pow(-power) * obj  # n^-p on the object pixels, 0 elsewhere
+    n_obj = obj.sum()
+    if n_obj > 0:
+        w = w * (n_obj / w.sum())
+    return torch.where(obj, w, torch.full_like(w, background_weight))
+
+
+def _size_weighted_segmentation_loss(seg_logits: Tensor, label: Tensor, full_resolution: bool,
+                                     background_weight: float, dice_weight: float, power: float) -> Tensor:
+    """:func:`segmentation_loss` with :func:`instance_size_weights`: the weighted mean of the pixels'
+    cross-entropies (PyTorch's class-weighted mean when ``power`` is 0)."""
+    if full_resolution:
+        logits = upsample_logits(seg_logits, label.shape[-2:])
+    else:
+        from mpf6d.models.segmentation import resize_labels
+
+        logits, label = seg_logits, resize_labels(label, tuple(seg_logits.shape[-2:]))
+    logp = F.log_softmax(logits.float(), 1)
+    w = instance_size_weights(label, power, background_weight)
+    loss = (F.nll_loss(logp, label, reduction="none") * w).sum() / w.sum().clamp_min(1e-12)
+    if dice_weight > 0:
+        loss = loss + dice_weight * soft_dice_loss(logp, label, log_probs=True)
+    return loss
 
 
 def soft_dice_loss(logits: Tensor, label: Tensor, smooth: float = 1.0, log_probs: bool = False) -> Tensor:

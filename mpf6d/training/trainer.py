@@ -462,6 +462,9 @@ class Trainer:
                               f"segmentation's), got '{t.pose_lr_schedule}'")
         if not 0.0 < t.lr_decay_share <= 1.0:
             raise ConfigError(f"train.lr_decay_share must be in (0, 1], got {t.lr_decay_share}")
+        if not 0 <= t.seg_instance_size_power <= 1:
+            raise ConfigError(f"train.seg_instance_size_power must be in [0, 1] (0: plain cross-entropy, 1: every "
+                              f"instance weighs the same), got {t.seg_instance_size_power}")
         if not t.seg_dice_weight >= 0:
             raise ConfigError(f"train.seg_dice_weight must be ≥ 0 (0: cross-entropy alone), "
                               f"got {t.seg_dice_weight}")
@@ -730,10 +733,11 @@ class Trainer:
             return model(batch.rgb, batch.depth, batch.K, batch.inst_frame, batch.inst_class, **kwargs)
 
     def _segmentation_loss(self, seg_logits: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
-        """The training's segmentation loss (cross-entropy with the background weight, + Dice if set)."""
+        """The training's segmentation loss (cross-entropy with the background weight and the instance-size
+        weights, + Dice if set)."""
         t = self.tcfg
         return segmentation_loss(seg_logits.float(), label, t.seg_loss_full_resolution, t.seg_background_weight,
-                                 t.seg_dice_weight)
+                                 t.seg_dice_weight, t.seg_instance_size_power)
 
     def _losses(self, out, batch, gen: torch.Generator | None, noise: torch.Tensor | None,
                 seg_label: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
