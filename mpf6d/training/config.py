@@ -122,7 +122,7 @@ class TrainConfig:
     class counts alike however few pixels it covers. 0: cross-entropy alone (the paper)."""
     seg_instance_size_power: float = 0.0
     """Weighs each object pixel of the segmentation's cross-entropy by n^-p, n its instance's pixels in
-    the image (``mpf6d.training.losses.instance_size_weights``; the object pixels' total weight kept):
+    the image (the crop, where the segmentation trains on crops; ``mpf6d.training.losses.instance_size_weights``; the object pixels' total weight kept):
     p = 1 gives a 200-pixel, heavily occluded instance the weight of a 20,000-pixel one, where the
     plain cross-entropy (p = 0, the paper) gives it 1 %. Aimed at the small and occluded instances
     that the argmax misses (``bench/seg_recall.py``)."""

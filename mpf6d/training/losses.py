@@ -277,19 +277,21 @@ def segmentation_loss(seg_logits: Tensor, label: Tensor, full_resolution: bool =
     ``dice_weight`` > 0 adds that multiple of :func:`soft_dice_loss` on the same logits and labels.
     ``instance_size_power`` p > 0 weighs each object pixel by :func:`instance_size_weights` (an
     instance of n pixels by n^-p, rescaled so the object pixels' weights still sum to their count)."""
-    if instance_size_power:
-        return _size_weighted_segmentation_loss(seg_logits, label, full_resolution, background_weight, dice_weight,
-                                                instance_size_power)
-    weight = None
-    if background_weight != 1.0:
-        weight = torch.ones(seg_logits.shape[1], device=seg_logits.device, dtype=seg_logits.dtype)
-        weight[0] = background_weight
     if full_resolution:
         logits = upsample_logits(seg_logits, label.shape[-2:])
     else:
         from mpf6d.models.segmentation import resize_labels
 
         logits, label = seg_logits, resize_labels(label, tuple(seg_logits.shape[-2:]))
+    if instance_size_power:  # the weighted mean of the pixels' cross-entropies (PyTorch's, at power 0)
+        logp = F.log_softmax(logits.float(), 1)
+        w = instance_size_weights(label, instance_size_power, background_weight)
+        loss = (F.nll_loss(logp, label, reduction="none") * w).sum() / w.sum().clamp_min(1e-12)
+        return loss + dice_weight * soft_dice_loss(logp, label, log_probs=True) if dice_weight > 0 else loss
+    weight = None
+    if background_weight != 1.0:
+        weight = torch.ones(seg_logits.shape[1], device=seg_logits.device, dtype=seg_logits.dtype)
+        weight[0] = background_weight
     if dice_weight <= 0:
         return F.cross_entropy(logits, label, weight=weight)
     logp = F.log_softmax(logits.float(), 1)  # one softmax for both terms
@@ -315,24 +317,6 @@ def instance_size_weights(label: Tensor, power: float, background_weight: float 
     if n_obj > 0:
         w = w * (n_obj / w.sum())
     return torch.where(obj, w, torch.full_like(w, background_weight))
-
-
-def _size_weighted_segmentation_loss(seg_logits: Tensor, label: Tensor, full_resolution: bool,
-                                     background_weight: float, dice_weight: float, power: float) -> Tensor:
-    """:func:`segmentation_loss` with :func:`instance_size_weights`: the weighted mean of the pixels'
-    cross-entropies (PyTorch's class-weighted mean when ``power`` is 0)."""
-    if full_resolution:
-        logits = upsample_logits(seg_logits, label.shape[-2:])
-    else:
-        from mpf6d.models.segmentation import resize_labels
-
-        logits, label = seg_logits, resize_labels(label, tuple(seg_logits.shape[-2:]))
-    logp = F.log_softmax(logits.float(), 1)
-    w = instance_size_weights(label, power, background_weight)
-    loss = (F.nll_loss(logp, label, reduction="none") * w).sum() / w.sum().clamp_min(1e-12)
-    if dice_weight > 0:
-        loss = loss + dice_weight * soft_dice_loss(logp, label, log_probs=True)
-    return loss
 
 
 def soft_dice_loss(logits: Tensor, label: Tensor, smooth: float = 1.0, log_probs: bool = False) -> Tensor:
