@@ -6,7 +6,8 @@ checkpoint's background bias, median filter, dilation, largest component) has fe
 mend it. This asks whether the network saw the object at all: for every such instance, the mask is
 taken again as the pixels whose softmax probability of the class exceeds a threshold τ (the
 detector's score threshold instead of the argmax), post-processed the same way, and scored against
-the visible GT mask (IoU on the segmentation's grid). Segmentation only: no pose, no ICP.
+the visible GT mask (full-resolution IoU, ``instance_mask_iou``, as validation scores masks).
+Segmentation only: no pose, no ICP.
 
     .venv/bin/python bench/seg_recall.py --checkpoint checkpoints/demo_small.pt --data runs/ship_val --split test
 
@@ -19,24 +20,12 @@ import argparse
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from mpf6d.data.open import open_dataset
 from mpf6d.inference.network import load_network
+from mpf6d.models.mpf6d import instance_mask_iou
 
 THRESHOLDS = (0.5, 0.4, 0.3, 0.2, 0.1, 0.05)
-
-
-def grid_mask(mask: np.ndarray, shape: tuple[int, int]) -> torch.Tensor:
-    """A full-resolution bool mask ``(H, W)`` on the segmentation's ``shape`` grid (nearest)."""
-    m = torch.from_numpy(mask)[None, None].float()
-    return F.interpolate(m, size=shape, mode="nearest")[0, 0] > 0.5
-
-
-def iou(a: torch.Tensor, b: torch.Tensor) -> float:
-    """IoU of two bool masks of one shape (0 for two empty masks)."""
-    union = float((a | b).sum())
-    return float((a & b).sum()) / union if union else 0.0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -66,16 +55,16 @@ def main(argv: list[str] | None = None) -> int:
             if inst.mask is None or not inst.mask.any() or inst.obj_id not in class_of:
                 continue
             c, instances = class_of[inst.obj_id], instances + 1
-            gt = grid_mask(inst.mask, tuple(label.shape))
+            gt = torch.from_numpy(inst.mask)[None]
             argmax = post((label == c)[None], stride)
             if bool(argmax.found[0]):
-                found_ious.append(iou(argmax.masks[0], gt))
+                found_ious.append(float(instance_mask_iou(argmax.masks, stride, gt)[0]))
                 continue
-            by_tau = {}
-            for tau in THRESHOLDS:
-                q = post((prob[c] > tau)[None], stride)
-                by_tau[tau] = iou(q.masks[0], gt) if bool(q.found[0]) else None
-            missed.append((int(inst.mask.sum()), by_tau))
+            # every threshold's mask of this class in one post-processing call
+            q = post(torch.stack([prob[c] > tau for tau in THRESHOLDS]), stride)
+            ious = instance_mask_iou(q.masks, stride, gt.expand(len(THRESHOLDS), -1, -1))
+            missed.append((int(inst.mask.sum()), {tau: float(ious[k]) if bool(q.found[k]) else None
+                                                  for k, tau in enumerate(THRESHOLDS)}))
 
     print(f"{args.checkpoint} on {args.data} ({args.split}): {instances} visible instances, "
           f"{len(missed)} not found ({100 * len(missed) / max(instances, 1):.1f} %), "

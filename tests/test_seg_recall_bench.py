@@ -1,4 +1,5 @@
-"""``bench/seg_recall.py``: the instances the segmentation misses, and a per-class probability threshold."""
+"""``bench/seg_recall.py``: the instances the segmentation misses, and a per-class probability threshold
+(its IoU is validation's ``instance_mask_iou``, tested in tests/test_train_losses.py)."""
 from __future__ import annotations
 
 import ast
@@ -6,9 +7,7 @@ import importlib.util
 import re
 from pathlib import Path
 
-import numpy as np
 import pytest
-import torch
 
 from mpf6d.config import load_config
 from mpf6d.training.trainer import train
@@ -23,21 +22,6 @@ def load_bench():
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
     return bench
-
-
-def test_iou_and_grid_mask_known_values():
-    bench = load_bench()
-    a = torch.zeros(4, 4, dtype=torch.bool)
-    b = torch.zeros(4, 4, dtype=torch.bool)
-    a[:2, :2] = True  # 4 px
-    b[:2, 1:3] = True  # 4 px, 2 shared
-    assert bench.iou(a, b) == pytest.approx(2 / 6)
-    assert bench.iou(a, a) == 1.0 and bench.iou(a, ~a) == 0.0
-    assert bench.iou(torch.zeros_like(a), torch.zeros_like(a)) == 0.0
-    full = np.zeros((8, 8), dtype=bool)
-    full[:4, :4] = True  # the top-left quarter at full resolution is the top-left quarter of the grid
-    grid = bench.grid_mask(full, (4, 4))
-    assert grid.shape == (4, 4) and grid.sum() == 4 and grid[:2, :2].all()
 
 
 def test_every_visible_instance_is_found_or_listed_once(tmp_path, capsys):
