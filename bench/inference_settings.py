@@ -22,6 +22,12 @@ applies to every variant. The frames are those that a run of the checkpoint's co
 ``--val-split heldout`` validates on (the same hold-out, the same ``train.val_max_frames`` pick), or
 with ``--val-data DIR --val-split SPLIT`` those of another dataset (as ``mpf6d train --val-data``).
 
+Every row validates with ``train.seed`` = ``--seed`` (default 0), whatever seed the checkpoint was
+trained with: the validation's point draws and the model points its ADD(-S) uses follow that seed, so
+two checkpoints are compared on the same draws (before 2026-12-19 each row took its checkpoint's seed,
+which moved, for instance, the GT-mask column of two checkpoints with the same pose weights by two
+instances of 719).
+
 ``--training-frames`` validates instead on that many training frames, evenly spaced over the frames the
 run trains on: beside the held-out row, the generalization gap (a model far better on the frames it
 trained on than on held-out ones wants more or more varied data, not more passes over the same):
@@ -85,6 +91,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variant", action="append", default=[], help="NAME:KEY=VALUE,... (repeatable)")
     p.add_argument("--set", dest="overrides", nargs="+", default=[], help="inference settings for every variant")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0,
+                   help="train.seed of every row (default 0): validation's point draws and model-point pool "
+                        "follow it, so checkpoints trained with other seeds are compared on the same draws")
     args = p.parse_args(argv)
     if args.val_split and not args.val_data:
         p.error("--val-split needs --val-data (without it the frames are --data's hold-out)")
@@ -102,12 +111,14 @@ def main(argv: list[str] | None = None) -> int:
     frames = (f"{args.data} training frames, {args.training_frames} evenly spaced" if args.training_frames
               else f"{args.val_data} '{args.val_split or 'test'}' frames, at most {args.val_frames}" if args.val_data
               else f"{args.data} held-out frames, at most {args.val_frames}")
-    print(f"{args.checkpoint} (epoch {ckpt.epoch}, step {ckpt.step}) on {frames}, {args.threads} threads; refiner "
+    print(f"{args.checkpoint} (epoch {ckpt.epoch}, step {ckpt.step}) on {frames}, {args.threads} threads, "
+          f"draws of seed {args.seed}; refiner "
           + ("trained: model.refine_iters_eval iterations" if refiner_trained(ckpt) else "not trained: none"))
     print("| variant | " + " | ".join(c[1] for c in COLUMNS) + " |")
     print("|---|" + "---|" * len(COLUMNS))
     for name, overrides in variants:
-        sets = common + overrides + [f"train.val_max_frames={args.val_frames}", "train.workers=0"]
+        sets = common + overrides + [f"train.val_max_frames={args.val_frames}", "train.workers=0",
+                                     f"train.seed={args.seed}"]
         cfg = config_from_dict(merge(ckpt.config, parse_overrides(sets)), f"{args.checkpoint} + {sets}")
         with tempfile.TemporaryDirectory(prefix="mpf6d-settings-") as tmp:
             if args.val_data:

@@ -97,6 +97,32 @@ def test_validation_runs_the_refiner_as_asked_and_the_settings_bench_as_inferenc
             bench.main(["--checkpoint", str(tmp_path / "run" / "last.pt"), "--data", str(data)] + bad)
 
 
+def test_settings_bench_compares_checkpoints_of_other_training_seeds_on_the_same_draws(tmp_path, capsys):
+    """Two files with the same weights whose configs differ only in ``train.seed`` give the same rows
+    (the bench validates with ``--seed``), and another ``--seed`` gives other draws, so other figures."""
+    import importlib.util
+    from pathlib import Path
+
+    data = write_bop(tmp_path / "ds", num_frames=6)
+    cfg = load_config("small", FAST + ["train.max_steps=1", "train.val_holdout=0.5"])
+    train(cfg, data, tmp_path / "run", val_split="heldout")
+    raw = torch.load(tmp_path / "run" / "last.pt", map_location="cpu", weights_only=True)
+    raw["config"]["train"]["seed"] = 5
+    torch.save(raw, tmp_path / "seed5.pt")
+    spec = importlib.util.spec_from_file_location(
+        "inference_settings", Path(__file__).parents[1] / "bench" / "inference_settings.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+
+    def row(ckpt: Path, *extra: str) -> str:
+        assert bench.main(["--checkpoint", str(ckpt), "--data", str(data), "--threads", "1", *extra]) == 0
+        return next(r for r in capsys.readouterr().out.splitlines() if r.startswith("| checkpoint's settings |"))
+
+    base = row(tmp_path / "run" / "last.pt")
+    assert row(tmp_path / "seed5.pt") == base
+    assert row(tmp_path / "run" / "last.pt", "--seed", "5") != base  # the seed does move the figures
+
+
 def test_icp_start_bench_rotations_and_table(tmp_path, capsys):
     """``bench/icp_hypotheses.py``: its start sets are ``model.icp_starts``' (proper rotations, the identity
     first; the sets themselves: tests/test_multi_start_icp.py), and it prints one row per (masks, start set)
