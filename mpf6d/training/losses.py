@@ -283,19 +283,19 @@ def segmentation_loss(seg_logits: Tensor, label: Tensor, full_resolution: bool =
         from mpf6d.models.segmentation import resize_labels
 
         logits, label = seg_logits, resize_labels(label, tuple(seg_logits.shape[-2:]))
-    if instance_size_power:  # the weighted mean of the pixels' cross-entropies (PyTorch's, at power 0)
-        logp = F.log_softmax(logits.float(), 1)
-        w = instance_size_weights(label, instance_size_power, background_weight)
-        loss = (F.nll_loss(logp, label, reduction="none") * w).sum() / w.sum().clamp_min(1e-12)
-        return loss + dice_weight * soft_dice_loss(logp, label, log_probs=True) if dice_weight > 0 else loss
     weight = None
-    if background_weight != 1.0:
+    if background_weight != 1.0 and not instance_size_power:
         weight = torch.ones(seg_logits.shape[1], device=seg_logits.device, dtype=seg_logits.dtype)
         weight[0] = background_weight
-    if dice_weight <= 0:
+    if dice_weight <= 0 and not instance_size_power:
         return F.cross_entropy(logits, label, weight=weight)
     logp = F.log_softmax(logits.float(), 1)  # one softmax for both terms
-    return F.nll_loss(logp, label, weight=weight) + dice_weight * soft_dice_loss(logp, label, log_probs=True)
+    if instance_size_power:  # the weighted mean of the pixels' cross-entropies (PyTorch's, at power 0)
+        w = instance_size_weights(label, instance_size_power, background_weight)
+        loss = (F.nll_loss(logp, label, reduction="none") * w).sum() / w.sum().clamp_min(1e-12)
+    else:
+        loss = F.nll_loss(logp, label, weight=weight)
+    return loss + dice_weight * soft_dice_loss(logp, label, log_probs=True) if dice_weight > 0 else loss
 
 
 def instance_size_weights(label: Tensor, power: float, background_weight: float = 1.0) -> Tensor:
