@@ -1,0 +1,55 @@
+"""``bench/seg_breakdown.py``: the segmentation's bad instances by visible fraction, size and object."""
+from __future__ import annotations
+
+import importlib.util
+import re
+import sys
+from pathlib import Path
+
+import pytest
+
+from mpf6d.config import load_config
+from mpf6d.training.trainer import train
+from train_data import write_bop
+from train_fast import FAST, one_thread  # noqa: F401 (fixture)
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def load_bench():
+    spec = importlib.util.spec_from_file_location("seg_breakdown",
+                                                  Path(__file__).parents[1] / "bench" / "seg_breakdown.py")
+    bench = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = bench  # its dataclass looks its module up
+    spec.loader.exec_module(bench)
+    return bench
+
+
+def test_bins_count_bad_and_not_found_instances_in_half_open_bins():
+    bench = load_bench()
+    S = bench.InstanceScore
+    scores = [S(1, 0.95, 3000, 0.9, (0, 1, 0)), S(1, 0.2, 400, None, (1, 0, 0)),
+              S(5, 0.5, 1000, 0.3, (0.5, 0.3, 0.2)), S(5, 1.0, 5000, 0.5, (0, 1, 0))]
+    assert [s.bad for s in scores] == [False, True, True, False]  # IoU 0.5 is found, as validation's ≥ 0.5
+    rows = bench.bin_rows([s.visib_fract for s in scores], scores, bench.VISIBLE_BINS)
+    assert [r[2:] for r in rows] == [(1, 1, 1), (0, 0, 0), (1, 1, 0), (0, 0, 0), (2, 0, 0)]
+    rows = bench.bin_rows([s.pixels for s in scores], scores, bench.PIXEL_BINS)
+    assert [r[2:] for r in rows] == [(1, 1, 1), (0, 0, 0), (1, 1, 0), (1, 0, 0), (1, 0, 0)]
+
+
+def test_every_visible_instance_is_in_one_bin_of_each_table(tmp_path, capsys):
+    data = write_bop(tmp_path / "ds", num_frames=3)
+    train(load_config("small", FAST + ["train.max_steps=1"]), data, tmp_path / "run", val_split="heldout")
+    bench = load_bench()
+    for extra in ([], ["--input-downsample", "1"]):
+        assert bench.main(["--checkpoint", str(tmp_path / "run" / "last.pt"), "--data", str(data), "--split",
+                           "train", "--threads", "1", *extra]) == 0
+        out = capsys.readouterr().out
+        n = int(re.search(r"(\d+) visible instances", out).group(1))
+        assert n == 3  # one object in each of the 3 frames
+        tables = re.split(r"\n\n", out)
+        for title in ("visible fraction", "visible pixels", "object"):
+            table = next(t for t in tables if t.startswith(f"| {title} |"))
+            assert sum(int(r.split("|")[2]) for r in table.splitlines()[2:]) == n
+        if extra:
+            assert "pooled by 1" in out
