@@ -361,6 +361,26 @@ def test_frames_segmented_for_predicted_masks_leave_the_training_state_alone() -
     torch.testing.assert_close(model._segment_frames_for_masks(rgb), expected)
 
 
+def test_a_crop_step_without_instances_does_not_segment_the_frames(monkeypatch) -> None:
+    """A segmentation-only step on crops (no instance to pose: ``train.pose_max_instances=0``) asks for no
+    mask, so the frames are not segmented (the frames' pass cost more than the crops'); its output is the
+    one the frames' pass gave: the crops' logits and empty masks on the frames' grid."""
+    torch.manual_seed(0)
+    model = build_model(tiny(), C).train()
+    rgb, depth, K = frames()
+    crops = torch.rand(4, 3, 64, 64, generator=torch.Generator().manual_seed(1))
+    none = torch.zeros(0, dtype=torch.int64)
+    calls = []
+    monkeypatch.setattr(model, "_segment_frames_for_masks", lambda x: calls.append(x) or model.segment(x))
+    out = model(rgb, depth, K, none, none, None, seg_rgb=crops)
+    assert calls == [] and out.seg_logits.shape[0] == 4
+    d = model.cfg.seg_input_downsample
+    assert tuple(out.masks.shape) == (0, -(-rgb.shape[-2] // d), -(-rgb.shape[-1] // d))
+    assert out.quat.shape[0] == 0 and out.trans.shape[0] == 0
+    one = model(rgb, depth, K, torch.tensor([0]), torch.tensor([1]), None, seg_rgb=crops)
+    assert len(calls) == 1 and one.masks.shape[1:] == out.masks.shape[1:]  # a mask asked for: the frames' pass
+
+
 def test_segmentation_output_stride_keeps_the_tensors_and_doubles_the_grid() -> None:
     """``seg_output_stride`` 8 → 4 dilates a stage instead of striding it: the same parameter names and
     shapes (a checkpoint trained at 8 loads at 4, as the shipped ones were fine-tuned, docs/models.md),

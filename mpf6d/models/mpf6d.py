@@ -241,6 +241,14 @@ class MPF6D(nn.Module):
                                  f"{rgb.shape[-1]}), got {tuple(inst_mask.shape)}")
             masks, stride = inst_mask.bool(), 1
             boxes, found = mask_boxes(masks)
+        elif frame_logits is None and inst_frame.numel() == 0:
+            # a segmentation-only step on crops (train.pose_max_instances = 0): no mask is asked for, so
+            # the frames are not segmented (that pass cost twice the crops' forward at full resolution)
+            d = self.cfg.seg_input_downsample
+            empty = torch.zeros((0, -(-rgb.shape[-2] // d), -(-rgb.shape[-1] // d)), dtype=torch.bool,
+                                device=rgb.device)
+            processed = self.mask_postprocess(empty, d)
+            masks, stride, boxes, found = processed.masks, processed.stride, processed.boxes, processed.found
         else:
             if frame_logits is None:
                 frame_logits = self._segment_frames_for_masks(rgb)
