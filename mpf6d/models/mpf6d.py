@@ -243,7 +243,7 @@ class MPF6D(nn.Module):
             boxes, found = mask_boxes(masks)
         elif frame_logits is None and inst_frame.numel() == 0:
             # a segmentation-only step on crops (train.pose_max_instances = 0): no mask is asked for, so
-            # the frames are not segmented (that pass cost twice the crops' forward at full resolution)
+            # the frames are not segmented (at full resolution that pass cost more than the crops' own forward)
             d = self.cfg.seg_input_downsample
             empty = torch.zeros((0, -(-rgb.shape[-2] // d), -(-rgb.shape[-1] // d)), dtype=torch.bool,
                                 device=rgb.device)
