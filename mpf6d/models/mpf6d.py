@@ -241,18 +241,17 @@ class MPF6D(nn.Module):
                                  f"{rgb.shape[-1]}), got {tuple(inst_mask.shape)}")
             masks, stride = inst_mask.bool(), 1
             boxes, found = mask_boxes(masks)
-        elif frame_logits is None and inst_frame.numel() == 0:
-            # a segmentation-only step on crops (train.pose_max_instances = 0): no mask is asked for, so
-            # the frames are not segmented (at full resolution that pass cost more than the crops' own forward)
-            d = self.cfg.seg_input_downsample
-            empty = torch.zeros((0, -(-rgb.shape[-2] // d), -(-rgb.shape[-1] // d)), dtype=torch.bool,
-                                device=rgb.device)
-            processed = self.mask_postprocess(empty, d)
-            masks, stride, boxes, found = processed.masks, processed.stride, processed.boxes, processed.found
         else:
-            if frame_logits is None:
-                frame_logits = self._segment_frames_for_masks(rgb)
-            processed = self.predict_masks(frame_logits.detach(), inst_frame, inst_class)
+            if frame_logits is None and inst_frame.numel() == 0:
+                # a segmentation-only step on crops (train.pose_max_instances = 0): no mask is asked for, so
+                # the frames are not segmented (at full resolution that pass cost more than the crops' own)
+                d = self.cfg.seg_input_downsample
+                processed = self.mask_postprocess(torch.zeros((0, -(-rgb.shape[-2] // d), -(-rgb.shape[-1] // d)),
+                                                              dtype=torch.bool, device=rgb.device), d)
+            else:
+                if frame_logits is None:
+                    frame_logits = self._segment_frames_for_masks(rgb)
+                processed = self.predict_masks(frame_logits.detach(), inst_frame, inst_class)
             masks, stride, boxes, found = processed.masks, processed.stride, processed.boxes, processed.found
         return self.estimate_poses(seg_logits, rgb, depth, K, inst_frame, inst_class, masks, stride, boxes, found,
                                    refine_iters, generator, cloud_shift)
