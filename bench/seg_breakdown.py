@@ -15,10 +15,17 @@ whether the objects' scale in pixels is what limits it. A network trained at D =
 every object twice as large as in its training: small objects gain if scale limits them, large ones
 lose to the mismatch.
 
+``--set model.KEY=VALUE …`` changes inference settings of the masks (the background logit bias, the
+median filter, the dilation, the minimum pixels, test-time flip: the model keys that ``mpf6d export
+--weights-only --set`` accepts) before scoring, so that a setting is weighed on the masks in a minute
+before a pose validation (``bench/inference_settings.py``) spends ten on it.
+
     .venv/bin/python bench/seg_breakdown.py --checkpoint checkpoints/linemod_synth_small.pt \\
         --data runs/lm_ship_data --val-frames 120
     .venv/bin/python bench/seg_breakdown.py --checkpoint checkpoints/linemod_synth_small.pt \\
         --data runs/lm_ship_data --val-frames 120 --input-downsample 1
+    .venv/bin/python bench/seg_breakdown.py --checkpoint checkpoints/linemod_synth_small.pt \\
+        --data runs/lm_ship_data --val-frames 120 --set model.seg_background_logit_bias=1.0
 
 Validation frames only: the frames that a run of the checkpoint's config on ``--data`` with
 ``--val-split heldout`` validates on (as ``bench/inference_settings.py``), or with ``--split SPLIT
@@ -36,10 +43,13 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from mpf6d.checkpoint import INFERENCE_KEYS
 from mpf6d.configtools import merge, parse_overrides
 from mpf6d.config import config_from_dict
 from mpf6d.data.open import open_dataset
-from mpf6d.inference.network import load_network
+from mpf6d.errors import ConfigError
+from mpf6d.inference.network import load_network, model_config_of
+from mpf6d.models import build_model
 from mpf6d.models.mpf6d import instance_mask_iou
 from mpf6d.training.trainer import plan_run
 
@@ -73,6 +83,29 @@ def bin_rows(values: Sequence[float], scores: Sequence[InstanceScore], edges: Se
         inside = [s for v, s in zip(values, scores) if lo <= v < hi]
         rows.append((lo, hi, len(inside), sum(s.bad for s in inside), sum(s.iou is None for s in inside)))
     return rows
+
+
+MASK_KEYS = ("seg_background_logit_bias", "mask_median_kernel", "mask_dilate_kernel", "mask_min_pixels",
+             "seg_test_flip")
+"""The inference keys (:data:`mpf6d.checkpoint.INFERENCE_KEYS`) that change the masks this bench scores."""
+assert set(MASK_KEYS) <= set(INFERENCE_KEYS)
+
+
+def with_mask_settings(model, ckpt, overrides: Sequence[str]):
+    """``model`` rebuilt with ``model.KEY=VALUE`` overrides of :data:`MASK_KEYS` (its weights kept; the
+    background bias is a buffer of the constructor, so the config alone cannot be swapped)."""
+    if not overrides:
+        return model
+    given = parse_overrides(list(overrides))
+    keys = set(given.get("model", {})) if set(given) == {"model"} else None
+    if keys is None or not keys <= set(MASK_KEYS):
+        raise ConfigError(f"--set takes model.KEY=VALUE with KEY one of {', '.join(MASK_KEYS)} (settings "
+                          f"of the masks, not of what the weights learnt); got {' '.join(overrides)}")
+    mcfg = model_config_of(merge(ckpt.config, given), ckpt.path, ckpt.mpf6d_version)
+    mcfg = dataclasses.replace(mcfg, seg_input_downsample=model.cfg.seg_input_downsample)
+    rebuilt = build_model(mcfg, ckpt.num_classes)
+    rebuilt.load_state_dict(ckpt.model_state)
+    return rebuilt.eval()
 
 
 def validation_frames(args, ckpt) -> tuple[object, list[int]]:
@@ -155,6 +188,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0, help="train.seed of the hold-out pick (default 0)")
     p.add_argument("--input-downsample", type=int, default=None, metavar="D",
                    help="run the segmentation on the frame pooled by D instead of the checkpoint's own")
+    p.add_argument("--set", dest="overrides", nargs="+", default=[], metavar="model.KEY=VALUE",
+                   help=f"mask settings before scoring, KEY one of {', '.join(MASK_KEYS)}")
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -163,9 +198,13 @@ def main(argv: list[str] | None = None) -> int:
         if args.input_downsample < 1:
             p.error("--input-downsample must be an integer ≥ 1")
         model.cfg = dataclasses.replace(model.cfg, seg_input_downsample=args.input_downsample)
+    try:
+        model = with_mask_settings(model, ckpt, args.overrides)
+    except ConfigError as e:
+        p.error(str(e))
     ds, indices = validation_frames(args, ckpt)
     print(f"{args.checkpoint} on {args.data} ({args.split}, {len(indices)} frames), segmentation input pooled by "
-          f"{model.cfg.seg_input_downsample}")
+          f"{model.cfg.seg_input_downsample}" + (f", {' '.join(args.overrides)}" if args.overrides else ""))
     names = {obj: m.name for obj, m in ds.models.items()}
     print_tables(score_instances(model, ds, indices, ckpt.obj_ids), names)
     return 0

@@ -53,3 +53,25 @@ def test_every_visible_instance_is_in_one_bin_of_each_table(tmp_path, capsys):
             assert sum(int(r.split("|")[2]) for r in table.splitlines()[2:]) == n
         if extra:
             assert "pooled by 1" in out
+
+
+def test_set_changes_the_masks_and_refuses_what_the_weights_learnt(tmp_path, capsys):
+    data = write_bop(tmp_path / "ds", num_frames=3)
+    train(load_config("small", FAST + ["train.max_steps=1"]), data, tmp_path / "run", val_split="heldout")
+    bench = load_bench()
+    base = ["--checkpoint", str(tmp_path / "run" / "last.pt"), "--data", str(data), "--split", "train",
+            "--threads", "1"]
+    # a background logit 100 above any object's: every pixel is background, no instance has a mask
+    assert bench.main(base + ["--set", "model.seg_background_logit_bias=100"]) == 0
+    out = capsys.readouterr().out
+    assert "model.seg_background_logit_bias=100" in out.splitlines()[0]
+    assert "3 visible instances: 100.0 % bad (mask IoU < 0.5 or none), 100.0 % not found" in out, out
+    # and 100 below: no pixel is background; the one object's class covers the frame, every instance is
+    # found (a mask far larger than the object: bad, IoU < 0.5)
+    assert bench.main(base + ["--set", "model.seg_background_logit_bias=-100"]) == 0
+    out = capsys.readouterr().out
+    assert "3 visible instances: 100.0 % bad (mask IoU < 0.5 or none), 0.0 % not found" in out, out
+    for bad in ("model.seg_width=16", "train.lr=1"):
+        with pytest.raises(SystemExit):
+            bench.main(base + ["--set", bad])
+        assert "seg_background_logit_bias" in capsys.readouterr().err
