@@ -97,8 +97,7 @@ def with_mask_settings(model, ckpt, overrides: Sequence[str]):
     if not overrides:
         return model
     given = parse_overrides(list(overrides))
-    keys = set(given.get("model", {})) if set(given) == {"model"} else None
-    if keys is None or not keys <= set(MASK_KEYS):
+    if set(given) != {"model"} or not set(given["model"]) <= set(MASK_KEYS):
         raise ConfigError(f"--set takes model.KEY=VALUE with KEY one of {', '.join(MASK_KEYS)} (settings "
                           f"of the masks, not of what the weights learnt); got {' '.join(overrides)}")
     mcfg = model_config_of(merge(ckpt.config, given), ckpt.path, ckpt.mpf6d_version)

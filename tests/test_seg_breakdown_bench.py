@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from mpf6d.config import load_config
 from mpf6d.training.trainer import train
@@ -37,13 +38,24 @@ def test_bins_count_bad_and_not_found_instances_in_half_open_bins():
     assert [r[2:] for r in rows] == [(1, 1, 1), (0, 0, 0), (1, 1, 0), (1, 0, 0), (1, 0, 0)]
 
 
-def test_every_visible_instance_is_in_one_bin_of_each_table(tmp_path, capsys):
-    data = write_bop(tmp_path / "ds", num_frames=3)
-    train(load_config("small", FAST + ["train.max_steps=1"]), data, tmp_path / "run", val_split="heldout")
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> list[str]:
+    """The bench's arguments for a 1-step `small` on 3 frames of one object (its training split)."""
+    root = tmp_path_factory.mktemp("segbreak")
+    data = write_bop(root / "ds", num_frames=3)
+    before = torch.get_num_threads()  # module scope: set up before the per-test one_thread fixture
+    torch.set_num_threads(1)
+    try:
+        train(load_config("small", FAST + ["train.max_steps=1"]), data, root / "run", val_split="heldout")
+    finally:
+        torch.set_num_threads(before)
+    return ["--checkpoint", str(root / "run" / "last.pt"), "--data", str(data), "--split", "train", "--threads", "1"]
+
+
+def test_every_visible_instance_is_in_one_bin_of_each_table(trained, capsys):
     bench = load_bench()
     for extra in ([], ["--input-downsample", "1"]):
-        assert bench.main(["--checkpoint", str(tmp_path / "run" / "last.pt"), "--data", str(data), "--split",
-                           "train", "--threads", "1", *extra]) == 0
+        assert bench.main([*trained, *extra]) == 0
         out = capsys.readouterr().out
         n = int(re.search(r"(\d+) visible instances", out).group(1))
         assert n == 3  # one object in each of the 3 frames
@@ -55,12 +67,9 @@ def test_every_visible_instance_is_in_one_bin_of_each_table(tmp_path, capsys):
             assert "pooled by 1" in out
 
 
-def test_set_changes_the_masks_and_refuses_what_the_weights_learnt(tmp_path, capsys):
-    data = write_bop(tmp_path / "ds", num_frames=3)
-    train(load_config("small", FAST + ["train.max_steps=1"]), data, tmp_path / "run", val_split="heldout")
+def test_set_changes_the_masks_and_refuses_what_the_weights_learnt(trained, capsys):
     bench = load_bench()
-    base = ["--checkpoint", str(tmp_path / "run" / "last.pt"), "--data", str(data), "--split", "train",
-            "--threads", "1"]
+    base = trained
     # a background logit 100 above any object's: every pixel is background, no instance has a mask
     assert bench.main(base + ["--set", "model.seg_background_logit_bias=100"]) == 0
     out = capsys.readouterr().out
