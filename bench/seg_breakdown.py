@@ -7,7 +7,9 @@ mask inference poses from) is scored against the visible GT mask (full-resolutio
 it got none (*not found*). The tables split the bad share by the instance's visible fraction
 (occlusion), by its visible pixels (size at the frame's resolution) and by object, and say where the
 GT pixels of the bad instances went (background, their own class, another object's class): a
-segmentation that misses small objects wants another lever than one that confuses two objects.
+segmentation that misses small objects wants another lever than one that confuses two objects. Every
+component of each class mask (after the median filter and dilation) is scored too: how many bad
+instances another component than the largest, which inference keeps, would have made good.
 
 ``--input-downsample D`` runs the trained segmentation on the frame pooled by D instead of its
 ``model.seg_input_downsample`` (no training; the mask post-processing at that grid): a probe of
@@ -42,6 +44,7 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from mpf6d.checkpoint import INFERENCE_KEYS
 from mpf6d.configtools import merge, parse_overrides
@@ -50,6 +53,7 @@ from mpf6d.data.open import open_dataset
 from mpf6d.errors import ConfigError
 from mpf6d.inference.network import load_network, model_config_of
 from mpf6d.models import build_model
+from mpf6d.models.mask_postprocess import connected_components, dilate_binary, median_filter_binary
 from mpf6d.models.mpf6d import instance_mask_iou
 from mpf6d.training.trainer import plan_run
 
@@ -69,6 +73,12 @@ class InstanceScore:
     """Mask IoU with the visible GT mask; None: no mask (not found)."""
     label_share: tuple[float, float, float]
     """Share of the visible GT pixels labelled background / its own class / another object's class."""
+    components: int = 1
+    """Connected components of its class's mask after the median filter and dilation, of at least
+    ``mask_min_pixels`` (0: none)."""
+    best_component_iou: float | None = None
+    """The highest IoU of any of those components with the visible GT mask (an oracle's choice among
+    them, against the largest one that inference keeps); None: no component."""
 
     @property
     def bad(self) -> bool:
@@ -140,9 +150,25 @@ def score_instances(model, ds, indices: Sequence[int], obj_ids: Sequence[int]) -
             under = full[gt]
             n = max(len(under), 1)
             bg, own = float((under == 0).sum()) / n, float((under == c).sum()) / n
+            k, best = component_ious(model.mask_postprocess, label == c, d, gt)
             scores.append(InstanceScore(inst.obj_id, float(inst.visib_fract), int(gt.sum()), iou,
-                                        (bg, own, max(0.0, 1.0 - bg - own))))
+                                        (bg, own, max(0.0, 1.0 - bg - own)), k, best))
     return scores
+
+
+def component_ious(post, mask: Tensor, stride: int, gt: Tensor) -> tuple[int, float | None]:
+    """(components, best IoU) of a class mask ``(h, w)`` bool on a grid of ``stride`` pixels after
+    ``post``'s median filter and dilation (the components its largest-component rule chooses among;
+    those of at least ``post.min_pixels`` full-resolution pixels, which it could keep), each scored
+    against the full-resolution GT mask ``(H, W)`` bool; (0, None) where none is left."""
+    m = dilate_binary(median_filter_binary(mask[None], post.median_kernel), post.dilate_kernel)
+    labels = connected_components(m)[0]
+    ids, pixels = labels.unique(return_counts=True)
+    ids = ids[(ids > 0) & (pixels * stride * stride >= post.min_pixels)]
+    if len(ids) == 0:
+        return 0, None
+    ious = instance_mask_iou(labels[None] == ids[:, None, None], stride, gt[None].expand(len(ids), -1, -1))
+    return len(ids), float(ious.max())
 
 
 def print_tables(scores: Sequence[InstanceScore], names: dict[int, str]) -> None:
@@ -167,6 +193,11 @@ def print_tables(scores: Sequence[InstanceScore], names: dict[int, str]) -> None
         print(f"| {names.get(obj, obj)} | {len(mine)} | {100 * sum(s.bad for s in mine) / len(mine):.1f} | "
               f"{100 * sum(s.iou is None for s in mine) / len(mine):.1f} | "
               f"{np.mean(found) if found else float('nan'):.3f} |")
+    rescued = [s for s in bad if s.best_component_iou is not None and s.best_component_iou >= 0.5]
+    print(f"\ncomponents of the class mask (median, dilation): {np.mean([s.components for s in scores]):.2f} a "
+          f"mask, {100 * np.mean([s.components > 1 for s in scores]):.1f} % with more than one; bad instances "
+          f"that another component would make good (IoU ≥ 0.5, the largest-component rule's misses): "
+          f"{len(rescued)} ({100 * len(rescued) / n:.1f} % of the instances)")
     for what, group in (("bad", bad), ("the others", [s for s in scores if not s.bad])):
         if group:
             share = np.mean([s.label_share for s in group], axis=0)

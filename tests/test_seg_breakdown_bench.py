@@ -38,6 +38,29 @@ def test_bins_count_bad_and_not_found_instances_in_half_open_bins():
     assert [r[2:] for r in rows] == [(1, 1, 1), (0, 0, 0), (1, 1, 0), (1, 0, 0), (1, 0, 0)]
 
 
+def test_component_ious_scores_every_component_not_only_the_largest():
+    bench = load_bench()
+    from mpf6d.models.mask_postprocess import MaskPostprocess
+    post = MaskPostprocess(median_kernel=1, dilate_kernel=1, min_pixels=1)
+    mask = torch.zeros(20, 30, dtype=torch.bool)
+    mask[2:12, 2:12] = True  # 100 cells: the largest component, which inference keeps
+    mask[14:18, 20:25] = True  # 20 cells: the object's
+    gt = torch.zeros(40, 60, dtype=torch.bool)
+    gt[28:36, 40:50] = True  # the small component at stride 2: 80 pixels of its 80
+    assert bench.component_ious(post, mask, 2, gt) == (2, 1.0)
+    assert bench.component_ious(post, torch.zeros(20, 30, dtype=torch.bool), 2, gt) == (0, None)
+    # with a dilation the components are those after it (two blobs 1 cell apart become one)
+    mask = torch.zeros(20, 30, dtype=torch.bool)
+    mask[5:8, 5:8] = True
+    mask[5:8, 9:12] = True
+    k, _ = bench.component_ious(MaskPostprocess(median_kernel=1, dilate_kernel=3, min_pixels=1), mask, 1, gt[:20, :30])
+    assert k == 1
+    assert bench.component_ious(post, mask, 1, gt[:20, :30])[0] == 2
+    # a component smaller than min_pixels is none inference could keep: not counted
+    assert bench.component_ious(MaskPostprocess(1, 1, min_pixels=10), mask, 1, gt[:20, :30])[0] == 0
+    assert bench.component_ious(MaskPostprocess(1, 1, min_pixels=9), mask, 1, gt[:20, :30])[0] == 2
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory) -> list[str]:
     """The bench's arguments for a 1-step `small` on 3 frames of one object (its training split)."""
@@ -65,6 +88,8 @@ def test_every_visible_instance_is_in_one_bin_of_each_table(trained, capsys):
             assert sum(int(r.split("|")[2]) for r in table.splitlines()[2:]) == n
         if extra:
             assert "pooled by 1" in out
+        k = re.search(r"another component would make good .*?: (\d+) \(", out)
+        assert k and 0 <= int(k.group(1)) <= n
 
 
 def test_set_changes_the_masks_and_refuses_what_the_weights_learnt(trained, capsys):
