@@ -53,8 +53,7 @@ def test_component_ious_scores_every_component_not_only_the_largest():
     mask = torch.zeros(20, 30, dtype=torch.bool)
     mask[5:8, 5:8] = True
     mask[5:8, 9:12] = True
-    k, _ = bench.component_ious(MaskPostprocess(median_kernel=1, dilate_kernel=3, min_pixels=1), mask, 1, gt[:20, :30])
-    assert k == 1
+    assert bench.component_ious(MaskPostprocess(1, dilate_kernel=3, min_pixels=1), mask, 1, gt[:20, :30])[0] == 1
     assert bench.component_ious(post, mask, 1, gt[:20, :30])[0] == 2
     # a component smaller than min_pixels is none inference could keep: not counted
     assert bench.component_ious(MaskPostprocess(1, 1, min_pixels=10), mask, 1, gt[:20, :30])[0] == 0
@@ -94,18 +93,17 @@ def test_every_visible_instance_is_in_one_bin_of_each_table(trained, capsys):
 
 def test_set_changes_the_masks_and_refuses_what_the_weights_learnt(trained, capsys):
     bench = load_bench()
-    base = trained
     # a background logit 100 above any object's: every pixel is background, no instance has a mask
-    assert bench.main(base + ["--set", "model.seg_background_logit_bias=100"]) == 0
+    assert bench.main(trained + ["--set", "model.seg_background_logit_bias=100"]) == 0
     out = capsys.readouterr().out
     assert "model.seg_background_logit_bias=100" in out.splitlines()[0]
     assert "3 visible instances: 100.0 % bad (mask IoU < 0.5 or none), 100.0 % not found" in out, out
     # and 100 below: no pixel is background; the one object's class covers the frame, every instance is
     # found (a mask far larger than the object: bad, IoU < 0.5)
-    assert bench.main(base + ["--set", "model.seg_background_logit_bias=-100"]) == 0
+    assert bench.main(trained + ["--set", "model.seg_background_logit_bias=-100"]) == 0
     out = capsys.readouterr().out
     assert "3 visible instances: 100.0 % bad (mask IoU < 0.5 or none), 0.0 % not found" in out, out
     for bad in ("model.seg_width=16", "train.lr=1"):
         with pytest.raises(SystemExit):
-            bench.main(base + ["--set", bad])
+            bench.main(trained + ["--set", bad])
         assert "seg_background_logit_bias" in capsys.readouterr().err
