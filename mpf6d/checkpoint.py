@@ -160,8 +160,8 @@ WEIGHTS_ONLY_STATE = ("refining", "elapsed_s", "history")
 #: model-config keys that only change how the trained weights are used, never what they learnt: a
 #: weights-only copy may set them (`mpf6d export --weights-only --set model.KEY=VALUE`)
 INFERENCE_KEYS = ("translation_vote", "seg_background_logit_bias", "mask_median_kernel", "mask_dilate_kernel",
-                  "mask_min_pixels", "refine_iters_eval", "icp_iters", "icp_max_distance", "icp_trim",
-                  "icp_num_points", "icp_starts", "icp_verify_distance", "icp_start_margin",
+                  "mask_min_pixels", "mask_components", "refine_iters_eval", "icp_iters", "icp_max_distance",
+                  "icp_trim", "icp_num_points", "icp_starts", "icp_verify_distance", "icp_start_margin",
                   "icp_start_search_iters", "seg_test_flip")
 
 

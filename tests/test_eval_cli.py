@@ -52,17 +52,22 @@ def test_eval_ycbv_protocol_on_a_subset_and_bad_input(tmp_path, capsys):
     assert metrics["estimator"]["icp_iters"] == 0  # the config's default: the network's poses
     assert main(["eval", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--protocol", "ycbv",
                  "--out", str(tmp_path / "icp"), "--max-frames", "1", "--overlays", "0", "--icp-iters", "3",
-                 "--icp-points", "200", "--icp-starts", "flips", "--seg-flip", "--json"]) == 0
+                 "--icp-points", "200", "--icp-starts", "flips", "--seg-flip", "--mask-components", "3",
+                 "--json"]) == 0
     estimator = json.loads(capsys.readouterr().out)["estimator"]
     assert (estimator["icp_iters"], estimator["icp_num_points"], estimator["icp_starts"],
-            estimator["seg_test_flip"]) == (3, 200, "flips", True)
-    assert (metrics["estimator"]["seg_test_flip"], metrics["estimator"]["icp_starts"]) == (False, "none")  # the checkpoint's
+            estimator["seg_test_flip"], estimator["mask_components"]) == (3, 200, "flips", True, 3)
+    assert (metrics["estimator"]["seg_test_flip"], metrics["estimator"]["icp_starts"],
+            metrics["estimator"]["mask_components"]) == (False, "none", 1)  # the checkpoint's
     assert main(["eval", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--protocol", "ycbv",
                  "--out", str(tmp_path / "icp"), "--icp-iters", "-1"]) == 2
     assert "--icp-iters must be ≥ 0" in capsys.readouterr().err
     assert main(["eval", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--protocol", "ycbv",
                  "--out", str(tmp_path / "icp"), "--icp-points", "-5"]) == 2
     assert "--icp-points must be ≥ 0" in capsys.readouterr().err
+    assert main(["eval", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--protocol", "ycbv",
+                 "--out", str(tmp_path / "icp"), "--mask-components", "0"]) == 2
+    assert "mask_components must be an integer ≥ 1" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # argparse: not one of the start sets
         main(["eval", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--protocol", "ycbv",
               "--out", str(tmp_path / "icp"), "--icp-starts", "sphere"])

@@ -328,6 +328,10 @@ def test_channels_last_trains_the_same_network_within_rounding(tmp_path):
     """train.channels_last: the weights live in channels-last memory format through training (the
     average's too) and the run is the contiguous one's within float rounding (without dropout, whose
     masks are drawn in memory order, so another realisation in channels-last)."""
+    from mpf6d.training.trainer import CHANNELS_LAST_CRASH, channels_last_training_crashes
+
+    if channels_last_training_crashes(torch.device("cpu")):
+        pytest.skip(f"channels-last training is refused on this CPU: {CHANNELS_LAST_CRASH}")
     data = write_bop(tmp_path / "ds", num_frames=6)
     base = FAST + ["train.epochs=1", "train.max_steps=2", "train.val_holdout=0.34", "train.ema_decay=0.9",
                    "model.seg_dropout=0"]
@@ -350,3 +354,20 @@ def test_channels_last_trains_the_same_network_within_rounding(tmp_path):
             total += v.numel()
     assert close / total > 0.99
     assert cl.metrics["val/seg_loss"] == pytest.approx(plain.metrics["val/seg_loss"], rel=1e-3)
+
+
+def test_channels_last_is_refused_where_it_is_known_to_crash(tmp_path, monkeypatch):
+    """Where channels-last training is known to crash (PyTorch 2.14 on AVX-512 CPUs), ``small``'s
+    ``train.channels_last`` is ignored: the weights stay contiguous and the log says why. Other
+    devices are never refused."""
+    import mpf6d.training.trainer as trainer_mod
+    from mpf6d.checkpoint import load_checkpoint
+
+    assert trainer_mod.channels_last_training_crashes(torch.device("cuda")) is False
+    monkeypatch.setattr(trainer_mod, "channels_last_training_crashes", lambda device: True)
+    data = write_bop(tmp_path / "ds", num_frames=3)
+    train(load_config("small", FAST + ["train.max_steps=1", "train.channels_last=true"]), data, tmp_path / "run",
+          val_split="heldout")
+    state = load_checkpoint(tmp_path / "run" / "last.pt").model_state
+    assert not state["segmentation.backbone.conv1.weight"].is_contiguous(memory_format=torch.channels_last)
+    assert "train.channels_last is ignored on this CPU" in (tmp_path / "run" / "train.log").read_text()

@@ -1,7 +1,7 @@
 """The inference options that ``mpf6d eval`` and ``mpf6d predict`` share: the depth refinement (``--icp-iters``,
-``--icp-points``, ``--icp-starts``) and the segmentation's test-time flip (``--seg-flip`` / ``--no-seg-flip``);
-defaults from the checkpoint's ``model.icp_iters`` / ``model.icp_num_points`` / ``model.icp_starts`` /
-``model.seg_test_flip``."""
+``--icp-points``, ``--icp-starts``), the segmentation's test-time flip (``--seg-flip`` / ``--no-seg-flip``) and
+the mask hypotheses (``--mask-components``); defaults from the checkpoint's ``model.icp_iters`` /
+``model.icp_num_points`` / ``model.icp_starts`` / ``model.seg_test_flip`` / ``model.mask_components``."""
 from __future__ import annotations
 
 import argparse
@@ -24,11 +24,16 @@ def add_inference_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seg-flip", action=argparse.BooleanOptionalAction, default=None,
                    help="segment the mirrored frame too and average the logits (test-time flip; default: the "
                         "checkpoint's model.seg_test_flip; twice the segmentation's time)")
+    p.add_argument("--mask-components", type=int, default=None, metavar="K",
+                   help="pose each class's K largest predicted-mask components and keep the one of highest "
+                        "confidence x class probability (default: the checkpoint's model.mask_components; "
+                        "1: the largest, as the paper; up to K times the pose network's time)")
 
 
 def apply_inference_args(est, args: argparse.Namespace) -> None:
-    """Set ``est.icp_iters`` / ``est.icp_num_points`` / ``est.icp_starts`` / ``est.seg_test_flip`` from the options
-    given (a one-line error if < 0, or a flip that an ONNX bundle's graph does not have)."""
+    """Set ``est.icp_iters`` / ``est.icp_num_points`` / ``est.icp_starts`` / ``est.seg_test_flip`` /
+    ``est.mask_components`` from the options given (a one-line error if out of range, or a flip that an
+    ONNX bundle's graph does not have)."""
     for flag, value, attr in (("--icp-iters", args.icp_iters, "icp_iters"),
                               ("--icp-points", args.icp_points, "icp_num_points")):
         if value is None:
@@ -40,3 +45,5 @@ def apply_inference_args(est, args: argparse.Namespace) -> None:
         est.icp_starts = args.icp_starts
     if args.seg_flip is not None:
         est.seg_test_flip = args.seg_flip
+    if args.mask_components is not None:
+        est.mask_components = args.mask_components

@@ -16,6 +16,7 @@ model:
   mask_median_kernel: 3
   mask_dilate_kernel: 5
   mask_min_pixels: 50
+  mask_components: 1        # the largest component, as the paper; K > 1: an inference setting (docs/api.md "Mask hypotheses")
   # crops: 160 px ≈ the native size of a LineMOD object box (DenseFusion's rounded boxes are 120-200 px)
   crop_size: 160
   crop_margin: 0.0

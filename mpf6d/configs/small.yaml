@@ -16,6 +16,7 @@ model:
   mask_median_kernel: 3
   mask_dilate_kernel: 1     # on the 2x-pooled grid 3 adds a 2-px rim of background: ADD(-S) from predicted masks 8.9 -> 13.8 % (epoch 2), 60.8 -> 63.8 % (epoch 20) on validation
   mask_min_pixels: 50
+  mask_components: 1        # the largest component, as the paper; K > 1: an inference setting (docs/api.md "Mask hypotheses")
   crop_size: 48
   crop_margin: 0.0
   densefusion_rounding: false

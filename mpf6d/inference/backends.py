@@ -47,6 +47,10 @@ class TorchBackend:
     def segment(self, rgb: Tensor) -> Tensor:
         return self.seg(self._fmt(rgb))
 
+    def segment_with_prob(self, rgb: Tensor) -> tuple[Tensor, Tensor]:
+        """(label ``(B, h, w)``, its probability ``(B, h, w)``), for mask hypotheses."""
+        return SegmentationStage(self.model, self.seg.test_flip, with_prob=True)(self._fmt(rgb))
+
     def features(self, rgb: Tensor, mask: Tensor, points: Tensor, choose: Tensor) -> tuple[Tensor, ...]:
         return self.feat(self._fmt(rgb), self._fmt(mask), points, choose)
 
@@ -103,6 +107,14 @@ class OnnxBackend:
 
     def segment(self, rgb: Tensor) -> Tensor:
         return self._run("segmentation", {"rgb": rgb}, ["label"])[0]  # the logits are for the export check
+
+    def segment_with_prob(self, rgb: Tensor) -> tuple[Tensor, Tensor]:
+        """(label ``(B, h, w)``, its probability ``(B, h, w)``), for mask hypotheses."""
+        if "label_prob" not in {o.name for o in self.sessions["segmentation"].get_outputs()}:
+            raise Mpf6dError("this ONNX bundle's segmentation has no label_prob output (exported by an mpf6d "
+                             "before model.mask_components): export the checkpoint again with `mpf6d export`")
+        label, prob = self._run("segmentation", {"rgb": rgb}, ["label", "label_prob"])
+        return label, prob
 
     def features(self, rgb: Tensor, mask: Tensor, points: Tensor, choose: Tensor) -> tuple[Tensor, ...]:
         return tuple(self._run("features", {"rgb": rgb, "mask": mask, "points": points, "choose": choose}))

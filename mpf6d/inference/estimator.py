@@ -159,6 +159,9 @@ class Estimator:
             "cube"; :mod:`mpf6d.geometry.multi_start_icp`); may be set on the instance.
         seg_test_flip: the segmentation also on the mirrored frame, logits averaged (``model.seg_test_flip``);
             may be set on the instance on the torch backend (an ONNX bundle has it in its graph).
+        mask_components: pose hypotheses per class (``model.mask_components``; 1: the largest mask
+            component, K > 1: the K largest posed, the most plausible kept, :mod:`mpf6d.models.mask_hypotheses`);
+            may be set on the instance.
     """
 
     def __init__(self, backend: TorchBackend | OnnxBackend, model_config: ModelConfig, obj_ids: list[int],
@@ -176,6 +179,7 @@ class Estimator:
         self.icp_iters = int(model_config.icp_iters)
         self.icp_num_points = int(model_config.icp_num_points)
         self._icp_starts = model_config.icp_starts
+        self._mask_components = int(model_config.mask_components)
         self.source = source
         self._glue = Glue(model_config, len(self.obj_ids))
         self._lock = threading.Lock()
@@ -368,12 +372,17 @@ class Estimator:
         be = self._backend
         rgb, depth, K = self._tensors(frames)
         timer.start()
-        label = be.segment(rgb).to(self.device)
+        label_prob = None
+        if self.mask_components > 1:  # mask hypotheses: their class mass needs the probabilities
+            label, label_prob = (x.to(self.device) for x in be.segment_with_prob(rgb))
+        else:
+            label = be.segment(rgb).to(self.device)
         if label_override is not None:
             label = label_override.to(self.device)
+            label_prob = None if label_prob is None else torch.ones(label.shape, device=self.device)
         timer.lap("segmentation")
         generator = torch.Generator(device=self.device).manual_seed(self.model_config.sample_seed)
-        props = self._glue.propose_and_crop(label, rgb, depth, K, generator)
+        props = self._glue.propose_and_crop(label, rgb, depth, K, generator, label_prob, self.mask_components)
         props = props.select(props.valid)  # no depth under the mask: not posed (DenseFusion's "lost")
         timer.lap("mask_crop")
         results: list[list[ObjectPose]] = [[] for _ in range(B)]
@@ -384,6 +393,11 @@ class Estimator:
         feats = be.features(props.rgb, props.mask, props.points, props.choose)
         timer.lap("features")
         R, t, conf, emb = be.fusion_heads(feats, props.points, props.choose, props.inst_class)
+        pick = self._glue.choose(props, conf)  # one of each class's mask hypotheses (mask_components > 1)
+        if pick is not None:
+            props = props.select(pick)
+            pick = pick.to(R.device)
+            R, t, conf, emb = R[pick], t[pick], conf[pick], emb[pick]
         timer.lap("fusion_heads")
         for _ in range(self.refine_iters):
             R, t = be.refine(props.points, emb, props.inst_class, R.to(self.device), t.to(self.device))
@@ -443,6 +457,16 @@ class Estimator:
         self._icp_starts = value
 
     @property
+    def mask_components(self) -> int:
+        return self._mask_components
+
+    @mask_components.setter
+    def mask_components(self, value: int) -> None:
+        if int(value) != value or value < 1:
+            raise Mpf6dError(f"mask_components must be an integer ≥ 1 (1: the largest component), got {value!r}")
+        self._mask_components = int(value)
+
+    @property
     def seg_test_flip(self) -> bool:
         if isinstance(self._backend, TorchBackend):
             return self._backend.seg.test_flip
@@ -462,7 +486,7 @@ class Estimator:
         return (f"Estimator({self.model_config.architecture}, {len(self.obj_ids)} objects, backend={self.backend}, "
                 f"device={self.device}, refine_iters={self.refine_iters}, icp_iters={self.icp_iters}, "
                 f"icp_num_points={self.icp_num_points}, icp_starts={self.icp_starts!r}, "
-                f"seg_test_flip={self.seg_test_flip}, "
+                f"seg_test_flip={self.seg_test_flip}, mask_components={self.mask_components}, "
                 f"from {self.source})")
 
 

@@ -109,7 +109,7 @@ def evaluate(est: Any, dataset: Any, protocol: str, out: str | Path, *, max_fram
     metrics["estimator"] = {"checkpoint": checkpoint, "backend": est.backend, "device": str(est.device),
                             "refine_iters": est.refine_iters, "icp_iters": est.icp_iters,
                             "icp_num_points": est.icp_num_points, "icp_starts": est.icp_starts,
-                            "seg_test_flip": est.seg_test_flip,
+                            "seg_test_flip": est.seg_test_flip, "mask_components": est.mask_components,
                             "config": est.config.get("name")}
     metrics["timing"] = {"seconds_per_frame_mean": total / len(times), "seconds_per_frame_median":
                          statistics.median(times), "frames_per_s": len(times) / total if total > 0 else None}
@@ -120,7 +120,9 @@ def evaluate(est: Any, dataset: Any, protocol: str, out: str | Path, *, max_fram
                  f"{len(times) / total:.2f} frames/s; backend {est.backend} on {est.device}, "
                  f"{est.refine_iters} refiner iterations, {est.icp_iters} ICP iterations"
                  f"{f' from the {est.icp_starts!r} starts' if est.icp_iters and est.icp_starts != 'none' else ''}"
-                 f"{', segmentation with test-time flip' if est.seg_test_flip else ''}. Per-image times are "
+                 f"{', segmentation with test-time flip' if est.seg_test_flip else ''}"
+                 f"{f', the best of {est.mask_components} mask components a class' if est.mask_components > 1 else ''}"
+                 f". Per-image times are "
                  f"in the CSV's `time` column.")
     extra = [("Estimator", f"Checkpoint `{checkpoint}`; results `{csv_path.name}`."), ("Timing", timing_md)]
     if unknown:

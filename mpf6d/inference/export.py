@@ -187,7 +187,7 @@ def export_onnx(model: nn.Module, out: str | Path, *, config: dict, obj_ids: lis
     log.info("exporting %s (%d classes) to %s.*.onnx with the %s exporter", config.get("name", "model"), C,
              manifest.with_suffix(""), exporter)
     inst = {0: "I"}
-    _export_one(seg, ex["segmentation"], files["segmentation"], ["rgb"], ["logits", "label"],
+    _export_one(seg, ex["segmentation"], files["segmentation"], ["rgb"], ["logits", "label", "label_prob"],
                 {"rgb": {0: "B", 2: "H", 3: "W"}}, exporter)
     _export_one(feat, ex["features"], files["features"], ["rgb", "mask", "points", "choose"], feat_names,
                 {n: inst for n in ("rgb", "mask", "points", "choose")}, exporter)

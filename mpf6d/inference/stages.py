@@ -7,14 +7,17 @@ stages with the (weight-free) glue between them in Python, so that each stage ca
 =================  ===========================================================================
 stage              what
 =================  ===========================================================================
-segmentation       :class:`SegmentationStage`: normalise, DeepLabV3, argmax → label map (network)
+segmentation       :class:`SegmentationStage`: normalise, DeepLabV3, argmax → label map, and the
+                   label's probability where ``model.mask_components`` > 1 (network)
 mask_crop          :meth:`Glue.propose_and_crop`: classes present, median + dilation + largest
-                   component (in a window around each mask, :func:`postprocess_in_windows`), boxes,
-                   crop windows, S × S crops, N points (glue, torch, no weights)
+                   component, or the K largest (in a window around each mask,
+                   :func:`postprocess_in_windows`), boxes, crop windows, S × S crops, N points (glue,
+                   torch, no weights)
 features           :class:`FeatureStage`: Pyramid ResNet34 (RGB, mask) + PointNet, or DenseFusion's
                    PSPNet embedding (network)
 fusion_heads       :class:`HeadsStage`: Pyramid Fusion / dense fusion, heads, pose of the hypotheses
-                   (``select_pose``) → (R, t, confidence) and the refiner's embedding (network)
+                   (``select_pose``) → (R, t, confidence) and the refiner's embedding (network); with
+                   K mask components a class, the one kept (:meth:`Glue.choose`, glue)
 refinement         :class:`RefinerStage`, one iteration per call (network, looped in Python)
 icp                depth refinement after the network, ``model.icp_iters`` iterations of trimmed
                    point-to-point ICP to the objects' model points (:mod:`mpf6d.geometry.icp`;
@@ -27,6 +30,7 @@ function. ``tests/test_inference_estimator.py`` checks the torch stages against 
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -35,6 +39,8 @@ from torch import Tensor, nn
 from mpf6d.models.config import ModelConfig
 from mpf6d.models.crop import crop_objects, densefusion_boxes, square_boxes
 from mpf6d.models.heads import select_pose
+from mpf6d.models.mask_hypotheses import (best_per_group, candidate_classes, component_mass, hypothesis_generator,
+                                          hypothesis_scores, label_probability, split_hypotheses)
 from mpf6d.models.mask_postprocess import MaskPostprocess, ProcessedMasks, mask_boxes
 
 STAGES = ("segmentation", "mask_crop", "features", "fusion_heads", "refinement", "icp")
@@ -45,19 +51,25 @@ class SegmentationStage(nn.Module):
     """RGB ``(B, 3, H, W)`` in [0, 1] → label map ``(B, h, w)`` int64 on the segmentation grid.
 
     ``test_flip``: average with the mirrored frame's logits (default: the config's ``seg_test_flip``).
-    ``with_logits``: return ``(logits (B, C, h, w), labels)`` instead (the ONNX export checks both)."""
+    ``with_prob``: return ``(labels, label_prob (B, h, w))``, the softmax probability of each cell's label
+    (:func:`~mpf6d.models.mask_hypotheses.label_probability`; the mask hypotheses' mass).
+    ``with_logits``: return ``(logits (B, C, h, w), labels, label_prob)`` (the ONNX export checks all)."""
 
-    def __init__(self, model: nn.Module, test_flip: bool | None = None, with_logits: bool = False) -> None:
+    def __init__(self, model: nn.Module, test_flip: bool | None = None, with_logits: bool = False,
+                 with_prob: bool = False) -> None:
         super().__init__()
         self.model = model
         self.test_flip = bool(model.cfg.seg_test_flip if test_flip is None else test_flip)
         self.with_logits = with_logits
+        self.with_prob = with_prob
 
-    def forward(self, rgb: Tensor) -> Tensor | tuple[Tensor, Tensor]:
+    def forward(self, rgb: Tensor) -> Tensor | tuple[Tensor, ...]:
         # the labels are taken where the background logit bias applies (label_logits), never from raw logits
         logits = self.model.label_logits(self.model.segment(rgb, self.test_flip))
         labels = logits.argmax(dim=1)
-        return (logits, labels) if self.with_logits else labels
+        if self.with_logits:
+            return logits, labels, label_probability(logits)
+        return (labels, label_probability(logits)) if self.with_prob else labels
 
 
 class FeatureStage(nn.Module):
@@ -114,6 +126,9 @@ class Proposals:
         boxes: ``(I, 4)`` mask boxes (x0, y0, x1, y1), full-resolution pixel-edge coordinates.
         rgb, mask: ``(I, 3, S, S)`` / ``(I, 1, S, S)`` crops; points ``(I, N, 3)`` m; choose ``(I, N)``.
         valid: ``(I,)`` bool: at least one pixel of the mask has depth.
+        group: ``(I,)`` int64 the (frame, class) candidate each proposal is a mask component of (one
+            proposal a group unless ``model.mask_components`` > 1).
+        mass: ``(I,)`` the class probability summed over the component (mask hypotheses), or None.
     """
 
     inst_frame: Tensor
@@ -126,16 +141,29 @@ class Proposals:
     points: Tensor
     choose: Tensor
     valid: Tensor
+    group: Tensor
+    mass: Tensor | None = None
 
     def select(self, keep: Tensor) -> "Proposals":
-        """The proposals where ``keep (I,)`` is True."""
+        """The proposals ``keep`` (``(I,)`` bool, or ``(I',)`` int64 indices)."""
         return Proposals(self.inst_frame[keep], self.inst_class[keep], self.masks[keep], self.boxes[keep],
                          self.stride, self.rgb[keep], self.mask[keep], self.points[keep], self.choose[keep],
-                         self.valid[keep])
+                         self.valid[keep], self.group[keep], None if self.mass is None else self.mass[keep])
+
+    @staticmethod
+    def cat(a: "Proposals", b: "Proposals") -> "Proposals":
+        """The proposals of ``a`` then those of ``b`` (same frames and grid)."""
+        def join(name: str):
+            x, y = getattr(a, name), getattr(b, name)
+            if name == "stride" or x is None or y is None:
+                return x
+            return torch.cat([x, y])
+
+        return Proposals(**{f.name: join(f.name) for f in dataclasses.fields(Proposals)})
 
 
-def postprocess_in_windows(post: MaskPostprocess, masks: Tensor, stride: int) -> ProcessedMasks:
-    """Exactly ``post(masks, stride)``, computed on a window around each mask's pixels.
+def postprocess_in_windows(post: MaskPostprocess, masks: Tensor, stride: int, components: int = 1) -> ProcessedMasks:
+    """Exactly ``post(masks, stride, components)``, computed on a window around each mask's pixels.
 
     Median filter, dilation and connected components are local: a window that holds the mask's box plus
     a margin of (median radius + dilation radius + 1) cells gives the same result as the whole grid (the
@@ -147,26 +175,27 @@ def postprocess_in_windows(post: MaskPostprocess, masks: Tensor, stride: int) ->
     """
     M, h, w = masks.shape
     if M == 0:
-        return post(masks, stride)
+        return post(masks, stride, components)
     r = post.median_kernel // 2 + post.dilate_kernel // 2 + 1
     boxes, _ = mask_boxes(masks)
     x0, y0, x1, y1 = boxes.long().unbind(1)
     hh = min(h, int((y1 - y0).max()) + 2 * r)
     ww = min(w, int((x1 - x0).max()) + 2 * r)
     if hh * ww * 2 > h * w:  # large objects: the whole grid is as cheap
-        return post(masks, stride)
+        return post(masks, stride, components)
     sy = (y0 - r).clamp(min=0).minimum(torch.full_like(y0, h - hh))
     sx = (x0 - r).clamp(min=0).minimum(torch.full_like(x0, w - ww))
     ar = torch.arange(M, device=masks.device)[:, None, None]
     rows = (sy[:, None] + torch.arange(hh, device=masks.device))[:, :, None]
     cols = (sx[:, None] + torch.arange(ww, device=masks.device))[:, None, :]
-    p = post(masks[ar, rows, cols], stride)
-    full = torch.zeros_like(masks)
-    full[ar, rows, cols] = p.masks
-    offset = torch.stack([sx, sy, sx, sy], dim=1).to(p.boxes.dtype) * stride
+    p = post(masks[ar, rows, cols], stride, components)
+    src = p.sources()  # each result's window is its input mask's
+    full = masks.new_zeros((src.shape[0], h, w))
+    full[torch.arange(src.shape[0], device=masks.device)[:, None, None], rows[src], cols[src]] = p.masks
+    offset = torch.stack([sx, sy, sx, sy], dim=1)[src].to(p.boxes.dtype) * stride
     found_any = p.masks.flatten(1).any(dim=1)
     out_boxes = torch.where(found_any[:, None], p.boxes + offset, p.boxes)
-    return ProcessedMasks(full, out_boxes, p.pixels, p.found, stride)
+    return ProcessedMasks(full, out_boxes, p.pixels, p.found, stride, p.source)
 
 
 class Glue:
@@ -183,29 +212,49 @@ class Glue:
             return densefusion_boxes(boxes, image_size)
         return square_boxes(boxes, self.cfg.crop_margin)
 
-    def propose_and_crop(self, label: Tensor, rgb: Tensor, depth: Tensor, K: Tensor,
-                         generator: torch.Generator) -> Proposals:
+    def propose_and_crop(self, label: Tensor, rgb: Tensor, depth: Tensor, K: Tensor, generator: torch.Generator,
+                         label_prob: Tensor | None = None, components: int | None = None) -> Proposals:
         """Every class present in each label map ``(B, h, w)``, its post-processed mask, crop and points.
 
         As :meth:`MPF6D.detect`: a class is a candidate when it covers ``mask_min_pixels``
-        full-resolution pixels; it is found when its largest post-processed component does too.
+        full-resolution pixels; it is found when its largest post-processed component does too. With
+        ``components`` = K > 1 (default ``model.mask_components``), each of its K largest components
+        that does is a proposal, with its class mass from ``label_prob (B, h, w)``
+        (:class:`SegmentationStage` ``with_prob``).
         """
         cfg, C, s = self.cfg, self.num_classes, self.cfg.seg_input_downsample
-        B = label.shape[0]
-        dev = label.device
-        counts = torch.zeros(B, C + 1, device=dev).scatter_add_(
-            1, label.reshape(B, -1), torch.ones(1, device=dev).expand(B, label[0].numel()))
-        frame_class = torch.nonzero(counts[:, 1:] * (s * s) >= cfg.mask_min_pixels)
-        inst_frame, inst_class = frame_class[:, 0], frame_class[:, 1] + 1
-        processed = postprocess_in_windows(self.postprocess, label[inst_frame] == inst_class[:, None, None], s)
-        keep = processed.found
-        inst_frame, inst_class = inst_frame[keep], inst_class[keep]
-        masks, boxes = processed.masks[keep], processed.boxes[keep]
-        windows = self.windows(boxes, (rgb.shape[-2], rgb.shape[-1]))
-        crops = crop_objects(rgb, depth, K, masks, s, inst_frame, windows, cfg.crop_size, cfg.num_points,
-                             cfg.mask_rgb, generator)
-        return Proposals(inst_frame, inst_class, masks, boxes, s, crops.rgb, crops.mask, crops.points, crops.choose,
-                         crops.num_valid > 0)
+        k = cfg.mask_components if components is None else components
+        if k > 1 and label_prob is None:
+            raise ValueError("mask hypotheses (mask_components > 1) need the segmentation's label_prob")
+        cand_frame, cand_class = candidate_classes(label, C, s, cfg.mask_min_pixels)
+        processed = postprocess_in_windows(self.postprocess, label[cand_frame] == cand_class[:, None, None], s, k)
+        src = processed.sources()
+
+        def propose(rows: Tensor, gen: torch.Generator) -> Proposals:
+            group = src[rows]
+            inst_frame, inst_class = cand_frame[group], cand_class[group]
+            masks, boxes = processed.masks[rows], processed.boxes[rows]
+            windows = self.windows(boxes, (rgb.shape[-2], rgb.shape[-1]))
+            crops = crop_objects(rgb, depth, K, masks, s, inst_frame, windows, cfg.crop_size, cfg.num_points,
+                                 cfg.mask_rgb, gen)
+            mass = component_mass(masks, label, label_prob, inst_frame, inst_class) if k > 1 else None
+            return Proposals(inst_frame, inst_class, masks, boxes, s, crops.rgb, crops.mask, crops.points,
+                             crops.choose, crops.num_valid > 0, group, mass)
+
+        # the largest components drawn as K = 1 draws them, the others from a generator of their own
+        first, rest = split_hypotheses(k, processed.found)
+        props = propose(first, generator)
+        return props if k == 1 else Proposals.cat(props, propose(rest, hypothesis_generator(generator)))
+
+    @staticmethod
+    def choose(props: Proposals, confidence: Tensor) -> Tensor | None:
+        """Indices of the proposals kept, one per group (the highest confidence × mass,
+        :mod:`mpf6d.models.mask_hypotheses`), given the heads' ``confidence (I,)``; None when each
+        group has one proposal (``model.mask_components`` = 1)."""
+        if props.mass is None:
+            return None
+        return best_per_group(props.group, hypothesis_scores(confidence.to(props.mass.device), props.mass,
+                                                             props.valid))
 
     def depth_points(self, props: Proposals, rgb: Tensor, depth: Tensor, K: Tensor, num_points: int,
                      generator: torch.Generator) -> Tensor:

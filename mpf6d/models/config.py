@@ -59,6 +59,12 @@ class ModelConfig:
         mask_dilate_kernel: dilation of predicted masks (MaskedFusion: 5); 1 disables it.
         mask_min_pixels: a predicted object (largest component) with fewer full-resolution pixels is
             "not found".
+        mask_components: pose hypotheses per class (:mod:`mpf6d.models.mask_hypotheses`): 1 = the
+            paper's (MaskedFusion's) largest component of each class's post-processed mask; K > 1: its
+            K largest components (each ≥ ``mask_min_pixels``) are each posed by the network and the one
+            of the highest confidence × class probability mass is kept — the network's time of up to K×
+            the objects, the depth refinement's unchanged. An inference setting (``mpf6d export
+            --weights-only --set``); training poses the largest component.
 
         crop_size: side S of the square crops the pose branch sees (all objects resized to S × S).
         crop_margin: the square box side is the mask's longer box side × (1 + margin).
@@ -156,6 +162,7 @@ class ModelConfig:
     mask_median_kernel: int = 3
     mask_dilate_kernel: int = 5
     mask_min_pixels: int = 50
+    mask_components: int = 1
 
     crop_size: int = 160
     crop_margin: float = 0.0
@@ -250,6 +257,8 @@ class ModelConfig:
         for k in ("mask_median_kernel", "mask_dilate_kernel"):
             if getattr(self, k) < 1 or getattr(self, k) % 2 == 0:
                 raise bad(k, "must be an odd integer ≥ 1")
+        if self.mask_components < 1:
+            raise bad("mask_components", "must be ≥ 1 (1: the largest component, as the paper)")
         if len(self.seg_layers) != 4 or min(self.seg_layers) < 1:
             raise bad("seg_layers", "needs four stages of ≥ 1 block")
         if len(self.resnet_layers) != 4 or min(self.resnet_layers) < 1:

@@ -1,5 +1,8 @@
 """Predicted-mask post-processing (MaskedFusion): median 3×3, dilation 5×5, largest component, box.
 
+Or the K largest components of each mask (``components = K``), the pose hypotheses of
+:mod:`mpf6d.models.mask_hypotheses`.
+
 Batched over masks, no Python loop over objects. It runs on the grid of the segmentation (full
 resolution when ``seg_input_downsample = 1``, as in the paper). Filters are torch pooling; the
 connected components are SciPy's labelling on the CPU (one call for the batch) and a torch label
@@ -18,15 +21,18 @@ from torch import Tensor, nn
 
 @dataclass
 class ProcessedMasks:
-    """Result of :class:`MaskPostprocess` for M masks on an ``h × w`` grid of stride ``stride`` pixels.
+    """Result of :class:`MaskPostprocess` for M input masks and K components each (M' = M·K results)
+    on an ``h × w`` grid of stride ``stride`` pixels.
 
     Attributes:
-        masks: ``(M, h, w)`` bool, the largest component after median filter and dilation.
-        boxes: ``(M, 4)`` float32 (x0, y0, x1, y1) in full-resolution pixel-edge coordinates (pixel u
+        masks: ``(M', h, w)`` bool, after median filter and dilation the largest component (K = 1), or
+            mask m's K largest at rows m·K … m·K + K − 1, largest first (empty where it has fewer).
+        boxes: ``(M', 4)`` float32 (x0, y0, x1, y1) in full-resolution pixel-edge coordinates (pixel u
             spans [u, u + 1)); all zeros where not found.
-        pixels: ``(M,)`` int64, full-resolution pixels of the kept component.
-        found: ``(M,)`` bool, ``pixels ≥ min_pixels``.
+        pixels: ``(M',)`` int64, full-resolution pixels of the kept component.
+        found: ``(M',)`` bool, ``pixels ≥ min_pixels``.
         stride: full-resolution pixels per grid cell (the segmentation's input downsampling).
+        source: ``(M',)`` int64, the input mask each result comes from (None: ``arange(M)``, K = 1).
     """
 
     masks: Tensor
@@ -34,6 +40,13 @@ class ProcessedMasks:
     pixels: Tensor
     found: Tensor
     stride: int
+    source: Tensor | None = None
+
+    def sources(self) -> Tensor:
+        """``(M',)`` int64 input mask of each result (:attr:`source`, or ``arange(M')`` when K = 1)."""
+        if self.source is not None:
+            return self.source
+        return torch.arange(self.masks.shape[0], device=self.masks.device)
 
 
 def median_filter_binary(masks: Tensor, kernel: int) -> Tensor:
@@ -114,6 +127,23 @@ def largest_component(masks: Tensor, weights: Tensor | None = None) -> Tensor:
     return masks & (labels == best[:, None, None])
 
 
+def largest_components(masks: Tensor, k: int) -> Tensor:
+    """Each mask's ``k`` largest 8-connected components ``(M·k, h, w)`` bool: mask m's at rows m·k …
+    m·k + k − 1, by pixel count, largest first (ties: the component of the earlier last pixel first, as
+    :func:`largest_component`); all False where a mask has fewer than ``k`` components."""
+    M, h, w = masks.shape
+    labels = connected_components(masks)
+    sizes = torch.zeros(M * h * w + 1, device=masks.device).index_add_(0, labels.reshape(-1),
+                                                                       masks.float().reshape(-1))
+    # a stable sort keeps the first of equal sizes first, as argmax does: rank 0 is largest_component's
+    order = torch.sort(sizes[1:].view(M, h * w), dim=1, descending=True, stable=True)
+    size, at = order.values[:, :k], order.indices[:, :k]  # (M, k); k ≤ h·w
+    best = at + 1 + torch.arange(M, device=masks.device)[:, None] * (h * w)
+    best = torch.where(size > 0, best, torch.full_like(best, -1))  # fewer than k components: nothing
+    rep = masks.repeat_interleave(k, dim=0)
+    return rep & (labels.repeat_interleave(k, dim=0) == best.reshape(-1)[:, None, None])
+
+
 def mask_boxes(masks: Tensor, stride: int = 1) -> tuple[Tensor, Tensor]:
     """Tight boxes of masks ``(M, h, w)`` on a grid of ``stride`` pixels.
 
@@ -134,14 +164,15 @@ def mask_boxes(masks: Tensor, stride: int = 1) -> tuple[Tensor, Tensor]:
 
 
 class MaskPostprocess(nn.Module):
-    """Median filter, dilation, largest connected component and box of predicted masks.
+    """Median filter, dilation, largest connected component (or the K largest) and box of predicted masks.
 
     Args:
         median_kernel: median filter size (MaskedFusion: 3; 1 = off).
         dilate_kernel: dilation size (MaskedFusion: 5; 1 = off).
         min_pixels: a component with fewer full-resolution pixels is "not found".
 
-    ``forward(masks (M, h, w) bool, stride)`` → :class:`ProcessedMasks`.
+    ``forward(masks (M, h, w) bool, stride, components=1)`` → :class:`ProcessedMasks` (M·components
+    results; see there).
     """
 
     def __init__(self, median_kernel: int = 3, dilate_kernel: int = 5, min_pixels: int = 50) -> None:
@@ -150,14 +181,18 @@ class MaskPostprocess(nn.Module):
         self.dilate_kernel = dilate_kernel
         self.min_pixels = min_pixels
 
-    def forward(self, masks: Tensor, stride: int = 1) -> ProcessedMasks:
+    def forward(self, masks: Tensor, stride: int = 1, components: int = 1) -> ProcessedMasks:
+        if components < 1:
+            raise ValueError(f"components must be ≥ 1, got {components}")
+        dev = masks.device
+        source = None if components == 1 else torch.arange(masks.shape[0], device=dev).repeat_interleave(components)
         if masks.shape[0] == 0:
-            empty = torch.zeros(0, dtype=torch.bool, device=masks.device)
-            return ProcessedMasks(masks, torch.zeros(0, 4, device=masks.device),
-                                  torch.zeros(0, dtype=torch.long, device=masks.device), empty, stride)
+            empty = torch.zeros(0, dtype=torch.bool, device=dev)
+            return ProcessedMasks(masks, torch.zeros(0, 4, device=dev), torch.zeros(0, dtype=torch.long, device=dev),
+                                  empty, stride, source)
         m = dilate_binary(median_filter_binary(masks, self.median_kernel), self.dilate_kernel)
-        m = largest_component(m)
+        m = largest_component(m) if components == 1 else largest_components(m, components)
         pixels = m.flatten(1).sum(dim=1) * (stride * stride)
         boxes, nonempty = mask_boxes(m, stride)
         found = nonempty & (pixels >= self.min_pixels)
-        return ProcessedMasks(m, boxes, pixels, found, stride)
+        return ProcessedMasks(m, boxes, pixels, found, stride, source)

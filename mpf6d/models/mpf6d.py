@@ -22,6 +22,8 @@ from mpf6d.geometry.multi_start_icp import multi_start_icp, start_rotations
 from mpf6d.models.config import ModelConfig
 from mpf6d.models.crop import crop_objects, densefusion_boxes, square_boxes
 from mpf6d.models.heads import PoseHeads, select_pose
+from mpf6d.models.mask_hypotheses import (best_per_group, candidate_classes, component_mass, hypothesis_generator,
+                                          hypothesis_scores, label_probability, split_hypotheses)
 from mpf6d.models.mask_postprocess import MaskPostprocess, ProcessedMasks, mask_boxes
 from mpf6d.models.pointnet import PointNet
 from mpf6d.models.pyramid_fusion import ConcatFusion, PyramidFusion, gather_cells
@@ -76,6 +78,31 @@ class MPF6DOutput:
     def final_pose(self) -> tuple[Tensor, Tensor]:
         """The last refined pose, or the network's own when no refiner iteration ran."""
         return self.refined[-1] if self.refined else (self.R, self.t)
+
+    def select(self, index: Tensor) -> "MPF6DOutput":
+        """The instances ``index`` (``(I',)`` int64 or ``(I,)`` bool) of this output (``seg_logits``, per
+        frame, stays whole)."""
+        def pick(x: Tensor | None) -> Tensor | None:
+            return None if x is None else x[index]
+
+        return MPF6DOutput(self.seg_logits, self.points[index], self.quat[index], self.trans[index],
+                           self.conf[index], self.valid[index], self.R[index], self.t[index],
+                           [(R[index], t[index]) for R, t in self.refined], pick(self.choose), pick(self.pixels),
+                           pick(self.windows), pick(self.masks), self.mask_stride, pick(self.mask_found),
+                           pick(self.num_valid))
+
+    @staticmethod
+    def concat(a: "MPF6DOutput", b: "MPF6DOutput") -> "MPF6DOutput":
+        """The instances of ``a`` then those of ``b`` (same frames, refiner iterations and mask grid)."""
+        def cat(x: Tensor | None, y: Tensor | None) -> Tensor | None:
+            return None if x is None or y is None else torch.cat([x, y])
+
+        return MPF6DOutput(a.seg_logits, cat(a.points, b.points), cat(a.quat, b.quat), cat(a.trans, b.trans),
+                           cat(a.conf, b.conf), cat(a.valid, b.valid), cat(a.R, b.R), cat(a.t, b.t),
+                           [(cat(Ra, Rb), cat(ta, tb)) for (Ra, ta), (Rb, tb) in zip(a.refined, b.refined)],
+                           cat(a.choose, b.choose), cat(a.pixels, b.pixels), cat(a.windows, b.windows),
+                           cat(a.masks, b.masks), a.mask_stride, cat(a.mask_found, b.mask_found),
+                           cat(a.num_valid, b.num_valid))
 
 
 @dataclass
@@ -271,13 +298,59 @@ class MPF6D(nn.Module):
                 m.training = training
 
     def predict_masks(self, seg_logits: Tensor, inst_frame: Tensor, inst_class: Tensor,
-                      label: Tensor | None = None) -> ProcessedMasks:
+                      label: Tensor | None = None, components: int = 1) -> ProcessedMasks:
         """Post-processed predicted masks ``(I, h, w)`` of the given (frame, class) pairs (``label``: the
-        frames' :meth:`labels` when the caller has them already)."""
+        frames' :meth:`labels` when the caller has them already); with ``components`` = K > 1 each
+        pair's K largest components, ``(I·K, h, w)`` (:class:`ProcessedMasks`)."""
         with torch.no_grad():
             if label is None:
                 label = self.labels(seg_logits)
-            return self.mask_postprocess(label[inst_frame] == inst_class[:, None, None], self.cfg.seg_input_downsample)
+            return self.mask_postprocess(label[inst_frame] == inst_class[:, None, None], self.cfg.seg_input_downsample,
+                                         components)
+
+    def choose_hypotheses(self, out: MPF6DOutput, group: Tensor, seg_logits: Tensor, inst_frame: Tensor,
+                          inst_class: Tensor) -> Tensor:
+        """Indices ``(G,)`` of the pose hypotheses kept, one per group of ``group (I,)`` (the (frame,
+        class) pair each hypothesis is a mask component of): the highest confidence × class mass
+        (:mod:`mpf6d.models.mask_hypotheses`); ``inst_frame``, ``inst_class`` ``(I,)`` the hypotheses'."""
+        label_logits = self.label_logits(seg_logits)
+        label = segmentation_labels(label_logits)
+        mass = component_mass(out.masks, label, label_probability(label_logits), inst_frame, inst_class)
+        confidence = out.conf.amax(dim=1) if out.conf.shape[0] else out.conf.new_zeros(0)
+        return best_per_group(group, hypothesis_scores(confidence, mass, out.valid))
+
+    def estimate_hypotheses(self, seg_logits: Tensor, rgb: Tensor, depth: Tensor, K: Tensor, inst_frame: Tensor,
+                            inst_class: Tensor, processed: ProcessedMasks, components: int, refine_iters: int,
+                            generator: torch.Generator | None, *, unfound_largest: bool = False
+                            ) -> tuple[MPF6DOutput, Tensor]:
+        """Poses of the (frame, class) pairs ``inst_frame``, ``inst_class`` ``(M,)`` from their predicted
+        masks ``processed`` (:meth:`predict_masks` with ``components`` = K), one a pair: its largest
+        component (K = 1), or the hypothesis :meth:`choose_hypotheses` keeps. The components not found
+        are not posed (``unfound_largest``: a pair's largest is, as invalid — the validation poses every
+        instance). The largest components draw their points from ``generator`` as K = 1 does, the others
+        from :func:`~mpf6d.models.mask_hypotheses.hypothesis_generator`.
+
+        Returns (the output, ``(I,)`` int64 the row of ``processed`` each of its instances comes from),
+        ascending by pair.
+        """
+        src = processed.sources()
+        first, rest = split_hypotheses(components, processed.found, unfound_largest)
+
+        def pose(rows: Tensor, gen: torch.Generator | None) -> MPF6DOutput:
+            pair = src[rows]
+            return self.estimate_poses(seg_logits, rgb, depth, K, inst_frame[pair], inst_class[pair],
+                                       processed.masks[rows], processed.stride, processed.boxes[rows],
+                                       processed.found[rows], refine_iters, gen)
+
+        out = pose(first, generator)
+        if components == 1:
+            return out, first
+        # (with torch's global stream, generator None, the other components draw from it too)
+        out = MPF6DOutput.concat(out, pose(rest, None if generator is None else hypothesis_generator(generator)))
+        rows = torch.cat([first, rest])
+        pair = src[rows]
+        pick = self.choose_hypotheses(out, pair, seg_logits, inst_frame[pair], inst_class[pair])
+        return out.select(pick), rows[pick]
 
     def crop_windows(self, boxes: Tensor, image_size: tuple[int, int]) -> Tensor:
         """Crop windows of mask boxes ``(I, 4)``: square with margin, or DenseFusion's rounding."""
@@ -327,7 +400,8 @@ class MPF6D(nn.Module):
                 ``detect`` is deterministic).
 
         Returns, per frame, one :class:`Detection` per class found (largest component of its predicted
-        mask, with valid depth); a class not found is absent. Runs in eval mode under
+        mask, with valid depth; or the best of its ``cfg.mask_components`` largest,
+        :mod:`mpf6d.models.mask_hypotheses`); a class not found is absent. Runs in eval mode under
         ``torch.inference_mode`` and restores the module's mode.
         """
         self._check_inputs(rgb, depth, K)
@@ -345,22 +419,19 @@ class MPF6D(nn.Module):
     def _detect(self, rgb: Tensor, depth: Tensor, K: Tensor, iters: int,
                 generator: torch.Generator) -> list[list[Detection]]:
         B, _, H, W = rgb.shape
-        C, s = self.num_classes, self.cfg.seg_input_downsample
+        C, s, k = self.num_classes, self.cfg.seg_input_downsample, self.cfg.mask_components
         seg_logits = self.segment(rgb, self.cfg.seg_test_flip)
         label = self.labels(seg_logits)
-        counts = torch.zeros(B, C + 1, device=rgb.device).scatter_add_(
-            1, label.view(B, -1), torch.ones(1, device=rgb.device).expand(B, label[0].numel()))
-        frame_class = torch.nonzero(counts[:, 1:] * (s * s) >= self.cfg.mask_min_pixels)
-        inst_frame, inst_class = frame_class[:, 0], frame_class[:, 1] + 1
-        processed = self.mask_postprocess(label[inst_frame] == inst_class[:, None, None], s)
-        keep = processed.found
-        inst_frame, inst_class = inst_frame[keep], inst_class[keep]
-        out = self.estimate_poses(seg_logits, rgb, depth, K, inst_frame, inst_class, processed.masks[keep], s,
-                                  processed.boxes[keep], keep[keep], iters, generator)
+        inst_frame, inst_class = candidate_classes(label, C, s, self.cfg.mask_min_pixels)
+        processed = self.mask_postprocess(label[inst_frame] == inst_class[:, None, None], s, k)
+        out, rows = self.estimate_hypotheses(seg_logits, rgb, depth, K, inst_frame, inst_class, processed, k, iters,
+                                             generator)
+        pair = processed.sources()[rows]
+        inst_frame, inst_class, boxes = inst_frame[pair], inst_class[pair], processed.boxes[rows]
         R, t = out.final_pose
         full_masks = upsample_masks(out.masks, s, (H, W))
         detections: list[list[Detection]] = [[] for _ in range(B)]
-        boxes = processed.boxes[keep].clamp_min(0).minimum(rgb.new_tensor([W, H, W, H])).tolist()
+        boxes = boxes.clamp_min(0).minimum(rgb.new_tensor([W, H, W, H])).tolist()
         best_conf = out.conf.max(dim=1).values.tolist() if out.conf.shape[0] else []
         for i, (f, c, ok) in enumerate(zip(inst_frame.tolist(), inst_class.tolist(), out.valid.tolist())):
             if ok:

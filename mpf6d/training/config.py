@@ -73,7 +73,8 @@ class TrainConfig:
     """Keep the network's weights (and so its convolutions' activations) in channels-last memory
     format, oneDNN's preferred layout on CPU (small's step on 2 cores: 0.81 -> 0.65 s). The same
     training within float rounding, except that dropout draws its masks in memory order: the same
-    distribution, not step for step the same run as without."""
+    distribution, not step for step the same run as without. Ignored, with a note in the log, where it
+    is known to crash (PyTorch 2.14 on AVX-512 CPUs: ``trainer.channels_last_training_crashes``)."""
     freeze_batchnorm: bool = False
     """Keep every BatchNorm layer in eval mode (running statistics, affine weights still trained). Makes a
     step independent of how frames are split across processes: used by the DDP equivalence test."""

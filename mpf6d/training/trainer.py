@@ -51,7 +51,7 @@ from mpf6d.training.distributed import (
     teardown_distributed,
 )
 from mpf6d.models.mask_postprocess import mask_boxes
-from mpf6d.models.mpf6d import depth_refine, icp_observed_points, instance_mask_iou
+from mpf6d.models.mpf6d import MPF6DOutput, depth_refine, icp_observed_points, instance_mask_iou
 from mpf6d.training.losses import (
     ObjectTable,
     add_distance,
@@ -441,6 +441,23 @@ def _tag(name: str) -> str:
 
 
 # ------------------------------------------------------------------------------------------------ trainer
+
+#: Why ``train.channels_last`` is refused where :func:`channels_last_training_crashes` says so.
+CHANNELS_LAST_CRASH = ("PyTorch 2.14's oneDNN convolution backward corrupts the heap with channels-last weights "
+                       "on AVX-512 CPUs: the run dies with a segmentation fault in its first step")
+
+
+def channels_last_training_crashes(device: torch.device) -> bool:
+    """Whether channels-last training is known to crash on ``device``: a CPU whose ATen kernels use
+    AVX-512 (``torch.backends.cpu.get_cpu_capability()``) under PyTorch 2.14, where
+    ``mkldnn_convolution_backward_weights`` frees a corrupted buffer in the first step of `small`
+    (seen 2026-12-21 on an AMD EPYC with AVX-512; the same run with AVX2 kernels, or contiguous
+    weights, trains). Inference in channels-last (no backward) is not affected."""
+    if device.type != "cpu" or not torch.__version__.startswith("2.14."):
+        return False
+    return torch.backends.cpu.get_cpu_capability().startswith("AVX512")
+
+
 class Trainer:
     """Runs a :class:`RunPlan` in this process (one rank of a DDP group, or alone)."""
 
@@ -507,7 +524,9 @@ class Trainer:
                             if plan.init is not None and plan.resume is None else None)
         if t.sync_batchnorm and ctx.distributed and self.device.type == "cuda":
             self.module = nn.SyncBatchNorm.convert_sync_batchnorm(self.module)
-        if t.channels_last:  # before the optimiser and the average take their references
+        # before the optimiser and the average take their references
+        self.channels_last_refused = t.channels_last and channels_last_training_crashes(self.device)
+        if t.channels_last and not self.channels_last_refused:
             self.module.to(memory_format=torch.channels_last)
         self.optimizer = self._make_optimizer()
         # the weights' moving average: what validation, `best` and the checkpoints' weights are
@@ -537,6 +556,9 @@ class Trainer:
                                 resume_step=self.step if plan.resume is not None else None)
         if self.init_report is not None:
             self.logger.info(self.init_report.message())
+        if self.channels_last_refused:
+            self.logger.info(f"note: train.channels_last is ignored on this CPU ({CHANNELS_LAST_CRASH}): the weights "
+                             "stay contiguous (the same training within rounding, ~20 % slower a step)")
         self._perf = {"steps": 0, "time": 0.0, "wait": 0.0, "samples": 0, "instances": 0,
                       **{f"phase_{k}": 0.0 for k in STEP_PHASES}}
         self._phase: dict[str, float] = {}  # seconds per phase of the current step
@@ -861,6 +883,9 @@ class Trainer:
         * with ``model.icp_iters`` > 0, the same keys suffixed ``_icp``: this validation's final poses after
           the depth refinement (:func:`~mpf6d.geometry.icp.icp_refine`); the unsuffixed keys,
           which drive ``best`` and the margins, stay the network's;
+        * with ``model.mask_components`` = K > 1 the predicted-mask poses are those of each instance's
+          kept hypothesis among its class mask's K largest components (:meth:`MPF6D.estimate_hypotheses`;
+          the GT-mask figures and every draw of the largest components are K = 1's);
         * ``val/found``: share of instances whose predicted mask (the argmax of its class, before
           post-processing) has IoU ≥ 0.5 with the visible GT mask; ``val/lost_pred``: instances the
           predicted masks lose (no component);
@@ -909,13 +934,16 @@ class Trainer:
                 gt_masks = batch.inst_mask.bool()
                 gt_boxes, gt_found = mask_boxes(gt_masks)
                 label = model.labels(seg_logits)  # once, for the masks and the found rate
-                pred = model.predict_masks(seg_logits, fr, cls, label)
+                # with mask hypotheses (model.mask_components > 1) several components an instance, one kept
+                k = model.cfg.mask_components
+                pred = model.predict_masks(seg_logits, fr, cls, label, k)
                 args = (batch.rgb, batch.depth, batch.K, fr, cls)
                 passed: dict[str, list[torch.Tensor]] = {}  # mode → each instance's [pass, posed]
-                for key, (masks, stride, boxes, found) in {
-                        "gt": (gt_masks, 1, gt_boxes, gt_found),
-                        "pred": (pred.masks, pred.stride, pred.boxes, pred.found)}.items():
-                    out = model.estimate_poses(seg_logits, *args, masks, stride, boxes, found, iters, gen)
+                outs: dict[str, MPF6DOutput] = {
+                    "gt": model.estimate_poses(seg_logits, *args, gt_masks, 1, gt_boxes, gt_found, iters, gen),
+                    "pred": model.estimate_hypotheses(seg_logits, *args, pred, k, iters, gen,
+                                                      unfound_largest=True)[0]}
+                for key, out in outs.items():
                     s_, *passed[key] = self._pose_stats(out, batch, iters > 0)
                     stats[key] += s_
                     if iters > 0:  # the same poses before the refiner: what it buys
@@ -926,7 +954,8 @@ class Trainer:
                         stats[f"{key}_icp"] += s_
                 final = "_icp" if icp else ""  # the poses inference returns
                 (ok_gt, _), (ok_pred, posed) = passed[f"gt{final}"], passed[f"pred{final}"]
-                gap += mask_gap_counts(ok_gt, ok_pred, posed, instance_mask_iou(pred.masks, pred.stride, gt_masks))
+                gap += mask_gap_counts(ok_gt, ok_pred, posed, instance_mask_iou(outs["pred"].masks, pred.stride,
+                                                                                gt_masks))
                 # found: the raw predicted mask of the instance's class vs its visible GT mask
                 iou = instance_mask_iou(label[fr] == cls[:, None, None], self.cfg.model.seg_input_downsample,
                                         gt_masks)
