@@ -47,6 +47,8 @@ def test_the_k_largest_components_come_largest_first_with_their_source():
     assert not (p.masks[0] & p.masks[1]).any() and bool((p.masks[:4] <= m0).all())
     # on a grid of stride 4 the pixels count full-resolution pixels
     assert post(m0[None], 4, components=2).pixels.tolist() == [36 * 16, 20 * 16]
+    tiny = post(torch.ones(1, 1, 2, dtype=torch.bool), 1, components=4)  # more ranks than cells
+    assert tiny.pixels.tolist() == [2, 0, 0, 0]
     with pytest.raises(ValueError, match="components must be ≥ 1"):
         post(m0[None], 1, components=0)
 

@@ -137,7 +137,9 @@ def largest_components(masks: Tensor, k: int) -> Tensor:
                                                                        masks.float().reshape(-1))
     # a stable sort keeps the first of equal sizes first, as argmax does: rank 0 is largest_component's
     order = torch.sort(sizes[1:].view(M, h * w), dim=1, descending=True, stable=True)
-    size, at = order.values[:, :k], order.indices[:, :k]  # (M, k); k ≤ h·w
+    size, at = order.values[:, :k], order.indices[:, :k]  # (M, k)
+    if size.shape[1] < k:  # a grid of fewer cells than k: the missing ranks are empty
+        size, at = F.pad(size, (0, k - size.shape[1])), F.pad(at, (0, k - at.shape[1]))
     best = at + 1 + torch.arange(M, device=masks.device)[:, None] * (h * w)
     best = torch.where(size > 0, best, torch.full_like(best, -1))  # fewer than k components: nothing
     rep = masks.repeat_interleave(k, dim=0)
