@@ -558,7 +558,7 @@ class Trainer:
             self.logger.info(self.init_report.message())
         if self.channels_last_refused:
             self.logger.info(f"note: train.channels_last is ignored on this CPU ({CHANNELS_LAST_CRASH}): the weights "
-                             "stay contiguous (the same training within rounding, ~20 % slower a step)")
+                             "stay contiguous (the same training within rounding)")
         self._perf = {"steps": 0, "time": 0.0, "wait": 0.0, "samples": 0, "instances": 0,
                       **{f"phase_{k}": 0.0 for k in STEP_PHASES}}
         self._phase: dict[str, float] = {}  # seconds per phase of the current step
