@@ -98,6 +98,7 @@ class OnnxBackend:
             except Exception as e:  # noqa: BLE001 - onnxruntime raises its own exception types
                 raise Mpf6dError(f"onnxruntime cannot load it ({str(e).splitlines()[0][:200]})", path) from None
         self.inputs = {k: [i.name for i in s.get_inputs()] for k, s in self.sessions.items()}
+        self.outputs = {k: {o.name for o in s.get_outputs()} for k, s in self.sessions.items()}
         self.device = torch.device("cpu")
 
     def _run(self, stage: str, named: dict[str, Tensor], outputs: list[str] | None = None) -> list[Tensor]:
@@ -110,7 +111,7 @@ class OnnxBackend:
 
     def segment_with_prob(self, rgb: Tensor) -> tuple[Tensor, Tensor]:
         """(label ``(B, h, w)``, its probability ``(B, h, w)``), for mask hypotheses."""
-        if "label_prob" not in {o.name for o in self.sessions["segmentation"].get_outputs()}:
+        if "label_prob" not in self.outputs["segmentation"]:
             raise Mpf6dError("this ONNX bundle's segmentation has no label_prob output (exported by an mpf6d "
                              "before model.mask_components): export the checkpoint again with `mpf6d export`")
         label, prob = self._run("segmentation", {"rgb": rgb}, ["label", "label_prob"])
