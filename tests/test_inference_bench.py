@@ -3,7 +3,9 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
+import torch
 
 from inference_data import one_torch_thread  # noqa: F401
 from mpf6d.cli.main import main
@@ -22,6 +24,38 @@ def test_label_map_has_k_objects_of_a_linemod_box_each():
         assert int((label == c).sum()) == (OBJECT_PX // 4) ** 2
     with pytest.raises(Exception, match="exceeds the network's 2 classes"):
         object_label_map(3, 2, (480, 640), stride=1)
+
+
+def test_label_map_gives_each_object_its_mask_hypotheses():
+    from scipy import ndimage
+
+    from mpf6d.models.mask_postprocess import MaskPostprocess
+
+    label = object_label_map(3, 13, (480, 640), stride=8, components=3)
+    for c in (1, 2, 3):
+        parts, n = ndimage.label((label[0] == c).numpy(), structure=np.ones((3, 3)))
+        sizes = sorted(np.bincount(parts.ravel())[1:].tolist(), reverse=True)
+        assert n == 3 and sizes[0] == (OBJECT_PX // 8) ** 2 and sizes[1] == sizes[2] == 5 * 5  # 40 px = 5 cells
+    # the shipped post-processing (median filter, 5 x 5 dilation) keeps them apart: three hypotheses a class
+    post = MaskPostprocess(median_kernel=3, dilate_kernel=5, min_pixels=50)
+    out = post(label == torch.arange(1, 4)[:, None, None], 8, 3)
+    assert out.found.view(3, 3).all()
+    assert object_label_map(2, 13, (480, 640), stride=8).eq(1).sum() == (OBJECT_PX // 8) ** 2  # 1: squares only
+    assert int(object_label_map(1, 13, (480, 640), stride=1, components=7).eq(1).sum()) == 120 ** 2 + 6 * 40 ** 2
+    with pytest.raises(Exception, match="8 mask components per object do not fit a 480-pixel-high frame"):
+        object_label_map(1, 13, (480, 640), stride=1, components=8)
+
+
+def test_bench_times_the_mask_hypotheses(capsys):
+    argv = ["bench", "--config", "small", "--set", *TINY, "--image-size", "240x320", "--frames", "1",
+            "--warmup", "0", "--objects", "2", "--threads", "1", "--json"]
+    assert main([*argv, "--mask-components", "3"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["mask_components"] == 3 and res["posed_objects"] == 2  # three poses a class, one kept
+    assert main([*argv, "--set", *TINY, "model.mask_components=2"]) == 0
+    assert json.loads(capsys.readouterr().out)["mask_components"] == 2  # the config's own
+    assert main([*argv, "--mask-components", "0"]) == 2
+    assert "mask_components must be an integer ≥ 1" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("backend", ["torch", pytest.param("onnxruntime", marks=pytest.mark.slow)])

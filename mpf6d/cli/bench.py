@@ -27,6 +27,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=int, default=None, help="CPU threads (torch.set_num_threads and onnxruntime)")
     p.add_argument("--device", default=None, help="torch device (default: cuda when available)")
     p.add_argument("--refine-iters", type=int, default=None, help="refiner iterations (default: the config's)")
+    p.add_argument("--mask-components", type=int, default=None, metavar="K",
+                   help="mask hypotheses a class (default: the config's or checkpoint's model.mask_components); "
+                        "with K > 1 each object's mask gets K - 1 smaller components too, so that the K poses "
+                        "a class are timed")
     p.add_argument("--image-size", default="480x640", metavar="HxW", help="frame size (default 480x640)")
     p.add_argument("--memory-format", default="auto", choices=("auto", "channels_last", "contiguous"),
                    help="torch backend's memory format (auto: channels-last on CPU)")
@@ -64,6 +68,8 @@ def run(args: argparse.Namespace) -> int:
                                         refine_iters=args.refine_iters, onnx=args.onnx, threads=args.threads,
                                         channels_last=cl)
         name, weights = str(est.config.get("name", "?")), f"checkpoint {args.checkpoint}"
+    if args.mask_components is not None:
+        est.mask_components = args.mask_components  # the Estimator's own range check
     res = run_benchmark(est, config=name, weights=weights, frames=args.frames, warmup=args.warmup,
                         objects=args.objects, image_size=(h, w), threads=args.threads)
     if args.json:

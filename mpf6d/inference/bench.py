@@ -7,7 +7,9 @@ extraction, fusion + heads, refinement; ``total`` is the whole ``predict`` call 
 conversion, stages, results). The segmentation runs in full, then its label map is replaced by one that
 shows K objects (120×120 px squares, a typical LineMOD box at 640×480, classes 1..K), so that the pose
 branch always does K objects' work — random weights cannot segment, and a trained network finds nothing
-in random colours. Medians and 90th percentiles are over N frames after W warm-up frames.
+in random colours. With mask hypotheses (``model.mask_components`` = M > 1) each object's mask also has
+M − 1 smaller components (40×40 px squares above and below it), so that the M poses a class and the
+choice among them are timed as a trained network's cluttered masks cost them. Medians and 90th percentiles are over N frames after W warm-up frames.
 
 ``cpu_ms_median`` is the process's CPU time per frame (all threads): on a shared machine it is the
 more stable figure (wall time stretches with the load average, which is recorded too).
@@ -64,6 +66,7 @@ class BenchResult:
     cpu_ms_median: float = 0.0
     load_average: tuple[float, float, float] = (0.0, 0.0, 0.0)
     machine: dict = field(default_factory=dict)
+    mask_components: int = 1  # pose hypotheses a class (``model.mask_components``)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -74,7 +77,9 @@ class BenchResult:
         """A human-readable table of the figures."""
         lines = [f"config {self.config} ({self.weights}), backend {self.backend}, device {self.device}, "
                  f"{self.threads} threads, {self.image_size[1]}x{self.image_size[0]}, {self.objects} object(s), "
-                 f"{self.refine_iters} refiner iterations; {self.frames} frames after {self.warmup} warm-up",
+                 f"{self.refine_iters} refiner iterations"
+                 + (f", {self.mask_components} mask hypotheses a class" if self.mask_components > 1 else "")
+                 + f"; {self.frames} frames after {self.warmup} warm-up",
                  f"{'stage':<28}{'median ms':>10}{'p90 ms':>10}"]
         names = {"segmentation": "segmentation", "mask_crop": "mask post-processing + crop",
                  "features": "feature extraction", "fusion_heads": "fusion + heads", "refinement": "refinement",
@@ -104,19 +109,39 @@ def synthetic_frame(image_size: tuple[int, int] = (480, 640), seed: int = 0) -> 
     return rgb, depth, K
 
 
-def object_label_map(objects: int, num_classes: int, image_size: tuple[int, int], stride: int) -> torch.Tensor:
+def object_label_map(objects: int, num_classes: int, image_size: tuple[int, int], stride: int,
+                     components: int = 1) -> torch.Tensor:
     """``(1, h, w)`` int64 labels on the segmentation grid with ``objects`` squares of classes 1..objects,
-    side :data:`OBJECT_PX` pixels, spread along the frame's middle row."""
+    side :data:`OBJECT_PX` pixels, spread along the frame's middle row; with ``components`` = M > 1 each
+    class also has M − 1 squares of side :data:`OBJECT_PX` / 3 in its column, above and below its square in
+    turn (separate 8-connected components, smaller than the main one, so that it stays the largest)."""
     if objects > num_classes:
         raise Mpf6dError(f"--objects {objects} exceeds the network's {num_classes} classes (one pose per class)")
+    if components < 1:
+        raise Mpf6dError(f"mask components must be ≥ 1, got {components}")
     H, W = image_size
     h, w = -(-H // stride), -(-W // stride)
     label = torch.zeros(1, h, w, dtype=torch.int64)
     side = min(OBJECT_PX, H, max(8, W // max(objects, 1)))
+    small = max(2 * stride, side // 3)
+    pitch = small + max(8 * stride, small // 2)  # a gap of ≥ 8 cells: no median filter or dilation closes it
+    y0 = H // 2 - side // 2
+    extra = []  # the smaller squares' top rows: above, below, further above, ...
+    for n in range(1, components):
+        k = (n + 1) // 2
+        extra.append(y0 - k * pitch if n % 2 else y0 + side + k * pitch - small)
+    if extra and (min(extra) < 0 or max(extra) + small > H):
+        raise Mpf6dError(f"{components} mask components per object do not fit a {H}-pixel-high frame "
+                         f"(at most {1 + 2 * ((H - side) // 2 // pitch)}); use a larger --image-size")
+
+    def fill(c: int, top: int, size: int, x0: int) -> None:
+        label[0, top // stride:(top + size) // stride, max(0, x0) // stride:(x0 + size) // stride] = c
+
     for c in range(1, objects + 1):
-        x0 = int((c - 0.5) * W / objects - side / 2)
-        y0 = H // 2 - side // 2
-        label[0, y0 // stride:(y0 + side) // stride, max(0, x0) // stride:(x0 + side) // stride] = c
+        x_mid = (c - 0.5) * W / objects
+        fill(c, y0, side, int(x_mid - side / 2))
+        for top in extra:
+            fill(c, top, small, int(x_mid - small / 2))
     return label
 
 
@@ -132,7 +157,8 @@ def run_benchmark(est: Estimator, *, config: str, weights: str, frames: int = 20
     if frames < 1 or warmup < 0 or objects < 0:
         raise Mpf6dError(f"need frames ≥ 1, warmup ≥ 0, objects ≥ 0 (got {frames}, {warmup}, {objects})")
     rgb, depth, K = synthetic_frame(image_size)
-    label = object_label_map(objects, len(est.obj_ids), image_size, est.model_config.seg_input_downsample)
+    label = object_label_map(objects, len(est.obj_ids), image_size, est.model_config.seg_input_downsample,
+                             est.mask_components)
     cuda = est.device.type == "cuda"
     per_stage: dict[str, list[float]] = {s: [] for s in STAGES}
     totals: list[float] = []
@@ -175,6 +201,7 @@ def run_benchmark(est: Estimator, *, config: str, weights: str, frames: int = 20
         load_average=tuple(round(max(a, b), 2) for a, b in zip(load_before, os.getloadavg())),
         machine={"cpu": platform.processor() or platform.machine(), "python": platform.python_version(),
                  "torch": torch.__version__, "cuda": torch.cuda.get_device_name(est.device) if cuda else None},
+        mask_components=est.mask_components,
     )
 
 

@@ -12,7 +12,8 @@ Two entry points:
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
 
 import torch
 import torch.nn.functional as F
@@ -79,30 +80,28 @@ class MPF6DOutput:
         """The last refined pose, or the network's own when no refiner iteration ran."""
         return self.refined[-1] if self.refined else (self.R, self.t)
 
+    def _map(self, fn: Callable[..., Tensor | None], *others: "MPF6DOutput") -> "MPF6DOutput":
+        """A new output: ``fn`` of each per-instance field of ``self`` (and ``others``); the refined poses
+        iteration by iteration; ``seg_logits`` (per frame) and ``mask_stride`` (per grid) are ``self``'s."""
+        def apply(name: str):
+            values = [getattr(o, name) for o in (self, *others)]
+            if name in ("seg_logits", "mask_stride"):
+                return values[0]
+            if name == "refined":  # one list of (R, t) per output → one (R, t) per iteration
+                return [tuple(fn(*parts) for parts in zip(*pairs)) for pairs in zip(*values)]
+            return fn(*values)
+
+        return MPF6DOutput(**{f.name: apply(f.name) for f in fields(self)})
+
     def select(self, index: Tensor) -> "MPF6DOutput":
         """The instances ``index`` (``(I',)`` int64 or ``(I,)`` bool) of this output (``seg_logits``, per
         frame, stays whole)."""
-        def pick(x: Tensor | None) -> Tensor | None:
-            return None if x is None else x[index]
-
-        return MPF6DOutput(self.seg_logits, self.points[index], self.quat[index], self.trans[index],
-                           self.conf[index], self.valid[index], self.R[index], self.t[index],
-                           [(R[index], t[index]) for R, t in self.refined], pick(self.choose), pick(self.pixels),
-                           pick(self.windows), pick(self.masks), self.mask_stride, pick(self.mask_found),
-                           pick(self.num_valid))
+        return self._map(lambda x: None if x is None else x[index])
 
     @staticmethod
     def concat(a: "MPF6DOutput", b: "MPF6DOutput") -> "MPF6DOutput":
         """The instances of ``a`` then those of ``b`` (same frames, refiner iterations and mask grid)."""
-        def cat(x: Tensor | None, y: Tensor | None) -> Tensor | None:
-            return None if x is None or y is None else torch.cat([x, y])
-
-        return MPF6DOutput(a.seg_logits, cat(a.points, b.points), cat(a.quat, b.quat), cat(a.trans, b.trans),
-                           cat(a.conf, b.conf), cat(a.valid, b.valid), cat(a.R, b.R), cat(a.t, b.t),
-                           [(cat(Ra, Rb), cat(ta, tb)) for (Ra, ta), (Rb, tb) in zip(a.refined, b.refined)],
-                           cat(a.choose, b.choose), cat(a.pixels, b.pixels), cat(a.windows, b.windows),
-                           cat(a.masks, b.masks), a.mask_stride, cat(a.mask_found, b.mask_found),
-                           cat(a.num_valid, b.num_valid))
+        return a._map(lambda x, y: None if x is None or y is None else torch.cat([x, y]), b)
 
 
 @dataclass
