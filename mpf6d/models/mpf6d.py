@@ -80,7 +80,7 @@ class MPF6DOutput:
         """The last refined pose, or the network's own when no refiner iteration ran."""
         return self.refined[-1] if self.refined else (self.R, self.t)
 
-    def _map(self, fn: Callable[..., Tensor | None], *others: "MPF6DOutput") -> "MPF6DOutput":
+    def _map(self, fn: Callable[..., Tensor | None], *others: MPF6DOutput) -> MPF6DOutput:
         """A new output: ``fn`` of each per-instance field of ``self`` (and ``others``); the refined poses
         iteration by iteration; ``seg_logits`` (per frame) and ``mask_stride`` (per grid) are ``self``'s."""
         def apply(name: str):
@@ -93,13 +93,13 @@ class MPF6DOutput:
 
         return MPF6DOutput(**{f.name: apply(f.name) for f in fields(self)})
 
-    def select(self, index: Tensor) -> "MPF6DOutput":
+    def select(self, index: Tensor) -> MPF6DOutput:
         """The instances ``index`` (``(I',)`` int64 or ``(I,)`` bool) of this output (``seg_logits``, per
         frame, stays whole)."""
         return self._map(lambda x: None if x is None else x[index])
 
     @staticmethod
-    def concat(a: "MPF6DOutput", b: "MPF6DOutput") -> "MPF6DOutput":
+    def concat(a: MPF6DOutput, b: MPF6DOutput) -> MPF6DOutput:
         """The instances of ``a`` then those of ``b`` (same frames, refiner iterations and mask grid)."""
         return a._map(lambda x, y: None if x is None or y is None else torch.cat([x, y]), b)
 
