@@ -28,6 +28,12 @@ def test_eval_writes_csv_metrics_report_curves_and_overlays(tmp_path, capsys):
         assert (out / name).is_file(), name
     report = (out / "report.md").read_text()
     assert "ADD(-S) < 0.1d (%)" in report and "overlays/000000_000000.png" in report and "## Timing" in report
+    # one row per GT instance; its correct flags give the metrics' accuracy
+    import csv as csv_module
+    errors = list(csv_module.DictReader((out / "errors.csv").open()))
+    assert len(errors) == metrics["all"]["n"]
+    assert sum(r["correct"] == "1" for r in errors) == pytest.approx(metrics["all"]["accuracy_add_s_0.1d"] * len(errors))
+    assert sum(r["found"] == "0" for r in errors) == metrics["all"]["not_found"]
 
     # the same numbers as scoring the CSV with `mpf6d score`
     assert main(["score", "--data", str(data), "--split", "test", "--results", str(csv), "--protocol", "linemod",

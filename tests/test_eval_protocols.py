@@ -254,3 +254,45 @@ def test_report_files_and_table(tmp_path):
     b = score(frames, models, ests, "bop", image_width=640)
     write_report(b.metrics, tmp_path / "bop", b.errors, "bop")
     assert (tmp_path / "bop" / "recall_bop.png").is_file()
+
+
+def test_per_instance_errors_give_known_numbers_and_the_csv(tmp_path):
+    """errors.csv: a 5 mm shift reads te 5 mm, ADD 5 mm, re 0°; a 30° turn reads re 30°; a missing estimate
+    reads found 0 with empty error cells; the visibility and the 0.1 d threshold come along."""
+    import csv
+
+    frames, models = _frames(2), _models()
+    frames[0].instances[0].visib_fract = 0.75
+    turn = Rotation.from_euler("z", 30, degrees=True).as_matrix()
+    f0, f1 = frames
+    ests = [_shifted(f0, f0.instances[0], [0.005, 0.0, 0.0], score=0.9),  # ape, 5 mm off
+            PoseEstimate(1, 0, 2, 0.8, f0.instances[1].R @ turn, f0.instances[1].t.copy()),  # glue, 30° off
+            _shifted(f1, f1.instances[0], [0.0, 0.0, 0.0])]  # ape exact; glue of frame 1 missing
+    res = score(frames, models, ests, "linemod")
+    ins = res.instances
+    assert ins["obj_id"].tolist() == [1, 2, 1, 2] and ins["im_id"].tolist() == [0, 0, 1, 1]
+    assert ins["found"].tolist() == [True, True, True, False]
+    np.testing.assert_allclose(ins["te"][:3], [0.005, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(ins["re_deg"][:3], [0.0, 30.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(ins["add"][0], 0.005, atol=1e-12)
+    assert np.isnan(ins["re_deg"][3]) and np.isinf(ins["add_s"][3]) and np.isnan(ins["score"][3])
+    np.testing.assert_allclose(ins["threshold"], [0.02, 0.015, 0.02, 0.015])
+    assert ins["correct"].tolist() == [True, bool(ins["adds"][1] < 0.015), True, False]
+    assert ins["visib_fract"][0] == 0.75 and np.isnan(ins["visib_fract"][1])
+
+    files = write_report(res.metrics, tmp_path, res.errors, instances=res.instances)
+    rows = list(csv.DictReader(files["errors.csv"].open()))
+    assert list(rows[0]) == ["scene_id", "im_id", "obj_id", "name", "visib_fract", "found", "score", "add_mm",
+                             "adds_mm", "add_s_mm", "re_deg", "te_mm", "threshold_mm", "correct"]
+    assert rows[0]["name"] == "ape" and rows[0]["te_mm"] == "5.00" and rows[0]["add_mm"] == "5.00"
+    assert rows[0]["visib_fract"] == "0.750" and rows[0]["score"] == "0.9" and rows[0]["correct"] == "1"
+    assert rows[1]["re_deg"] == "30.00" and rows[1]["visib_fract"] == ""
+    assert rows[3]["found"] == "0" and rows[3]["add_s_mm"] == rows[3]["re_deg"] == rows[3]["score"] == ""
+    assert rows[3]["correct"] == "0" and rows[3]["threshold_mm"] == "15.00"
+    assert "errors.csv" in (tmp_path / "report.md").read_text()
+
+    bop = score(frames, models, ests, "bop", image_width=640)
+    assert {"mssd", "mspd", "re_deg", "te"} <= set(bop.instances) and "correct" not in bop.instances
+    np.testing.assert_allclose(bop.instances["mssd"][0], 0.005, atol=1e-9)  # a pure shift: MSSD = its length
+    none = score(frames, models, [], "ycbv").instances  # no estimate at all: every row not found
+    assert not none["found"].any() and np.isnan(none["te"]).all()

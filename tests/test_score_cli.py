@@ -179,7 +179,7 @@ def test_gt_sanity_is_perfect_and_out_dir_is_written(bop, capsys, tmp_path):
                "--protocol", "ycbv", "--out", str(out), "--model-points", "50"])
     text = capsys.readouterr().out
     assert rc == 0 and "ADD-S AUC" in text and "All instances (pooled)" in text
-    for name in ("metrics.json", "report.md", "curve_adds.png", "curve_add_s.png"):
+    for name in ("metrics.json", "report.md", "curve_adds.png", "curve_add_s.png", "errors.csv"):
         assert (out / name).is_file()
     assert json.loads((out / "metrics.json").read_text())["settings"]["model_points"] == 50
 

@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     metrics["results"] = "ground truth (--gt-sanity)" if args.gt_sanity else str(args.results)
     if args.out:
         title = f"Scores of {metrics['results']} on {ds.format} split {ds.split}"
-        write_report(metrics, args.out, result.errors, title=title)
+        write_report(metrics, args.out, result.errors, title=title, instances=result.instances)
     if args.json:
         print(metrics_to_json(metrics, indent=None))
     else:

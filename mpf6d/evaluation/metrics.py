@@ -273,6 +273,23 @@ def _as_batch(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return R, t
 
 
+def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> np.ndarray:
+    """Rotation error ``(N,)`` in degrees: the angle of ``R̂ Rᵀ`` for N pairs ``(N, 3, 3)`` (the BOP toolkit's
+    ``re``; not symmetry-aware: a symmetric object's equivalent pose can be far off by this measure)."""
+    R_est, R_gt = (np.asarray(R, dtype=np.float64).reshape(-1, 3, 3) for R in (R_est, R_gt))
+    D = R_est @ np.swapaxes(R_gt, -1, -2)
+    # atan2(2 sin θ, 2 cos θ): exact near 0° and 180°, where arccos of the trace loses half the digits
+    sin2 = np.linalg.norm(np.stack([D[:, 2, 1] - D[:, 1, 2], D[:, 0, 2] - D[:, 2, 0], D[:, 1, 0] - D[:, 0, 1]], 1), axis=1)
+    return np.degrees(np.arctan2(sin2, np.trace(D, axis1=1, axis2=2) - 1.0))
+
+
+def translation_error(t_est: np.ndarray, t_gt: np.ndarray) -> np.ndarray:
+    """Translation error ``(N,)``: ``‖t̂ − t‖`` for N pairs ``(N, 3)``, in the translations' unit (the BOP
+    toolkit's ``te``; metres here)."""
+    d = np.asarray(t_est, dtype=np.float64).reshape(-1, 3) - np.asarray(t_gt, dtype=np.float64).reshape(-1, 3)
+    return np.sqrt(np.einsum("nk,nk->n", d, d))
+
+
 def add_batch(
     R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray, pts: np.ndarray
 ) -> np.ndarray:

@@ -49,10 +49,18 @@ class ScoreResult:
         errors: per obj_id, per error name (``"add"``, ``"adds"``, ``"add_s"`` or ``"mssd"``, ``"mspd"``),
             the error of every scored ground-truth instance ``(n,)`` (metres or pixels; inf = no estimate),
             for curves and reports.
+        instances: one ``(G,)`` column per name over every scored ground-truth instance, in the order of
+            the frames (``errors.csv``, :func:`~mpf6d.evaluation.report.write_instance_errors`):
+            ``scene_id``, ``im_id``, ``obj_id`` (int), ``visib_fract`` (NaN = unknown), ``found`` (bool: an
+            estimate was matched), ``score`` (the matched estimate's; NaN), the protocol's errors as in
+            ``errors`` (metres / pixels; inf = no estimate), ``re_deg`` (rotation error, degrees, not
+            symmetry-aware; NaN) and ``te`` (translation error, metres; NaN); ``linemod`` adds
+            ``threshold`` (0.1 d, metres) and ``correct`` (bool, ADD(-S) below it).
     """
 
     metrics: dict
     errors: dict[int, dict[str, np.ndarray]] = field(default_factory=dict)
+    instances: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass
@@ -64,6 +72,7 @@ class _Targets:
     R: np.ndarray  # (G, 3, 3)
     t: np.ndarray  # (G, 3) metres
     K: np.ndarray  # (G, 3, 3)
+    visib: np.ndarray  # (G,) visible fraction, NaN = unknown
 
 
 def select_model_points(model: ObjectModel, model_points: int | None, seed: int = MODEL_POINTS_SEED) -> np.ndarray:
@@ -191,19 +200,41 @@ def score(
 
     points = {o: select_model_points(models[o], model_points) for o in sorted(set(targets.obj.tolist()))}
     if protocol == "bop":
-        result = _score_bop(targets, models, points, groups, pair_gt_a, R_est, t_est, float(image_width), settings)
+        result, matched = _score_bop(targets, models, points, groups, pair_gt_a, R_est, t_est, float(image_width),
+                                     settings)
     else:
-        result = _score_add(protocol, targets, models, points, groups, pair_gt_a, R_est, t_est,
-                            faithful_densefusion, adds_reverse, workers)
+        result, matched = _score_add(protocol, targets, models, points, groups, pair_gt_a, R_est, t_est,
+                                     faithful_densefusion, adds_reverse, workers)
     result.metrics["settings"] = settings
     result.metrics["estimates"] = counts
+    pair_score = np.asarray([float(estimates[i].score) for i in pair_est], dtype=np.float64)
+    result.instances = {**_instance_columns(targets, matched, pair_score, R_est, t_est), **result.instances}
     return result
+
+
+def _instance_columns(targets: _Targets, matched: np.ndarray, pair_score: np.ndarray, R_est: np.ndarray,
+                      t_est: np.ndarray) -> dict[str, np.ndarray]:
+    """The protocol-free columns of :attr:`ScoreResult.instances` of targets with matched pair ``(G,)`` (-1: none)."""
+    found = matched >= 0
+    p = np.maximum(matched, 0)
+    nan = np.full(len(matched), np.nan)
+    has = found & (len(pair_score) > 0)
+
+    def of_match(values: np.ndarray) -> np.ndarray:
+        return np.where(has, values[p] if len(values) else nan, nan)
+
+    re = M.rotation_error_deg(R_est[p], targets.R) if len(pair_score) else nan
+    te = M.translation_error(t_est[p], targets.t) if len(pair_score) else nan
+    keys = np.asarray(targets.key, dtype=np.int64).reshape(-1, 3)
+    return {"scene_id": keys[:, 0], "im_id": keys[:, 1], "obj_id": keys[:, 2], "visib_fract": targets.visib,
+            "found": found, "score": of_match(pair_score), "re_deg": np.where(has, re, nan),
+            "te": np.where(has, te, nan)}
 
 
 def _collect_targets(
     frames: Iterable[Frame], models: Mapping[int, ObjectModel], min_visib_fract: float | None
 ) -> tuple[_Targets, int]:
-    keys, obj, Rs, ts, Ks = [], [], [], [], []
+    keys, obj, Rs, ts, Ks, visib = [], [], [], [], [], []
     excluded = 0
     for f in frames:
         for inst in f.instances:
@@ -220,10 +251,12 @@ def _collect_targets(
             Rs.append(np.asarray(inst.R, dtype=np.float64).reshape(3, 3))
             ts.append(np.asarray(inst.t, dtype=np.float64).reshape(3))
             Ks.append(np.asarray(f.K, dtype=np.float64).reshape(3, 3))
+            visib.append(np.nan if inst.visib_fract is None else float(inst.visib_fract))
     if not keys:
         raise DataError("no ground-truth object instances to score" +
                         (f" ({excluded} below the visibility threshold {min_visib_fract})" if excluded else ""))
-    return _Targets(keys, np.asarray(obj, dtype=np.int64), np.stack(Rs), np.stack(ts), np.stack(Ks)), excluded
+    return _Targets(keys, np.asarray(obj, dtype=np.int64), np.stack(Rs), np.stack(ts), np.stack(Ks),
+                    np.asarray(visib, dtype=np.float64)), excluded
 
 
 def _check_estimates(estimates: list[PoseEstimate], models: Mapping[int, ObjectModel], source: str | Path | None) -> None:
@@ -300,7 +333,7 @@ def _score_add(
     faithful: bool,
     adds_reverse: bool,
     workers: int,
-) -> ScoreResult:
+) -> tuple[ScoreResult, np.ndarray]:
     G = len(targets.obj)
     pair_obj = targets.obj[pair_gt] if len(pair_gt) else np.zeros(0, dtype=np.int64)
     err = {k: np.full(len(pair_gt), np.inf) for k in _ADD_KEYS}
@@ -351,7 +384,10 @@ def _score_add(
         "all": block(np.ones(G, dtype=bool)),
         "class_mean": _class_mean(objects, _ADD_KEYS + rate_keys),
     }
-    return ScoreResult(metrics, errors)
+    instances = dict(per_target)
+    if protocol == "linemod":
+        instances.update(threshold=M.LINEMOD_DIAMETER_FRACTION * diam, correct=success)
+    return ScoreResult(metrics, errors, instances), matched
 
 
 def _score_bop(
@@ -364,7 +400,7 @@ def _score_bop(
     t_est: np.ndarray,
     image_width: float,
     settings: dict,
-) -> ScoreResult:
+) -> tuple[ScoreResult, np.ndarray]:
     G = len(targets.obj)
     pair_obj = targets.obj[pair_gt] if len(pair_gt) else np.zeros(0, dtype=np.int64)
     err = {k: np.full(len(pair_gt), np.inf) for k in ("mssd", "mspd")}
@@ -416,4 +452,4 @@ def _score_bop(
         "all": block(np.ones(G, dtype=bool)),
         "class_mean": _class_mean(objects, ("mssd", "mspd", "ar_mssd", "ar_mspd")),
     }
-    return ScoreResult(metrics, errors)
+    return ScoreResult(metrics, errors, dict(per_target)), matched

@@ -1,4 +1,5 @@
-"""Human-readable output of a scoring run: the per-object table, ``report.md``, ``metrics.json`` and plots.
+"""Human-readable output of a scoring run: the per-object table, ``report.md``, ``metrics.json``, plots and
+``errors.csv`` (one row per ground-truth instance: where the failures are).
 
 Used by ``mpf6d score`` and by ``mpf6d eval`` (which adds its own sections, e.g. timings and pose
 overlays, through ``extra_sections``). Tables are laid out like the paper's: one row per object, the
@@ -6,6 +7,7 @@ symmetric objects (scored with ADD-S) in italics, then the average rows.
 """
 from __future__ import annotations
 
+import csv
 import json
 import math
 from collections.abc import Mapping, Sequence
@@ -28,6 +30,47 @@ def _mm(x: float | None) -> str:
 
 def _px(x: float | None) -> str:
     return "–" if x is None else f"{x:.2f}"
+
+
+#: ``errors.csv``'s columns: (name, :attr:`ScoreResult.instances` key, scale, format); lengths in millimetres
+_INSTANCE_COLUMNS = (
+    ("scene_id", "scene_id", None, "d"), ("im_id", "im_id", None, "d"), ("obj_id", "obj_id", None, "d"),
+    ("visib_fract", "visib_fract", 1.0, ".3f"), ("found", "found", None, "b"), ("score", "score", 1.0, ".4g"),
+    ("add_mm", "add", 1000.0, ".2f"), ("adds_mm", "adds", 1000.0, ".2f"), ("add_s_mm", "add_s", 1000.0, ".2f"),
+    ("mssd_mm", "mssd", 1000.0, ".2f"), ("mspd_px", "mspd", 1.0, ".2f"),
+    ("re_deg", "re_deg", 1.0, ".2f"), ("te_mm", "te", 1000.0, ".2f"),
+    ("threshold_mm", "threshold", 1000.0, ".2f"), ("correct", "correct", None, "b"),
+)
+
+
+def write_instance_errors(path: str | Path, instances: Mapping[str, np.ndarray], names: Mapping[int, str]) -> Path:
+    """Write ``errors.csv``: one row per scored ground-truth instance of :attr:`ScoreResult.instances`.
+
+    Columns (those the protocol has): scene_id, im_id, obj_id, name, visib_fract, found (0/1), score, the
+    errors in millimetres (``add_mm``, ``adds_mm``, ``add_s_mm``; BOP: ``mssd_mm``, ``mspd_px`` in pixels),
+    ``re_deg`` (rotation error, degrees, not symmetry-aware), ``te_mm`` (translation error), and for
+    ``linemod`` ``threshold_mm`` (0.1 d) and ``correct`` (0/1). An instance without an estimate leaves
+    its error cells empty; an unknown visibility too.
+    """
+    path = Path(path)
+    cols = [c for c in _INSTANCE_COLUMNS if c[1] in instances]
+    header = [c[0] for c in cols[:3]] + ["name"] + [c[0] for c in cols[3:]]
+    n = len(instances["obj_id"]) if "obj_id" in instances else 0
+
+    def cell(key: str, scale: float | None, fmt: str, i: int) -> str:
+        v = instances[key][i]
+        if fmt in ("d", "b"):
+            return str(int(v))
+        v = float(v) * scale
+        return f"{v:{fmt}}" if math.isfinite(v) else ""
+
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        for i in range(n):
+            row = [cell(k, sc, fmt, i) for _, k, sc, fmt in cols]
+            w.writerow(row[:3] + [names.get(int(instances["obj_id"][i]), "")] + row[3:])
+    return path
 
 
 def table_rows(metrics: Mapping) -> tuple[list[str], list[list[str]], list[str]]:
@@ -192,8 +235,9 @@ def write_report(
     errors_per_object: Mapping[int, Mapping[str, np.ndarray]] | None = None,
     title: str = "Pose evaluation",
     extra_sections: Mapping[str, str] | Sequence[tuple[str, str]] | None = None,
+    instances: Mapping[str, np.ndarray] | None = None,
 ) -> dict[str, Path]:
-    """Write ``metrics.json``, ``report.md`` and the PNG plots into ``out_dir``.
+    """Write ``metrics.json``, ``report.md``, the PNG plots and (given ``instances``) ``errors.csv`` into ``out_dir``.
 
     Args:
         metrics: a metrics dict (:attr:`~mpf6d.evaluation.protocols.ScoreResult.metrics`).
@@ -203,6 +247,7 @@ def write_report(
         title: the report's heading.
         extra_sections: more Markdown sections, ``{heading: body}`` or ``[(heading, body)]``, appended
             after the table (e.g. timings, images written by the caller into ``out_dir``).
+        instances: :attr:`ScoreResult.instances`: written to ``errors.csv`` (:func:`write_instance_errors`).
 
     Returns:
         The written files by name (``"metrics.json"``, ``"report.md"``, ``"curve_adds.png"`` …).
@@ -214,6 +259,9 @@ def write_report(
     written["metrics.json"] = out / "metrics.json"
 
     names = {int(k): f"{k} {v.get('name', '')}".strip() for k, v in metrics["objects"].items()}
+    if instances:
+        written["errors.csv"] = write_instance_errors(
+            out / "errors.csv", instances, {int(k): str(v.get("name") or "") for k, v in metrics["objects"].items()})
     plots: list[tuple[str, str]] = []
     if metrics["protocol"] in ("linemod", "ycbv") and errors_per_object:
         for key in ("adds", "add_s"):
@@ -234,6 +282,8 @@ def write_report(
         md += [f"- estimates: {est.get('total', 0)} read, {est.get('scored', 0)} scored, "
                f"{est.get('ignored_no_ground_truth', 0)} without ground truth of their object in their image, "
                f"{est.get('ignored_beyond_top_k', 0)} beyond the top-k per object and image"]
+    if instances:
+        md.append("- per-instance errors (rotation, translation, the protocol's; found, correct): `errors.csv`")
     md.append("")
     if plots:
         md += ["## Plots", ""]

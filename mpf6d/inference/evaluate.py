@@ -3,7 +3,8 @@
 Writes into ``OUT``: the BOP results CSV (``mpf6d_<dataset>-<split>.csv``, per-image times), then —
 through :mod:`mpf6d.evaluation` (``score`` and ``write_report``, not re-implemented here) —
 ``metrics.json``, ``report.md`` with the per-object table in the paper's layout, the accuracy–threshold
-curves (PNG), and ``overlays/`` with the estimated poses drawn on a few frames.
+curves (PNG), ``errors.csv`` (one row per ground-truth instance: its errors, found, correct), and
+``overlays/`` with the estimated poses drawn on a few frames.
 """
 from __future__ import annotations
 
@@ -133,5 +134,5 @@ def evaluate(est: Any, dataset: Any, protocol: str, out: str | Path, *, max_fram
         extra.append(("Overlays", "\n\n".join(f"![{p.stem}](overlays/{p.name})" for p in written)
                       + "\n\nGreen dots: model points under the estimated pose; box and axes of the estimate."))
     title = f"MPF6D evaluation on {Path(dataset.path).name} ({dataset.format}), split {dataset.split}"
-    files = write_report(metrics, out, result.errors, title=title, extra_sections=extra)
+    files = write_report(metrics, out, result.errors, title=title, extra_sections=extra, instances=result.instances)
     return EvalRun(metrics, csv_path, files, written, len(indices), total)
