@@ -12,12 +12,14 @@ from mpf6d.evaluation.metrics import (
     mspd_batch,
     mssd,
     mssd_batch,
+    rotation_error_deg,
     symmetry_transformations,
+    translation_error,
     under_2cm,
     vocap,
 )
 from mpf6d.evaluation.protocols import PROTOCOLS, ScoreResult, ground_truth_estimates, score, select_model_points
-from mpf6d.evaluation.report import format_table, metrics_to_json, write_report
+from mpf6d.evaluation.report import format_table, metrics_to_json, write_instance_errors, write_report
 
 __all__ = [
     "PROTOCOLS",
@@ -38,11 +40,14 @@ __all__ = [
     "mssd",
     "mssd_batch",
     "read_bop_results",
+    "rotation_error_deg",
     "score",
     "select_model_points",
     "symmetry_transformations",
+    "translation_error",
     "under_2cm",
     "vocap",
     "write_bop_results",
+    "write_instance_errors",
     "write_report",
 ]
