@@ -9,7 +9,8 @@ shows K objects (120×120 px squares, a typical LineMOD box at 640×480, classes
 branch always does K objects' work — random weights cannot segment, and a trained network finds nothing
 in random colours. With mask hypotheses (``model.mask_components`` = M > 1) each object's mask also has
 M − 1 smaller components (40×40 px squares above and below it), so that the M poses a class and the
-choice among them are timed as a trained network's cluttered masks cost them. Medians and 90th percentiles are over N frames after W warm-up frames.
+choice among them are timed, as a trained network's cluttered masks cost them. Medians and 90th
+percentiles are over N frames after W warm-up frames.
 
 ``cpu_ms_median`` is the process's CPU time per frame (all threads): on a shared machine it is the
 more stable figure (wall time stretches with the load average, which is recorded too).
