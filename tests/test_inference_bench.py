@@ -40,6 +40,10 @@ def test_label_map_gives_each_object_its_mask_hypotheses():
     post = MaskPostprocess(median_kernel=3, dilate_kernel=5, min_pixels=50)
     out = post(label == torch.arange(1, 4)[:, None, None], 8, 3)
     assert out.found.view(3, 3).all()
+    # LineMOD's 13 objects at stride 8 (49-px squares): the extra components (24 px = 3 x 3 cells) survive too
+    label = object_label_map(13, 13, (480, 640), stride=8, components=3)
+    out = post(label == torch.arange(1, 14)[:, None, None], 8, 3)
+    assert out.found.view(13, 3).all()
     assert object_label_map(2, 13, (480, 640), stride=8).eq(1).sum() == (OBJECT_PX // 8) ** 2  # 1: squares only
     assert int(object_label_map(1, 13, (480, 640), stride=1, components=7).eq(1).sum()) == 120 ** 2 + 6 * 40 ** 2
     with pytest.raises(Exception, match="8 mask components per object do not fit a 480-pixel-high frame"):

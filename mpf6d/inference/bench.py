@@ -124,7 +124,11 @@ def object_label_map(objects: int, num_classes: int, image_size: tuple[int, int]
     h, w = -(-H // stride), -(-W // stride)
     label = torch.zeros(1, h, w, dtype=torch.int64)
     side = min(OBJECT_PX, H, max(8, W // max(objects, 1)))
-    small = max(2 * stride, side // 3)
+    # whole cells, at least 3 × 3 of them: the post-processing's 3 × 3 median filter erases a 2 × 2 square
+    small = max(3, side // 3 // stride) * stride
+    if components > 1 and small >= side:
+        raise Mpf6dError(f"{objects} objects of {side} px leave no room for {components} mask components each "
+                         f"(a component needs {small} px); use fewer --objects or a larger --image-size")
     pitch = small + max(8 * stride, small // 2)  # a gap of ≥ 8 cells: no median filter or dilation closes it
     y0 = H // 2 - side // 2
     extra = []  # the smaller squares' top rows: above, below, further above, ...
