@@ -75,7 +75,7 @@ def scene():
 
 
 def test_start_sets_are_proper_rotations_identity_first():
-    sizes = {"none": 1, "flips": 4, "turns": 13, "cube": 24}
+    sizes = {"none": 1, "flips": 4, "turns": 13, "turns_flips": 16, "cube": 24}
     assert set(START_SETS) == set(sizes)
     for name, n in sizes.items():
         G = start_rotations(name).double()
@@ -89,6 +89,8 @@ def test_start_sets_are_proper_rotations_identity_first():
     turns = start_rotations("turns").double()
     angles = torch.rad2deg(rotation_angle_rad(turns[1:], torch.eye(3, dtype=torch.float64).expand(12, 3, 3)))
     assert sorted(set(np.round(angles.numpy()).astype(int).tolist())) == [45, 90]
+    both = start_rotations("turns_flips").double()  # the turns, then the three half turns of "flips"
+    assert torch.equal(both[:13], turns) and torch.equal(both[13:], start_rotations("flips").double()[1:])
     with pytest.raises(ValueError, match="unknown start set"):
         start_rotations("sphere")
 

@@ -28,9 +28,10 @@ from mpf6d.geometry.camera import project_points
 from mpf6d.geometry.icp import icp_refine
 
 #: the start sets of ``model.icp_starts``: "none" (the network's start only), "flips" (and 180° about
-#: each object axis: 4), "turns" (and ±45°, ±90° about each object axis: 13), "cube" (the 24 rotations
-#: of the cube)
-START_SETS = ("none", "flips", "turns", "cube")
+#: each object axis: 4), "turns" (and ±45°, ±90° about each object axis: 13), "turns_flips" (the turns and
+#: the flips: 16; many rotations the network leaves wrong are half turns), "cube" (the 24
+#: rotations of the cube)
+START_SETS = ("none", "flips", "turns", "turns_flips", "cube")
 
 
 def axis_rotation(axis: int, degrees: float) -> Tensor:
@@ -73,6 +74,8 @@ def _start_rotations(name: str) -> Tensor:
     if name == "turns":
         return torch.cat([eye, torch.stack([axis_rotation(a, s * d) for a in range(3) for d in (45.0, 90.0)
                                             for s in (1, -1)])])
+    if name == "turns_flips":  # the turns first, so that a search over them starts as "turns" does
+        return torch.cat([_start_rotations("turns"), _start_rotations("flips")[1:]])
     if name == "cube":
         return cube_rotations()
     raise ValueError(f"unknown start set {name!r}; one of {', '.join(START_SETS)}")

@@ -155,8 +155,8 @@ class Estimator:
             config; 0: the network's poses; :mod:`mpf6d.geometry.icp`); may be set on the instance.
         icp_num_points: observed points per object the depth refinement registers (``model.icp_num_points``;
             0: the network's ``num_points``); may be set on the instance.
-        icp_starts: the depth refinement's start set (``model.icp_starts``: "none", "flips", "turns" or
-            "cube"; :mod:`mpf6d.geometry.multi_start_icp`); may be set on the instance.
+        icp_starts: the depth refinement's start set (``model.icp_starts``: "none", "flips", "turns",
+            "turns_flips" or "cube"; :mod:`mpf6d.geometry.multi_start_icp`); may be set on the instance.
         seg_test_flip: the segmentation also on the mirrored frame, logits averaged (``model.seg_test_flip``);
             may be set on the instance on the torch backend (an ONNX bundle has it in its graph).
         mask_components: pose hypotheses per class (``model.mask_components``; 1: the largest mask
