@@ -20,7 +20,8 @@ translation — and reports ADD(-S) < 0.1 d:
   ``KEEP_MARGIN`` (``model.icp_start_margin``).
 
 Sets: ``flips`` (identity and 180° about each object axis, 4), ``turns`` (identity and ±45°, ±90° about
-each object axis, 13), ``cube`` (the 24 rotations of the cube, axis permutations and sign changes).
+each object axis, 13), ``turns_flips`` (both, 16), ``cube`` (the 24 rotations of the cube, axis
+permutations and sign changes).
 For the poses from GT masks and from the predicted masks of the same segmentation forward.
 
     .venv/bin/python bench/icp_hypotheses.py --checkpoint checkpoints/demo_small.pt --data runs/ship_data
