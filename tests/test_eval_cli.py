@@ -32,7 +32,8 @@ def test_eval_writes_csv_metrics_report_curves_and_overlays(tmp_path, capsys):
     import csv as csv_module
     errors = list(csv_module.DictReader((out / "errors.csv").open()))
     assert len(errors) == metrics["all"]["n"]
-    assert sum(r["correct"] == "1" for r in errors) == pytest.approx(metrics["all"]["accuracy_add_s_0.1d"] * len(errors))
+    correct = sum(r["correct"] == "1" for r in errors)
+    assert correct == pytest.approx(metrics["all"]["accuracy_add_s_0.1d"] * len(errors))
     assert sum(r["found"] == "0" for r in errors) == metrics["all"]["not_found"]
 
     # the same numbers as scoring the CSV with `mpf6d score`

@@ -19,8 +19,8 @@ def add_inference_args(p: argparse.ArgumentParser) -> None:
                         "model.icp_num_points; 0: the network's own num_points)")
     p.add_argument("--icp-starts", choices=START_SETS, default=None,
                    help="the depth refinement from several rotations per object, the result the depth image "
-                        "agrees with kept: none, flips (4), turns (13), turns_flips (16) or cube (24) starts (default: the "
-                        "checkpoint's model.icp_starts; K times the refinement's time)")
+                        "agrees with kept: none, flips (4), turns (13), turns_flips (16) or cube (24) starts "
+                        "(default: the checkpoint's model.icp_starts; K times the refinement's time)")
     p.add_argument("--seg-flip", action=argparse.BooleanOptionalAction, default=None,
                    help="segment the mirrored frame too and average the logits (test-time flip; default: the "
                         "checkpoint's model.seg_test_flip; twice the segmentation's time)")

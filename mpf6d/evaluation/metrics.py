@@ -279,7 +279,8 @@ def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> np.ndarray:
     R_est, R_gt = (np.asarray(R, dtype=np.float64).reshape(-1, 3, 3) for R in (R_est, R_gt))
     D = R_est @ np.swapaxes(R_gt, -1, -2)
     # atan2(2 sin θ, 2 cos θ): exact near 0° and 180°, where arccos of the trace loses half the digits
-    sin2 = np.linalg.norm(np.stack([D[:, 2, 1] - D[:, 1, 2], D[:, 0, 2] - D[:, 2, 0], D[:, 1, 0] - D[:, 0, 1]], 1), axis=1)
+    axis = np.stack([D[:, 2, 1] - D[:, 1, 2], D[:, 0, 2] - D[:, 2, 0], D[:, 1, 0] - D[:, 0, 1]], 1)  # 2 sin θ · n
+    sin2 = np.linalg.norm(axis, axis=1)
     return np.degrees(np.arctan2(sin2, np.trace(D, axis1=1, axis2=2) - 1.0))
 
 

@@ -74,7 +74,7 @@ def _start_rotations(name: str) -> Tensor:
     if name == "turns":
         return torch.cat([eye, torch.stack([axis_rotation(a, s * d) for a in range(3) for d in (45.0, 90.0)
                                             for s in (1, -1)])])
-    if name == "turns_flips":  # the turns first, so that a search over them starts as "turns" does
+    if name == "turns_flips":  # the turns first: a tie between two starts keeps the earlier, as under "turns"
         return torch.cat([_start_rotations("turns"), _start_rotations("flips")[1:]])
     if name == "cube":
         return cube_rotations()
