@@ -19,9 +19,8 @@ translation — and reports ADD(-S) < 0.1 d:
 * ``visible X mm, keep``: the same, but the network's start is kept unless another beats its score by
   ``KEEP_MARGIN`` (``model.icp_start_margin``).
 
-Sets: ``flips`` (identity and 180° about each object axis, 4), ``turns`` (identity and ±45°, ±90° about
-each object axis, 13), ``turns_flips`` (both, 16), ``cube`` (the 24 rotations of the cube, axis
-permutations and sign changes).
+Sets: every start set but ``none`` (``mpf6d.geometry.multi_start_icp.START_SET_DESCRIPTIONS`` says what each
+holds).
 For the poses from GT masks and from the predicted masks of the same segmentation forward.
 
     .venv/bin/python bench/icp_hypotheses.py --checkpoint checkpoints/demo_small.pt --data runs/ship_data
@@ -52,9 +51,10 @@ VISIBLE_TAUS_M = (0.01, 0.02)
 KEEP_MARGIN = 0.1  # share of the model points
 
 
-def start_sets() -> dict[str, Tensor]:
-    """Name → ``(K, 3, 3)`` object-frame rotations composed with the network's rotation (identity first)."""
-    return {name: start_rotations(name) for name in START_SETS if name != "none"}
+def start_sets(names: list[str] | None = None) -> dict[str, Tensor]:
+    """Name → ``(K, 3, 3)`` object-frame rotations composed with the network's rotation (identity first), for
+    ``names`` (default: every set but "none")."""
+    return {name: start_rotations(name) for name in (names or [n for n in START_SETS if n != "none"])}
 
 
 def fit_scores(points: Tensor, model_points: Tensor, R: Tensor, t: Tensor, tau: float) -> tuple[Tensor, Tensor]:
@@ -71,6 +71,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--val-frames", type=int, default=60)
     p.add_argument("--val-data", help="pose this dataset's --val-split instead of --data's hold-out")
     p.add_argument("--val-split", default="test", help="with --val-data: its split (default: test)")
+    p.add_argument("--sets", nargs="+", choices=[n for n in START_SETS if n != "none"], default=None,
+                   help="the start sets to try (default: all; each costs its starts' ICP)")
+    p.add_argument("--masks", choices=("both", "gt", "predicted"), default="both",
+                   help="pose from GT masks, the predicted ones, or both (default)")
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -79,7 +83,9 @@ def main(argv: list[str] | None = None) -> int:
                                                                 "train.workers=0"])), args.checkpoint)
     m = cfg.model
     iters = max(1, m.icp_iters)
-    sets = start_sets()
+    sets = start_sets(args.sets)
+    mask_kinds = {"both": ("GT masks", "predicted masks"), "gt": ("GT masks",), "predicted": ("predicted masks",)}[
+        args.masks]
     hits: dict[tuple[str, str, str], float] = {}
     n_total = 0
     with tempfile.TemporaryDirectory(prefix="mpf6d-icp-starts-") as tmp:
@@ -111,6 +117,8 @@ def main(argv: list[str] | None = None) -> int:
                 for masks_name, (masks, stride, boxes, found) in {
                         "GT masks": (gt_masks, 1, gt_boxes, gt_found),
                         "predicted masks": (pred.masks, pred.stride, pred.boxes, pred.found)}.items():
+                    if masks_name not in mask_kinds:
+                        continue
                     out = model.estimate_poses(seg_logits, batch.rgb, batch.depth, batch.K, fr, cls, masks, stride,
                                                boxes, found, refine, gen)
                     R_net, t_net = out.refined[-1] if refine > 0 else (out.R, out.t)
@@ -150,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
           f"ADD(-S) < 0.1 d, %")
     print("| masks | starts | " + " | ".join(rules) + " |")
     print("|---|---|" + "---|" * len(rules))
-    for masks_name in ("GT masks", "predicted masks"):
+    for masks_name in mask_kinds:
         for set_name, G in sets.items():
             cells = " | ".join(f"{100 * hits[(masks_name, set_name, r)] / max(1, n_total):.1f}" for r in rules)
             print(f"| {masks_name} | {set_name} ({G.shape[0]}) | {cells} |")

@@ -59,13 +59,15 @@ def test_eval_ycbv_protocol_on_a_subset_and_bad_input(tmp_path, capsys):
     assert metrics["estimator"]["icp_iters"] == 0  # the config's default: the network's poses
     assert main(["eval", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--protocol", "ycbv",
                  "--out", str(tmp_path / "icp"), "--max-frames", "1", "--overlays", "0", "--icp-iters", "3",
-                 "--icp-points", "200", "--icp-starts", "flips", "--seg-flip", "--mask-components", "3",
-                 "--json"]) == 0
+                 "--icp-points", "200", "--icp-starts", "flips", "--icp-start-margin", "0", "--seg-flip",
+                 "--mask-components", "3", "--json"]) == 0
     estimator = json.loads(capsys.readouterr().out)["estimator"]
     assert (estimator["icp_iters"], estimator["icp_num_points"], estimator["icp_starts"],
-            estimator["seg_test_flip"], estimator["mask_components"]) == (3, 200, "flips", True, 3)
+            estimator["icp_start_margin"], estimator["seg_test_flip"], estimator["mask_components"]) == (
+        3, 200, "flips", 0.0, True, 3)
     assert (metrics["estimator"]["seg_test_flip"], metrics["estimator"]["icp_starts"],
-            metrics["estimator"]["mask_components"]) == (False, "none", 1)  # the checkpoint's
+            metrics["estimator"]["icp_start_margin"], metrics["estimator"]["mask_components"]) == (
+        False, "none", 0.1, 1)  # the checkpoint's
     assert main(["eval", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--protocol", "ycbv",
                  "--out", str(tmp_path / "icp"), "--icp-iters", "-1"]) == 2
     assert "--icp-iters must be ≥ 0" in capsys.readouterr().err
@@ -75,6 +77,9 @@ def test_eval_ycbv_protocol_on_a_subset_and_bad_input(tmp_path, capsys):
     assert main(["eval", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--protocol", "ycbv",
                  "--out", str(tmp_path / "icp"), "--mask-components", "0"]) == 2
     assert "mask_components must be an integer ≥ 1" in capsys.readouterr().err
+    assert main(["eval", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--protocol", "ycbv",
+                 "--out", str(tmp_path / "icp"), "--icp-start-margin", "2"]) == 2
+    assert "icp_start_margin must be in [0, 2)" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # argparse: not one of the start sets
         main(["eval", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--protocol", "ycbv",
               "--out", str(tmp_path / "icp"), "--icp-starts", "sphere"])

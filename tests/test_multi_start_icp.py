@@ -75,7 +75,7 @@ def scene():
 
 
 def test_start_sets_are_proper_rotations_identity_first():
-    sizes = {"none": 1, "flips": 4, "turns": 13, "turns_flips": 16, "cube": 24}
+    sizes = {"none": 1, "flips": 4, "turns": 13, "turns_flips": 16, "cube": 24, "turns_cube": 30}
     assert set(START_SETS) == set(sizes)
     for name, n in sizes.items():
         G = start_rotations(name).double()
@@ -91,6 +91,15 @@ def test_start_sets_are_proper_rotations_identity_first():
     assert sorted(set(np.round(angles.numpy()).astype(int).tolist())) == [45, 90]
     both = start_rotations("turns_flips").double()  # the turns, then the three half turns of "flips"
     assert torch.equal(both[:13], turns) and torch.equal(both[13:], start_rotations("flips").double()[1:])
+    union = start_rotations("turns_cube").double()  # the turns, then the cube's 17 rotations not among them
+    assert torch.equal(union[:13], turns)
+
+    def holds(G, R):
+        return bool(((G - R).abs().flatten(1).amax(1) < 1e-6).any())
+    cube = start_rotations("cube").double()
+    assert all(holds(union, R) for R in cube) and all(holds(union, R) for R in both)
+    rest = torch.rad2deg(rotation_angle_rad(union[13:], torch.eye(3, dtype=torch.float64).expand(17, 3, 3)))
+    assert sorted(np.round(rest.numpy()).astype(int).tolist()) == [120] * 8 + [180] * 9  # diagonals; half turns
     with pytest.raises(ValueError, match="unknown start set"):
         start_rotations("sphere")
 
@@ -218,3 +227,32 @@ def test_estimator_start_set_is_settable_and_checked():
     assert est.icp_starts == "turns" and "icp_starts='turns'" in repr(est)
     with pytest.raises(Mpf6dError, match="unknown ICP start set 'sphere'"):
         est.icp_starts = "sphere"
+    assert est.icp_start_margin == 0.1  # the config's
+    est.icp_start_margin = 0
+    assert est.icp_start_margin == 0.0 and "icp_start_margin=0.0" in repr(est)
+    for bad in (-0.1, 2.0):
+        with pytest.raises(Mpf6dError, match=r"icp_start_margin must be in \[0, 2\)"):
+            est.icp_start_margin = bad
+
+
+def test_depth_refine_takes_the_margin_of_the_moment(scene):
+    """``depth_refine``'s ``margin`` (an Estimator's ``icp_start_margin``) overrides the config's: a margin
+    no agreement can beat keeps the network's start, which plain ICP leaves 90° off; the config's finds it."""
+    from mpf6d.models.mpf6d import depth_refine
+
+    depth = torch.from_numpy(scene["depth"]).float()[None]
+    model = torch.from_numpy(scene["model"]).float()[None]
+    cloud = torch.from_numpy(scene["cloud"]).float()[None]
+    R_true = torch.from_numpy(scene["R"]).float()[None]
+    t_true = torch.from_numpy(scene["t"]).float()[None]
+    R0 = R_true @ axis_rotation(1, 90.0)[None]
+    t0 = t_true + torch.tensor([[0.005, -0.004, 0.008]])  # as above: plain ICP's local minimum
+    cfg = ModelConfig(icp_iters=40, icp_starts="turns", icp_verify_distance=0.01, icp_start_margin=0.1)
+    frame = torch.zeros(1, dtype=torch.long)
+    args = (cfg, cloud, model, R0, t0, None, depth, K.float()[None], frame)
+    R_cfg, _ = depth_refine(*args)
+    R_keep, t_keep = depth_refine(*args, margin=1.99)
+    plain_R, plain_t = icp_refine(cloud, model, R0, t0, 40, tuple(cfg.icp_max_distance), cfg.icp_trim, None)
+    assert float(torch.rad2deg(rotation_angle_rad(R_cfg, R_true))[0]) < 3.0
+    assert torch.allclose(R_keep, plain_R, atol=1e-6) and torch.allclose(t_keep, plain_t, atol=1e-6)
+    assert float(torch.rad2deg(rotation_angle_rad(R_keep, R_true))[0]) > 30.0

@@ -140,14 +140,14 @@ def test_icp_start_bench_rotations_and_table(tmp_path, capsys):
         assert torch.allclose(G @ G.transpose(1, 2), torch.eye(3).expand_as(G), atol=1e-6), name
         assert torch.allclose(torch.linalg.det(G), torch.ones(len(G)), atol=1e-6), name
     assert {n: len(G) for n, G in bench.start_sets().items()} == {"flips": 4, "turns": 13, "turns_flips": 16,
-                                                                    "cube": 24}
+                                                                    "cube": 24, "turns_cube": 30}
     data = write_bop(tmp_path / "ds", num_frames=3)
     train(load_config("small", FAST + ["train.max_steps=1", "model.icp_iters=2"]), data, tmp_path / "run",
           val_split="heldout")
     assert bench.main(["--checkpoint", str(tmp_path / "run" / "last.pt"), "--data", str(data), "--threads", "1"]) == 0
     rows = [r.split("|") for r in capsys.readouterr().out.splitlines() if r.startswith("| GT masks") or
             r.startswith("| predicted masks")]
-    assert len(rows) == 8  # (GT, predicted masks) x 4 start sets
+    assert len(rows) == 10  # (GT, predicted masks) x 5 start sets
     assert all(0.0 <= float(c) <= 100.0 for r in rows for c in r[3:-1])
     assert all(float(r[4]) >= float(r[3]) for r in rows)  # oracle ≥ first
 

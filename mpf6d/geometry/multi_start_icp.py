@@ -27,11 +27,16 @@ from torch import Tensor
 from mpf6d.geometry.camera import project_points
 from mpf6d.geometry.icp import icp_refine
 
-#: the start sets of ``model.icp_starts``: "none" (the network's start only), "flips" (and 180° about
-#: each object axis: 4), "turns" (and ±45°, ±90° about each object axis: 13), "turns_flips" (the turns and
-#: the flips: 16; many rotations the network leaves wrong are half turns), "cube" (the 24
-#: rotations of the cube)
-START_SETS = ("none", "flips", "turns", "turns_flips", "cube")
+#: the start sets of ``model.icp_starts``, each with what it holds (how many starts: :func:`start_rotations`)
+START_SET_DESCRIPTIONS = {
+    "none": "the network's rotation only",
+    "flips": "and 180° about each object axis",
+    "turns": "and ±45°, ±90° about each object axis",
+    "turns_flips": "the turns and the flips' half turns (many rotations the network leaves wrong are half turns)",
+    "cube": "the 24 rotations of the cube (signed axis permutations)",
+    "turns_cube": "the turns and the cube's other rotations (its half turns and its turns about the diagonals)",
+}
+START_SETS = tuple(START_SET_DESCRIPTIONS)
 
 
 def axis_rotation(axis: int, degrees: float) -> Tensor:
@@ -60,7 +65,7 @@ def cube_rotations() -> Tensor:
 
 def start_rotations(name: str) -> Tensor:
     """Object-frame rotations ``(K, 3, 3)`` float32 of start set ``name`` (:data:`START_SETS`), the identity first
-    (a fresh copy: built once per set, as inference asks for it every frame)."""
+    (a fresh copy: built once per set, as inference asks for it every frame; sizes: :func:`describe_start_sets`)."""
     return _start_rotations(name).clone()
 
 
@@ -78,7 +83,16 @@ def _start_rotations(name: str) -> Tensor:
         return torch.cat([_start_rotations("turns"), _start_rotations("flips")[1:]])
     if name == "cube":
         return cube_rotations()
+    if name == "turns_cube":  # the turns first, as in "turns_flips"; then the cube's rotations not among them
+        turns = _start_rotations("turns")
+        others = [R for R in cube_rotations() if not any(torch.allclose(R, T, atol=1e-6) for T in turns)]
+        return torch.cat([turns, torch.stack(others)])
     raise ValueError(f"unknown start set {name!r}; one of {', '.join(START_SETS)}")
+
+
+def describe_start_sets() -> str:
+    """The start sets and their sizes for help texts: ``"none (1), flips (4), …"``."""
+    return ", ".join(f"{name} ({len(_start_rotations(name))})" for name in START_SETS)
 
 
 def depth_agreement(depth: Tensor, K: Tensor, frame: Tensor, model_points: Tensor, R: Tensor, t: Tensor,

@@ -155,8 +155,11 @@ class Estimator:
             config; 0: the network's poses; :mod:`mpf6d.geometry.icp`); may be set on the instance.
         icp_num_points: observed points per object the depth refinement registers (``model.icp_num_points``;
             0: the network's ``num_points``); may be set on the instance.
-        icp_starts: the depth refinement's start set (``model.icp_starts``: "none", "flips", "turns",
-            "turns_flips" or "cube"; :mod:`mpf6d.geometry.multi_start_icp`); may be set on the instance.
+        icp_starts: the depth refinement's start set (``model.icp_starts``, one of
+            :data:`~mpf6d.geometry.multi_start_icp.START_SETS`); may be set on the instance.
+        icp_start_margin: another start replaces the network's only when the depth agrees with it better by
+            more than this share of the model points (``model.icp_start_margin``; 0: the best agreement
+            wins); may be set on the instance.
         seg_test_flip: the segmentation also on the mirrored frame, logits averaged (``model.seg_test_flip``);
             may be set on the instance on the torch backend (an ONNX bundle has it in its graph).
         mask_components: pose hypotheses per class (``model.mask_components``; 1: the largest mask
@@ -179,6 +182,7 @@ class Estimator:
         self.icp_iters = int(model_config.icp_iters)
         self.icp_num_points = int(model_config.icp_num_points)
         self._icp_starts = model_config.icp_starts
+        self._icp_start_margin = float(model_config.icp_start_margin)
         self._mask_components = int(model_config.mask_components)
         self.source = source
         self._glue = Glue(model_config, len(self.obj_ids))
@@ -435,7 +439,7 @@ class Estimator:
         observed = self._glue.depth_points(props, *frames, n, generator) if n > 0 else props.points
         _, depth, K = frames
         return depth_refine(self.model_config, observed, points[cls], R, t, known[cls], depth, K, props.inst_frame,
-                            iters=iters, starts=self.icp_starts)
+                            iters=iters, starts=self.icp_starts, margin=self.icp_start_margin)
 
     def _model_points(self) -> tuple[Tensor, Tensor]:
         """Model points per class ``(C+1, P, 3)`` metres and which classes have them ``(C+1,)``
@@ -455,6 +459,16 @@ class Estimator:
         if value not in START_SETS:
             raise Mpf6dError(f"unknown ICP start set {value!r}: one of {', '.join(START_SETS)}")
         self._icp_starts = value
+
+    @property
+    def icp_start_margin(self) -> float:
+        return self._icp_start_margin
+
+    @icp_start_margin.setter
+    def icp_start_margin(self, value: float) -> None:
+        if not 0.0 <= float(value) < 2.0:  # as model.icp_start_margin: the agreement ranges over [-1, 1]
+            raise Mpf6dError(f"icp_start_margin must be in [0, 2) (a share of the model points), got {value!r}")
+        self._icp_start_margin = float(value)
 
     @property
     def mask_components(self) -> int:
@@ -486,6 +500,7 @@ class Estimator:
         return (f"Estimator({self.model_config.architecture}, {len(self.obj_ids)} objects, backend={self.backend}, "
                 f"device={self.device}, refine_iters={self.refine_iters}, icp_iters={self.icp_iters}, "
                 f"icp_num_points={self.icp_num_points}, icp_starts={self.icp_starts!r}, "
+                f"icp_start_margin={self.icp_start_margin}, "
                 f"seg_test_flip={self.seg_test_flip}, mask_components={self.mask_components}, "
                 f"from {self.source})")
 

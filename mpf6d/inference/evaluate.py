@@ -110,6 +110,7 @@ def evaluate(est: Any, dataset: Any, protocol: str, out: str | Path, *, max_fram
     metrics["estimator"] = {"checkpoint": checkpoint, "backend": est.backend, "device": str(est.device),
                             "refine_iters": est.refine_iters, "icp_iters": est.icp_iters,
                             "icp_num_points": est.icp_num_points, "icp_starts": est.icp_starts,
+                            "icp_start_margin": est.icp_start_margin,
                             "seg_test_flip": est.seg_test_flip, "mask_components": est.mask_components,
                             "config": est.config.get("name")}
     metrics["timing"] = {"seconds_per_frame_mean": total / len(times), "seconds_per_frame_median":

@@ -132,8 +132,8 @@ class ModelConfig:
             surface better and vary less with the draw (docs/benchmarks.md, "Depth refinement").
         icp_starts: the depth refinement from several rotations per object, the result the whole depth
             image agrees with best kept (:mod:`mpf6d.geometry.multi_start_icp`): "none" (default: the
-            network's start only), "flips" (4 starts), "turns" (13), "turns_flips" (16), "cube" (24); K times
-            the ICP's cost.
+            network's start only), or one of the others of
+            :data:`~mpf6d.geometry.multi_start_icp.START_SETS` (4 to 30 starts); K starts, K times the ICP's cost.
         icp_verify_distance: metres; a model point projected into the depth image is confirmed within
             it of the observed depth, contradicted when the observed surface lies farther behind it.
         icp_start_margin: another start replaces the network's only when the depth agrees with it better
