@@ -17,7 +17,7 @@ translation — and reports ADD(-S) < 0.1 d:
   within X mm, less those it contradicts — free space the model would fill), as ``model.icp_starts``
   chooses with ``model.icp_start_margin=0``;
 * ``visible X mm, keep``: the same, but the network's start is kept unless another beats its score by
-  ``KEEP_MARGIN`` (``model.icp_start_margin``).
+  more than ``--keep-margin`` (default: the checkpoint's ``model.icp_start_margin``), as inference chooses.
 
 Sets: every start set but ``none`` (``mpf6d.geometry.multi_start_icp.START_SET_DESCRIPTIONS`` says what each
 holds).
@@ -48,7 +48,6 @@ from mpf6d.training.trainer import VAL_MODEL_POINTS, Trainer, plan_run
 
 TAUS_M = (0.005, 0.01, 0.02)
 VISIBLE_TAUS_M = (0.01, 0.02)
-KEEP_MARGIN = 0.1  # share of the model points
 
 
 def start_sets(names: list[str] | None = None) -> dict[str, Tensor]:
@@ -75,6 +74,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="the start sets to try (default: all; each costs its starts' ICP)")
     p.add_argument("--masks", choices=("both", "gt", "predicted"), default="both",
                    help="pose from GT masks, the predicted ones, or both (default)")
+    p.add_argument("--keep-margin", type=float, default=None, metavar="SHARE",
+                   help="the 'keep' columns' margin, a share of the model points (default: the checkpoint's "
+                        "model.icp_start_margin)")
     p.add_argument("--threads", type=int, default=2)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -83,6 +85,7 @@ def main(argv: list[str] | None = None) -> int:
                                                                 "train.workers=0"])), args.checkpoint)
     m = cfg.model
     iters = max(1, m.icp_iters)
+    keep_margin = m.icp_start_margin if args.keep_margin is None else args.keep_margin
     sets = start_sets(args.sets)
     mask_kinds = {"both": ("GT masks", "predicted masks"), "gt": ("GT masks",), "predicted": ("predicted masks",)}[
         args.masks]
@@ -145,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
                             ar = torch.arange(I)
                             best = vis.argmax(1)
                             rows[f"visible {tau * 1000:.0f} mm"] = ok[ar, best]
-                            keep = vis[ar, best] < vis[:, 0] + KEEP_MARGIN
+                            keep = vis[ar, best] <= vis[:, 0] + keep_margin  # as multi_start_icp: ties keep
                             rows[f"visible {tau * 1000:.0f} mm, keep"] = ok[ar, torch.where(keep, 0, best)]
                         for rule, v in rows.items():
                             key = (masks_name, set_name, rule)
@@ -154,7 +157,8 @@ def main(argv: list[str] | None = None) -> int:
              + [f"visible {tau * 1000:.0f} mm{k}" for tau in VISIBLE_TAUS_M for k in ("", ", keep")])
     frames = (f"{args.val_data} '{args.val_split}' frames" if args.val_data else f"{args.data} held-out frames")
     print(f"{args.checkpoint} on {frames} (at most {args.val_frames}, {n_total} instances), "
-          f"{iters} ICP iterations per start from {m.icp_num_points or m.num_points} observed points; "
+          f"{iters} ICP iterations per start from {m.icp_num_points or m.num_points} observed points, 'keep' "
+          f"margin {keep_margin:g}; "
           f"ADD(-S) < 0.1 d, %")
     print("| masks | starts | " + " | ".join(rules) + " |")
     print("|---|---|" + "---|" * len(rules))

@@ -183,11 +183,12 @@ def run_demo(s: DemoSettings) -> int:
     if shipped_ok:
         sh = _overall(out / "shipped" / "metrics.json")
         est = json.loads((out / "shipped" / "metrics.json").read_text()).get("estimator", {})
-        icp, starts = est.get("icp_iters", 0), est.get("icp_starts", "none")
+        icp, starts, margin = est.get("icp_iters", 0), est.get("icp_starts", "none"), est.get("icp_start_margin")
         print(f"  shipped {SHIPPED.name}: ADD(-S) < 0.1d {sh.get('accuracy_add_s_0.1d', 0) * 100:.1f}% "
               f"(mean ADD(-S) {sh.get('add_s', float('nan')) * 1000:.1f} mm), {sh.get('not_found', 0)} of "
               f"{sh.get('n', 0)} not found" + (f"; with its depth refinement ({icp} ICP iterations"
-                 + (f" from the '{starts}' starts)" if starts != "none" else ")") if icp else ""))
+                 + (f" from the '{starts}' starts" + (f", margin {margin:g})" if margin is not None else ")")
+                    if starts != "none" else ")") if icp else ""))
     else:
         print("  shipped checkpoint: not present")
     print(f"  total {sum(timings.values()) / 60:.1f} min (synth {timings['synth']:.0f} s, "

@@ -220,19 +220,45 @@ def test_estimator_start_set_is_settable_and_checked():
     from mpf6d.errors import Mpf6dError
     from mpf6d.inference import Estimator
 
-    est = Estimator.from_model(calibrated_model(tiny_model_config(icp_starts="flips"), 2), [1, 2], device="cpu",
-                               channels_last=False)
+    est = Estimator.from_model(calibrated_model(tiny_model_config(icp_starts="flips", icp_start_margin=0.05), 2),
+                               [1, 2], device="cpu", channels_last=False)
     assert est.icp_starts == "flips"  # the config's
     est.icp_starts = "turns"
     assert est.icp_starts == "turns" and "icp_starts='turns'" in repr(est)
     with pytest.raises(Mpf6dError, match="unknown ICP start set 'sphere'"):
         est.icp_starts = "sphere"
-    assert est.icp_start_margin == 0.1  # the config's
+    assert est.icp_start_margin == 0.05  # the config's
     est.icp_start_margin = 0
     assert est.icp_start_margin == 0.0 and "icp_start_margin=0.0" in repr(est)
     for bad in (-0.1, 2.0):
         with pytest.raises(Mpf6dError, match=r"icp_start_margin must be in \[0, 2\)"):
             est.icp_start_margin = bad
+
+
+def test_the_estimator_refines_with_its_margin_of_the_moment(monkeypatch):
+    """``Estimator.predict`` runs the depth refinement with the instance's ``icp_start_margin``, not the
+    config's: the config's until it is set, then the new one."""
+    from inference_data import calibrated_model, frame_with_depth, tiny_model_config
+
+    import mpf6d.inference.estimator as estimator_module
+    from mpf6d.inference import Estimator
+
+    margins: list[float | None] = []
+    real = estimator_module.depth_refine
+
+    def spy(*args, **kwargs):
+        margins.append(kwargs.get("margin"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(estimator_module, "depth_refine", spy)
+    est = Estimator.from_model(calibrated_model(tiny_model_config(icp_starts="flips", icp_start_margin=0.05), 2),
+                               [1, 2], device="cpu", channels_last=False)
+    est.icp_iters = 2
+    rgb, depth, K = frame_with_depth()
+    assert est.predict(rgb, depth, K)  # something posed, so the refinement runs
+    est.icp_start_margin = 0.3
+    est.predict(rgb, depth, K)
+    assert margins == [0.05, 0.3]
 
 
 def test_depth_refine_takes_the_margin_of_the_moment(scene):

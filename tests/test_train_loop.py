@@ -144,10 +144,13 @@ def test_icp_start_bench_rotations_and_table(tmp_path, capsys):
     data = write_bop(tmp_path / "ds", num_frames=3)
     train(load_config("small", FAST + ["train.max_steps=1", "model.icp_iters=2"]), data, tmp_path / "run",
           val_split="heldout")
-    assert bench.main(["--checkpoint", str(tmp_path / "run" / "last.pt"), "--data", str(data), "--threads", "1"]) == 0
-    rows = [r.split("|") for r in capsys.readouterr().out.splitlines() if r.startswith("| GT masks") or
-            r.startswith("| predicted masks")]
-    assert len(rows) == 10  # (GT, predicted masks) x 5 start sets
+    assert bench.main(["--checkpoint", str(tmp_path / "run" / "last.pt"), "--data", str(data), "--threads", "1",
+                       "--sets", "flips", "turns_cube", "--masks", "predicted", "--keep-margin", "0.05"]) == 0
+    out = capsys.readouterr().out
+    assert "'keep' margin 0.05" in out
+    rows = [r.split("|") for r in out.splitlines() if r.startswith("| GT masks") or r.startswith("| predicted masks")]
+    assert [r[2].strip() for r in rows] == ["flips (4)", "turns_cube (30)"]  # the sets and masks asked for
+    assert all(r[1].strip() == "predicted masks" for r in rows)
     assert all(0.0 <= float(c) <= 100.0 for r in rows for c in r[3:-1])
     assert all(float(r[4]) >= float(r[3]) for r in rows)  # oracle ≥ first
 

@@ -23,9 +23,10 @@ def add_inference_args(p: argparse.ArgumentParser) -> None:
                         f"agrees with kept; the sets and their starts: {describe_start_sets()} "
                         "(default: the checkpoint's model.icp_starts; K times the refinement's time)")
     p.add_argument("--icp-start-margin", type=float, default=None, metavar="SHARE",
-                   help="with --icp-starts: another start replaces the network's only when the depth agrees with "
-                        "it better by more than this share of the model points (default: the checkpoint's "
-                        "model.icp_start_margin; 0: the best agreement wins)")
+                   help="when a start set other than none is in use (--icp-starts or the checkpoint's "
+                        "model.icp_starts): another start replaces the network's only when the depth agrees with "
+                        "it better by more than this share of the model points, 0 <= SHARE < 2 (default: the "
+                        "checkpoint's model.icp_start_margin; 0: the best agreement wins)")
     p.add_argument("--seg-flip", action=argparse.BooleanOptionalAction, default=None,
                    help="segment the mirrored frame too and average the logits (test-time flip; default: the "
                         "checkpoint's model.seg_test_flip; twice the segmentation's time)")

@@ -27,7 +27,8 @@ from torch import Tensor
 from mpf6d.geometry.camera import project_points
 from mpf6d.geometry.icp import icp_refine
 
-#: the start sets of ``model.icp_starts``, each with what it holds (how many starts: :func:`start_rotations`)
+#: the start sets of ``model.icp_starts``, each with what it holds, for readers of the source and the docs (the
+#: CLI's help lists names and sizes: :func:`describe_start_sets`)
 START_SET_DESCRIPTIONS = {
     "none": "the network's rotation only",
     "flips": "and 180° about each object axis",

@@ -428,7 +428,8 @@ class Estimator:
              generator: torch.Generator) -> tuple[Tensor, Tensor]:
         """``model.icp_iters`` iterations of depth refinement of the network's poses, for the objects
         whose model points are known (the others keep the network's pose), from ``icp_starts``' rotations
-        (the result the depth image agrees with kept); ``frames``: the batch's (rgb, depth, K), from which
+        (the result the depth image agrees with kept: the network's, unless another beats it by
+        ``icp_start_margin``); ``frames``: the batch's (rgb, depth, K), from which
         ``model.icp_num_points`` observed points are drawn when set."""
         iters = self.icp_iters
         if iters <= 0:

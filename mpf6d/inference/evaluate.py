@@ -117,11 +117,13 @@ def evaluate(est: Any, dataset: Any, protocol: str, out: str | Path, *, max_fram
                          statistics.median(times), "frames_per_s": len(times) / total if total > 0 else None}
     if unknown:
         metrics["objects_unknown_to_network"] = unknown
+    starts_md = (f" from the {est.icp_starts!r} starts (margin {est.icp_start_margin:g})"
+                 if est.icp_iters and est.icp_starts != "none" else "")
     timing_md = (f"{len(times)} frames, {metrics['timing']['seconds_per_frame_mean'] * 1000:.1f} ms per frame "
                  f"(median {metrics['timing']['seconds_per_frame_median'] * 1000:.1f} ms), "
                  f"{len(times) / total:.2f} frames/s; backend {est.backend} on {est.device}, "
                  f"{est.refine_iters} refiner iterations, {est.icp_iters} ICP iterations"
-                 f"{f' from the {est.icp_starts!r} starts' if est.icp_iters and est.icp_starts != 'none' else ''}"
+                 f"{starts_md}"
                  f"{', segmentation with test-time flip' if est.seg_test_flip else ''}"
                  f"{f', the best of {est.mask_components} mask components a class' if est.mask_components > 1 else ''}"
                  f". Per-image times are "

@@ -133,7 +133,8 @@ class ModelConfig:
         icp_starts: the depth refinement from several rotations per object, the result the whole depth
             image agrees with best kept (:mod:`mpf6d.geometry.multi_start_icp`): "none" (default: the
             network's start only), or one of the others of
-            :data:`~mpf6d.geometry.multi_start_icp.START_SETS` (4 to 30 starts); K starts, K times the ICP's cost.
+            :data:`~mpf6d.geometry.multi_start_icp.START_SETS` (their sizes: ``mpf6d eval --help``); K starts,
+            K times the ICP's cost.
         icp_verify_distance: metres; a model point projected into the depth image is confirmed within
             it of the observed depth, contradicted when the observed surface lies farther behind it.
         icp_start_margin: another start replaces the network's only when the depth agrees with it better
