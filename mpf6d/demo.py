@@ -104,6 +104,19 @@ def _last_validation(run_dir: Path) -> str:
     return f"; its last validation: mIoU {p.get('miou', 0):.3f}{lost}"
 
 
+def _refinement(estimator: dict) -> str:
+    """The depth refinement an evaluation ran with, from its metrics.json ``estimator`` entry, for the summary
+    line ("" when it ran none)."""
+    icp, starts, margin = (estimator.get("icp_iters", 0), estimator.get("icp_starts", "none"),
+                           estimator.get("icp_start_margin"))
+    if not icp:
+        return ""
+    start_md = f" from the '{starts}' starts" if starts != "none" else ""
+    if start_md and margin is not None:  # metrics.json of earlier versions do not record it
+        start_md += f", margin {margin:g}"
+    return f"; with its depth refinement ({icp} ICP iterations{start_md})"
+
+
 def _throughput(run_dir: Path) -> str:
     """The training's throughput and where a step's time went (the trainer's ``perf/*`` scalars, means
     over the run's logged windows), as a markdown section."""
@@ -183,12 +196,9 @@ def run_demo(s: DemoSettings) -> int:
     if shipped_ok:
         sh = _overall(out / "shipped" / "metrics.json")
         est = json.loads((out / "shipped" / "metrics.json").read_text()).get("estimator", {})
-        icp, starts, margin = est.get("icp_iters", 0), est.get("icp_starts", "none"), est.get("icp_start_margin")
         print(f"  shipped {SHIPPED.name}: ADD(-S) < 0.1d {sh.get('accuracy_add_s_0.1d', 0) * 100:.1f}% "
               f"(mean ADD(-S) {sh.get('add_s', float('nan')) * 1000:.1f} mm), {sh.get('not_found', 0)} of "
-              f"{sh.get('n', 0)} not found" + (f"; with its depth refinement ({icp} ICP iterations"
-                 + (f" from the '{starts}' starts" + (f", margin {margin:g})" if margin is not None else ")")
-                    if starts != "none" else ")") if icp else ""))
+              f"{sh.get('n', 0)} not found{_refinement(est)}")
     else:
         print("  shipped checkpoint: not present")
     print(f"  total {sum(timings.values()) / 60:.1f} min (synth {timings['synth']:.0f} s, "

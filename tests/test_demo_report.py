@@ -1,7 +1,8 @@
-"""The demo's report of its fresh run: the learning-curve table and the summary's last validation."""
+"""The demo's report of its fresh run: the learning-curve table and the summary's last validation; the shipped
+model's depth refinement in its line."""
 from pathlib import Path
 
-from mpf6d.demo import _last_validation, _learning_curve
+from mpf6d.demo import _last_validation, _learning_curve, _refinement
 
 
 def _metrics(run: Path, rows: list[tuple[int, str, float]]) -> None:
@@ -43,3 +44,13 @@ def test_throughput_section_gives_the_means_of_the_logged_windows_and_the_step_s
     assert "ema" not in md  # phases that took no time are left out
     _metrics(tmp_path / "none", [(10, "train/loss", 1.0)])
     assert _throughput(tmp_path / "none") == ""
+
+
+def test_the_shipped_line_names_the_depth_refinement_as_evaluated():
+    lead = "; with its depth refinement (40 ICP iterations"
+    assert _refinement({"icp_iters": 40, "icp_starts": "turns", "icp_start_margin": 0.1}) == (
+        lead + " from the 'turns' starts, margin 0.1)")
+    assert _refinement({"icp_iters": 40, "icp_starts": "turns"}) == (  # an earlier metrics.json: no margin
+        lead + " from the 'turns' starts)")
+    assert _refinement({"icp_iters": 40, "icp_starts": "none", "icp_start_margin": 0.1}) == lead + ")"
+    assert _refinement({"icp_iters": 0}) == "" and _refinement({}) == ""

@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from torch import Tensor
 
 from mpf6d.errors import ConfigError
 from mpf6d.geometry.icp import icp_refine
@@ -131,14 +132,21 @@ def test_depth_agreement_confirms_the_true_pose_and_penalises_free_space(scene):
     assert score(R, t + torch.tensor([[5.0, 0.0, 0.0]], dtype=torch.float64)) == 0.0
 
 
-def test_multi_start_icp_recovers_a_rotation_that_plain_icp_keeps(scene):
+def _turned_start(scene: dict) -> tuple[Tensor, ...]:
+    """The scene as one-instance tensors (depth, model, cloud, R_true, t_true) and a start plain ICP cannot
+    leave: the network's rotation 90° off about the object's y axis, its translation a few mm off (metres)."""
     depth = torch.from_numpy(scene["depth"]).float()[None]
     model = torch.from_numpy(scene["model"]).float()[None]
     cloud = torch.from_numpy(scene["cloud"]).float()[None]
     R_true = torch.from_numpy(scene["R"]).float()[None]
     t_true = torch.from_numpy(scene["t"]).float()[None]
-    R0 = R_true @ axis_rotation(1, 90.0)[None]  # the network's rotation 90° off about the object's y axis
+    R0 = R_true @ axis_rotation(1, 90.0)[None]
     t0 = t_true + torch.tensor([[0.005, -0.004, 0.008]])
+    return depth, model, cloud, R_true, t_true, R0, t0
+
+
+def test_multi_start_icp_recovers_a_rotation_that_plain_icp_keeps(scene):
+    depth, model, cloud, R_true, t_true, R0, t0 = _turned_start(scene)
     frame = torch.zeros(1, dtype=torch.long)
     args = (cloud, model, R0, t0, 40, (0.05, 0.005), 0.9, None)
 
@@ -266,13 +274,7 @@ def test_depth_refine_takes_the_margin_of_the_moment(scene):
     no agreement can beat keeps the network's start, which plain ICP leaves 90° off; the config's finds it."""
     from mpf6d.models.mpf6d import depth_refine
 
-    depth = torch.from_numpy(scene["depth"]).float()[None]
-    model = torch.from_numpy(scene["model"]).float()[None]
-    cloud = torch.from_numpy(scene["cloud"]).float()[None]
-    R_true = torch.from_numpy(scene["R"]).float()[None]
-    t_true = torch.from_numpy(scene["t"]).float()[None]
-    R0 = R_true @ axis_rotation(1, 90.0)[None]
-    t0 = t_true + torch.tensor([[0.005, -0.004, 0.008]])  # as above: plain ICP's local minimum
+    depth, model, cloud, R_true, _, R0, t0 = _turned_start(scene)
     cfg = ModelConfig(icp_iters=40, icp_starts="turns", icp_verify_distance=0.01, icp_start_margin=0.1)
     frame = torch.zeros(1, dtype=torch.long)
     args = (cfg, cloud, model, R0, t0, None, depth, K.float()[None], frame)
