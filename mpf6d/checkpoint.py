@@ -15,7 +15,8 @@ Contents (``format_version`` 1)::
     config            the resolved experiment config (dict: name, objects, model, train)
     obj_ids           [int]: class k+1 of the network is obj_ids[k]
     objects           [{obj_id, name, diameter (m), symmetric, points (P,3) float32 m, symmetries (S,4,4) m}]
-                      enough for inference, scoring and overlays without the dataset
+                      enough for inference, scoring and overlays without the dataset; points: up to
+                      OBJECT_POINTS on the mesh's surface (ObjectInfo.from_model; older files: 500 vertices)
     model             the network's state_dict (no 'module.' / '_orig_mod.' prefixes)
     epoch, step       epochs completed / optimiser steps done when written
     metrics           {name: float}, the last validation figures
@@ -28,10 +29,12 @@ This module sits below training and inference (it imports neither).
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import pickle
 import re
 import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -40,12 +43,18 @@ import numpy as np
 import torch
 
 from mpf6d import __version__
+from mpf6d.data.surface import surface_points
 from mpf6d.data.types import ObjectModel
 from mpf6d.errors import ConfigError, Mpf6dError
+from mpf6d.geometry.icp import MAX_MODEL_POINTS
 
 FORMAT = "mpf6d-checkpoint"
 FORMAT_VERSION = 1
 _PREFIXES = ("module.", "_orig_mod.")
+#: model points a checkpoint carries per object (:meth:`ObjectInfo.from_model`): as many as the depth
+#: refinement registers to; 2,000 evenly spread points instead of 500 random vertices took
+#: linemod_synth_small up 1.3 and 1.2 points on two validation sets, 0.7 on its test (docs/models.md)
+OBJECT_POINTS = MAX_MODEL_POINTS
 
 
 @dataclass
@@ -53,7 +62,10 @@ class ObjectInfo:
     """What inference needs to know about an object (lengths in metres).
 
     Attributes:
-        points: ``(P, 3)`` float32, a few hundred model points for overlays and quick ADD.
+        points: ``(P, 3)`` float32, model points for the depth refinement, its verification and overlays:
+            up to :data:`OBJECT_POINTS` spread evenly over the mesh's surface
+            (:func:`~mpf6d.data.surface.surface_points`), or drawn from the vertices when there is no mesh
+            (older checkpoints carry 500 vertices: ``mpf6d export --weights-only --objects-from``).
         symmetries: ``(S, 4, 4)`` float32 discrete symmetry transforms (identity not included).
     """
 
@@ -65,8 +77,11 @@ class ObjectInfo:
     symmetries: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4), np.float32))
 
     @staticmethod
-    def from_model(model: ObjectModel, num_points: int = 500, seed: int = 0) -> "ObjectInfo":
-        pts = np.asarray(model.points, np.float32)
+    def from_model(model: ObjectModel, num_points: int = OBJECT_POINTS, seed: int = 0) -> "ObjectInfo":
+        """The object's info with up to ``num_points`` points on its mesh's surface (the vertices, drawn
+        at random, when the model has no readable mesh)."""
+        surface = surface_points(model, num_points, seed)
+        pts = np.asarray(model.points if surface is None else surface, np.float32)
         if len(pts) > num_points:
             pts = pts[np.sort(np.random.default_rng(seed).choice(len(pts), num_points, replace=False))]
         return ObjectInfo(int(model.obj_id), str(model.name), float(model.diameter), bool(model.symmetric), pts,
@@ -165,14 +180,21 @@ INFERENCE_KEYS = ("translation_vote", "seg_background_logit_bias", "mask_median_
                   "icp_start_search_iters", "seg_test_flip")
 
 
-def save_weights_only(src: str | Path, dest: str | Path, inference: dict[str, Any] | None = None) -> Path:
+def save_weights_only(src: str | Path, dest: str | Path, inference: dict[str, Any] | None = None,
+                      models: Mapping[int, ObjectModel] | None = None) -> Path:
     """Copy checkpoint ``src`` to ``dest`` without its optimiser moments and RNG states (about two thirds
     of a ``last.pt``), as a shipped model is committed: the weights, config, objects, step, last
     validation figures, writer's version and :data:`WEIGHTS_ONLY_STATE` stay, so inference, ``mpf6d
     eval`` and ``train --init`` work from it; ``--resume`` needs the run folder's ``last.pt``.
     ``inference``: new values of :data:`INFERENCE_KEYS` for the copy's model config (e.g. a translation
-    vote chosen on validation frames after training). Returns ``dest`` (which may be ``src``)."""
+    vote chosen on validation frames after training). ``models``: object models (a dataset's) whose
+    points replace the carried ones of the same obj_id (:meth:`ObjectInfo.from_model`: the surface
+    points of a checkpoint written before they existed); names, sizes and symmetries stay. Returns
+    ``dest`` (which may be ``src``)."""
     ck = load_checkpoint(src)
+    objects = [ck.objects[o] for o in ck.obj_ids]
+    if models is not None:
+        objects = [_points_from(obj, models.get(obj.obj_id), src) for obj in objects]
     config = ck.config
     if inference:
         bad = sorted(set(inference) - set(INFERENCE_KEYS))
@@ -189,8 +211,22 @@ def save_weights_only(src: str | Path, dest: str | Path, inference: dict[str, An
         state = {k: ck.train_state[k] for k in WEIGHTS_ONLY_STATE if k in ck.train_state}
         state["weights_only"] = True
     return save_checkpoint(dest, model_state=ck.model_state, config=config, obj_ids=ck.obj_ids,
-                           objects=[ck.objects[o] for o in ck.obj_ids], epoch=ck.epoch, step=ck.step,
+                           objects=objects, epoch=ck.epoch, step=ck.step,
                            metrics=ck.metrics, train_state=state, mpf6d_version=ck.mpf6d_version)
+
+
+def _points_from(obj: ObjectInfo, model: ObjectModel | None, src: str | Path) -> ObjectInfo:
+    """``obj`` with up to :data:`OBJECT_POINTS` points on ``model``'s surface, checked to be the same object."""
+    if model is None:
+        raise ConfigError(f"the models given have no obj_id {obj.obj_id} ({obj.name}), which {src} carries")
+    if abs(model.diameter - obj.diameter) > 0.02 * obj.diameter:
+        raise ConfigError(f"obj_id {obj.obj_id} ({obj.name}) of the models given is not the one {src} was trained "
+                          f"on: diameter {model.diameter * 1000:.1f} mm, the checkpoint's {obj.diameter * 1000:.1f} mm")
+    points = surface_points(model, OBJECT_POINTS)
+    if points is None:  # re-drawing from the vertices would not be what was asked
+        raise ConfigError(f"obj_id {obj.obj_id} ({obj.name}): no surface points from its mesh "
+                          f"'{model.mesh_path}' (missing, no faces, or its extent matches none of the model's units)")
+    return dataclasses.replace(obj, points=points.astype(np.float32))
 
 
 class CheckpointError(Mpf6dError):

@@ -205,6 +205,51 @@ def test_icp_nearest_model_points_k_d_tree_matches_cdist():
     assert torch.equal(nearest(P)[1], ref_idx)
 
 
+def test_icp_nearest_within_a_bound_and_on_threads_changes_no_match_icp_keeps(monkeypatch):
+    """The k-d tree stops at ICP's threshold (``beyond``): points with a model point nearer get the very
+    match and distance, the others the bound; and ICP from outliers, a trim and a shrinking threshold ends
+    bit for bit where the unbounded search takes it, on one thread or two."""
+    from mpf6d.geometry import icp as icp_module
+    from mpf6d.geometry.icp import NearestModelPoints, icp_refine
+
+    g = torch.Generator().manual_seed(6)
+    X = torch.rand(3, 400, 3, generator=g, dtype=torch.float64) * 0.1
+    P = torch.rand(3, 150, 3, generator=g, dtype=torch.float64) * 0.16 - 0.03
+    ref_dist, ref_idx = torch.cdist(P, X).min(dim=2)
+    dist, idx = NearestModelPoints(X)(P, beyond=0.01)
+    near = ref_dist < 0.01
+    assert 0.2 < near.double().mean() < 0.95  # both kinds of point
+    assert torch.equal(idx[near], ref_idx[near]) and torch.allclose(dist[near], ref_dist[near], atol=1e-12)
+    assert torch.all(dist[~near] == 0.01) and idx.max() < 400  # an index ICP can gather (its weight is 0)
+
+    X = _box_surface(1500).double().expand(4, -1, -1)
+    R = random_rotations(4, generator=torch.Generator().manual_seed(7)).double()
+    t = torch.tensor([[0.05, -0.02, 0.8], [0.0, 0.1, 1.0], [-0.1, 0.0, 0.9], [0.0, 0.0, 0.7]], dtype=torch.float64)
+    obs = _box_surface(400, seed=8).double() @ R.transpose(1, 2) + t[:, None]
+    obs = torch.cat([obs, t[:, None] + (torch.rand(4, 80, 3, generator=g, dtype=torch.float64) - 0.5) * 0.3], 1)
+    R0, t0 = R, t + torch.tensor([0.02, -0.01, 0.015], dtype=torch.float64)
+    unbounded = NearestModelPoints.__call__
+
+    def exact(self, points, beyond=None):
+        return unbounded(self, points)
+
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = icp_refine(obs, X, R0, t0, 30, (0.05, 0.003), 0.8)
+        torch.set_num_threads(2)
+        two = icp_refine(obs, X, R0, t0, 30, (0.05, 0.003), 0.8)
+    finally:
+        torch.set_num_threads(threads)
+    monkeypatch.setattr(icp_module.NearestModelPoints, "__call__", exact)
+    ref = icp_refine(obs, X, R0, t0, 30, (0.05, 0.003), 0.8)
+    assert not torch.equal(ref[1], t0)  # it moved
+    last = torch.cdist((obs - ref[1][:, None]) @ ref[0], X).min(dim=2).values
+    assert (last >= 0.003).double().mean(1).max() > 0.2  # the trim's quantile fell among the capped pairs
+    for got in (one, two):
+        assert torch.equal(got[0], ref[0]) and torch.equal(got[1], ref[1])
+
+
 def test_icp_leaves_a_pose_whose_cloud_cannot_determine_it():
     """A mask with one or two depth pixels gives a cloud of one point repeated, or of two: the rotation
     about them is free, so ICP keeps the pose instead of taking an arbitrary one."""

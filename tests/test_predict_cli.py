@@ -50,7 +50,16 @@ def test_predict_on_a_bop_split_writes_poses_csv_and_overlays(tmp_path, capsys):
     # the overlay marks the object: green dots where the checkpoint's model points project under the pose
     from mpf6d.checkpoint import load_checkpoint
 
+    import inspect
+
+    from mpf6d.inference.visualize import draw_poses, subsample_points
+
     objects = load_checkpoint(ckpt).objects
+    drawn_max = inspect.signature(draw_poses).parameters["max_points"].default
+
+    def drawn_points(obj_id: int) -> np.ndarray:  # the fixed subset the overlay draws of the carried points
+        return subsample_points(objects[obj_id].points.astype(np.float64), drawn_max)
+
     checked = 0
     for f in frames:  # a two-step model may find nothing in one of the frames: check every frame
         doc = json.loads((f / "poses.json").read_text())
@@ -59,7 +68,7 @@ def test_predict_on_a_bop_split_writes_poses_csv_and_overlays(tmp_path, capsys):
         rgb = cv2.imread(str(data / "test" / f"{doc['scene_id']:06d}" / "rgb" / f"{doc['im_id']:06d}.png"))[..., ::-1]
         assert overlay.shape == rgb.shape == (120, 160, 3)
         for p in read_poses_json(f / "poses.json"):
-            cam = objects[p["obj_id"]].points.astype(np.float64) @ p["R"].T + p["t"]
+            cam = drawn_points(p["obj_id"]) @ p["R"].T + p["t"]
             uv = np.round(cam[:, :2] / cam[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]).astype(int)
             inside = (cam[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < 160) & (uv[:, 1] >= 0) & (uv[:, 1] < 120)
             if inside.sum() < 20:
@@ -73,13 +82,12 @@ def test_predict_on_a_bop_split_writes_poses_csv_and_overlays(tmp_path, capsys):
     # frame's ground-truth poses: green dots exactly where the object's model points project.
     if checked == 0:
         from mpf6d.data import open_dataset
-        from mpf6d.inference.visualize import draw_poses
 
         frame = open_dataset(data, split="test")[0]
         assert frame.instances
         drawn = draw_poses(frame.rgb, frame.instances, frame.K, objects, show_label=False)
         for inst in frame.instances:
-            cam = objects[inst.obj_id].points.astype(np.float64) @ inst.R.T + inst.t
+            cam = drawn_points(inst.obj_id) @ inst.R.T + inst.t
             uv = np.round(cam[:, :2] / cam[:, 2:] * [frame.K[0, 0], frame.K[1, 1]] + frame.K[:2, 2]).astype(int)
             inside = (uv[:, 0] >= 0) & (uv[:, 0] < 160) & (uv[:, 1] >= 0) & (uv[:, 1] < 120)
             assert inside.sum() >= 20

@@ -22,6 +22,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--set", dest="overrides", nargs="+", default=[], metavar="model.KEY=VALUE",
                    help="with --weights-only: inference settings of the copy (model.translation_vote, "
                    "model.mask_dilate_kernel, ...; never what the weights learnt)")
+    p.add_argument("--objects-from", default=None, metavar="DATASET",
+                   help="with --weights-only: the carried model points re-drawn from this dataset's meshes (the "
+                   "same objects, matched by obj_id and checked by diameter), spread evenly over each surface as "
+                   "training now writes them, for an older checkpoint (500 random vertices)")
     p.add_argument("--exporter", default="auto", choices=("auto", "torchscript", "dynamo"),
                    help="torch.onnx exporter (auto: TorchScript, dynamo where TorchScript cannot)")
     p.add_argument("--image-size", default=None, metavar="HxW", help="export example size (default: the config's)")
@@ -47,13 +51,21 @@ def run(args: argparse.Namespace) -> int:
         sets = parse_overrides(list(args.overrides)) if args.overrides else {}
         if set(sets) - {"model"}:
             raise Mpf6dError("--set takes model.KEY=VALUE inference settings only")
+        models = None
+        if args.objects_from:
+            from mpf6d.data import open_dataset
+
+            models = open_dataset(args.objects_from).models
         before = src.stat().st_size / 2**20 if src.is_file() else float("nan")
-        save_weights_only(src, dest, sets.get("model"))
+        save_weights_only(src, dest, sets.get("model"), models)
+        redrawn = f"; model points re-drawn from {args.objects_from}'s meshes" if models is not None else ""
         print(f"{dest}  weights of {src} without training state: {dest.stat().st_size / 2**20:.1f} MB "
-              f"(was {before:.1f} MB)")
+              f"(was {before:.1f} MB){redrawn}")
         return 0
     if args.overrides:
         raise Mpf6dError("--set only goes with --weights-only")
+    if args.objects_from:
+        raise Mpf6dError("--objects-from only goes with --weights-only")
     size = None
     if args.image_size:
         try:

@@ -1,8 +1,10 @@
 """Depth refinement of estimated poses: trimmed point-to-point ICP, batched in torch.
 
 The nearest model points come from SciPy's k-d trees on the CPU (one per instance, built once per
-call) and from ``torch.cdist`` on other devices: the same matches, the k-d tree ~10× faster at the
-validation's sizes (512 observed points, 2,000 model points, 40 iterations).
+call, searched only up to the iteration's pair threshold, the instances on the torch threads) and from
+``torch.cdist`` on other devices (an ``(I, N, M)`` matrix an iteration: 16 starts of 36 objects with 512
+observed and 2,000 model points are 4.7 GB in float64): the same pairs kept, the k-d tree ~10× faster
+at the validation's sizes (512 observed points, 2,000 model points, 40 iterations).
 
 Not part of MPF6D (the paper refines with its learnt :class:`~mpf6d.models.refiner.PoseRefiner`): the
 classic post-refinement of RGB-D pipelines (PoseCNN + ICP, DenseFusion's comparison), off by default
@@ -19,6 +21,7 @@ mask, occluders) are dropped, and the pose becomes the least-squares rigid fit o
 from __future__ import annotations
 
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
@@ -57,22 +60,49 @@ class NearestModelPoints:
     """Nearest neighbours of observed points among each instance's model points.
 
     Args:
-        model_points: ``(I, M, 3)`` metres, object frame. On the CPU a k-d tree is built per instance;
-            on other devices each query is a ``torch.cdist``.
+        model_points: ``(I, M, 3)`` metres, object frame. On the CPU a k-d tree is built per instance
+            and the instances' queries run on ``torch.get_num_threads()`` threads (SciPy releases the
+            GIL; :meth:`close`, or a ``with`` block, ends them); on other devices each query is a
+            ``torch.cdist``.
 
-    ``__call__(points (I, N, 3))`` → distances ``(I, N)`` (metres, the points' dtype) and indices
-    ``(I, N)`` int64 into M.
+    ``__call__(points (I, N, 3), beyond=None)`` → distances ``(I, N)`` (metres, the points' dtype) and
+    indices ``(I, N)`` int64 into M. With ``beyond`` (metres), a point whose nearest model point is
+    ``beyond`` or farther may get ``beyond`` as its distance and any index: the k-d tree stops looking
+    there (ICP drops such pairs anyway, so its result is the same, faster).
     """
 
     def __init__(self, model_points: Tensor) -> None:
         self.model_points = model_points
         self.trees = ([cKDTree(x) for x in model_points.detach().double().numpy()]
                       if model_points.device.type == "cpu" else None)
+        threads = min(torch.get_num_threads(), len(self.trees or ()))
+        self._pool = ThreadPoolExecutor(threads) if threads > 1 else None
 
-    def __call__(self, points: Tensor) -> tuple[Tensor, Tensor]:
+    def close(self) -> None:
+        """End the search threads (the object still answers, on the calling thread)."""
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+
+    def __enter__(self) -> "NearestModelPoints":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __call__(self, points: Tensor, beyond: float | None = None) -> tuple[Tensor, Tensor]:
         if self.trees is None:
             return torch.cdist(points, self.model_points.to(points.dtype)).min(dim=2)
-        found = [tree.query(p) for tree, p in zip(self.trees, points.detach().double().numpy())]
+        bound = np.inf if beyond is None else float(beyond)
+
+        def query(args: tuple[cKDTree, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+            tree, p = args
+            d, i = tree.query(p, distance_upper_bound=bound)
+            far = ~np.isfinite(d)  # nothing within the bound: SciPy's inf and index n
+            return np.where(far, bound, d), np.where(far, 0, i)
+
+        jobs = list(zip(self.trees, points.detach().double().numpy()))
+        found = list(self._pool.map(query, jobs)) if self._pool is not None else [query(j) for j in jobs]
         dist = torch.from_numpy(np.stack([d for d, _ in found])).to(points.dtype)
         idx = torch.from_numpy(np.stack([i for _, i in found]).astype(np.int64, copy=False))
         return dist, idx
@@ -132,17 +162,19 @@ def icp_refine(points: Tensor, model_points: Tensor, R: Tensor, t: Tensor, iters
     Rk, tk = R.double().clone(), t.double().clone()
     on = torch.ones(P.shape[0], dtype=torch.bool, device=P.device) if active is None else active.bool()
     first, last = max_distance
-    nearest = NearestModelPoints(X)
-    for k in range(iters):
-        local = (P - tk[:, None, :]) @ Rk  # Rᵀ (x − t): the cloud in the object frame
-        dist, idx = nearest(local)  # (I, N): nearest model point of each observed one
-        threshold = first + (last - first) * (k / (iters - 1) if iters > 1 else 0.0)
-        keep = dist < threshold
-        if trim < 1:
-            keep &= dist <= torch.quantile(dist, trim, dim=1, keepdim=True)
-        matched = X.gather(1, idx.unsqueeze(-1).expand(-1, -1, 3))
-        Rn, tn, determined = rigid_fit(matched, P, keep)
-        ok = on & (keep.sum(dim=1) >= MIN_PAIRS) & determined
-        Rk = torch.where(ok[:, None, None], Rn, Rk)
-        tk = torch.where(ok[:, None], tn, tk)
+    with NearestModelPoints(X) as nearest:
+        for k in range(iters):
+            local = (P - tk[:, None, :]) @ Rk  # Rᵀ (x − t): the cloud in the object frame
+            threshold = first + (last - first) * (k / (iters - 1) if iters > 1 else 0.0)
+            # (I, N): nearest model point of each observed one; those at the threshold or beyond are dropped
+            # below whatever their distance, and the trim's quantile keeps the same pairs with it capped there
+            dist, idx = nearest(local, beyond=threshold)
+            keep = dist < threshold
+            if trim < 1:
+                keep &= dist <= torch.quantile(dist, trim, dim=1, keepdim=True)
+            matched = X.gather(1, idx.unsqueeze(-1).expand(-1, -1, 3))
+            Rn, tn, determined = rigid_fit(matched, P, keep)
+            ok = on & (keep.sum(dim=1) >= MIN_PAIRS) & determined
+            Rk = torch.where(ok[:, None, None], Rn, Rk)
+            tk = torch.where(ok[:, None], tn, tk)
     return Rk.to(dtype), tk.to(t.dtype)

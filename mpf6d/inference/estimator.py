@@ -33,8 +33,10 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from mpf6d.checkpoint import refiner_trained
+from mpf6d.checkpoint import OBJECT_POINTS, refiner_trained
 from mpf6d.data.names import default_name
+from mpf6d.data.surface import surface_points
+from mpf6d.data.types import ObjectModel
 from mpf6d.errors import ConfigError, Mpf6dError
 from mpf6d.geometry.icp import class_point_table
 from mpf6d.geometry.multi_start_icp import START_SETS
@@ -284,11 +286,13 @@ class Estimator:
         return cls(backend, mcfg, doc["obj_ids"], objects, doc["config"], "cpu", refine_iters, source=str(doc["path"]))
 
     def set_models(self, models: Mapping[int, Any], only_missing: bool = False) -> None:
-        """Use these object models (e.g. a dataset's, all vertices) for names and overlays."""
-        for obj_id, m in _object_infos(list(models), models).items():
-            if not (only_missing and obj_id in self.objects):
-                self.objects[obj_id] = m
-                self._icp_points = None  # the depth refinement registers to these models' points now
+        """Use these object models (e.g. a dataset's) for names, overlays and the depth refinement: up to
+        :data:`~mpf6d.checkpoint.OBJECT_POINTS` points on a model's mesh surface where it has one, else its
+        points; ``only_missing``: only for objects the estimator has none of (a checkpoint's stay)."""
+        wanted = [o for o in models if not (only_missing and o in self.objects)]
+        for obj_id, m in _object_infos(wanted, models).items():
+            self.objects[obj_id] = m
+            self._icp_points = None  # the depth refinement registers to these models' points now
 
     # ------------------------------------------------------------------------------------ inference
     def predict(self, rgb: Any, depth: Any, K: Any, depth_scale: float | None = None) -> list[ObjectPose]:
@@ -518,7 +522,8 @@ def _object_infos(obj_ids: list[int], objects: Mapping[int, Any] | None) -> dict
         m = (objects or {}).get(o)
         if m is None:
             continue
-        pts = np.asarray(getattr(m, "points"), np.float64).reshape(-1, 3)
+        surface = surface_points(m, OBJECT_POINTS) if isinstance(m, ObjectModel) else None
+        pts = np.asarray(getattr(m, "points") if surface is None else surface, np.float64).reshape(-1, 3)
         diameter = float(getattr(m, "diameter", 0.0) or np.linalg.norm(pts.max(0) - pts.min(0)))
         out[int(o)] = ObjectInfoLite(int(o), str(getattr(m, "name", default_name(o))), diameter, pts,
                                      bool(getattr(m, "symmetric", False)))
