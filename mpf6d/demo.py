@@ -114,7 +114,8 @@ def _refinement(estimator: dict) -> str:
     start_md = f" from the '{starts}' starts" if starts != "none" else ""
     if start_md and margin is not None:  # metrics.json of earlier versions do not record it
         start_md += f", margin {margin:g}"
-    return f"; with its depth refinement ({icp} ICP iterations{start_md})"
+    plane = " point to plane" if estimator.get("icp_metric") == "plane" else ""
+    return f"; with its depth refinement ({icp}{plane} ICP iterations{start_md})"
 
 
 def _throughput(run_dir: Path) -> str:

@@ -53,4 +53,7 @@ def test_the_shipped_line_names_the_depth_refinement_as_evaluated():
     assert _refinement({"icp_iters": 40, "icp_starts": "turns"}) == (  # an earlier metrics.json: no margin
         lead + " from the 'turns' starts)")
     assert _refinement({"icp_iters": 40, "icp_starts": "none", "icp_start_margin": 0.1}) == lead + ")"
+    assert _refinement({"icp_iters": 40, "icp_starts": "none", "icp_metric": "plane"}) == (
+        "; with its depth refinement (40 point to plane ICP iterations)")
+    assert _refinement({"icp_iters": 40, "icp_starts": "none", "icp_metric": "point"}) == lead + ")"
     assert _refinement({"icp_iters": 0}) == "" and _refinement({}) == ""

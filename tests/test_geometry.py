@@ -188,8 +188,9 @@ def test_icp_pulls_a_perturbed_pose_back_through_outliers_and_leaves_inactive_on
         icp_refine(obs, X.expand(3, -1, -1), R0, t0, 5, trim=0.0)
 
 
-def test_icp_nearest_model_points_k_d_tree_matches_cdist():
-    """The CPU's k-d trees find the very matches (and distances, metres) of the cdist other devices use."""
+def test_icp_nearest_model_points_k_d_tree_matches_cdist(monkeypatch):
+    """The CPU's k-d trees find the very matches (and distances, metres) of the cdist other devices use,
+    which searches a few instances at a time so that one distance matrix stays under its byte bound."""
     from mpf6d.geometry.icp import NearestModelPoints
 
     g = torch.Generator().manual_seed(6)
@@ -201,8 +202,17 @@ def test_icp_nearest_model_points_k_d_tree_matches_cdist():
     ref_dist, ref_idx = torch.cdist(P, X).min(dim=2)
     assert dist.dtype == P.dtype and idx.dtype == torch.int64 and dist.shape == idx.shape == (3, 150)
     assert torch.equal(idx, ref_idx) and torch.allclose(dist, ref_dist, atol=1e-12)
-    nearest.trees = None  # the path of other devices
-    assert torch.equal(nearest(P)[1], ref_idx)
+    other = NearestModelPoints(X, use_trees=False)  # the path of other devices
+    assert other.trees is None and torch.equal(other(P)[1], ref_idx)
+    # in chunks: 150 × 400 float64 distances are 480 kB an instance; a 1 MB bound takes two at a time
+    chunked, calls, real = NearestModelPoints(X, use_trees=False, cdist_bytes=2**20), [], torch.cdist
+    monkeypatch.setattr(torch, "cdist", lambda a, b: (calls.append(a.shape[0]), real(a, b))[1])
+    got_dist, got_idx = chunked(P)
+    monkeypatch.undo()
+    assert calls == [2, 1]
+    assert torch.equal(got_idx, ref_idx) and torch.allclose(got_dist, ref_dist, atol=0)
+    tiny = NearestModelPoints(X, use_trees=False, cdist_bytes=1)  # below one instance: one at a time
+    assert torch.equal(tiny(P)[1], ref_idx)
 
 
 def test_icp_nearest_within_a_bound_and_on_threads_changes_no_match_icp_keeps(monkeypatch):

@@ -92,15 +92,19 @@ def _check_predictions(ckpt: Path, frames: Path, names: dict[int, str], min_plac
 def test_depth_refinement_brings_the_shipped_demo_poses_closer(frames):
     """The depth refinement (``model.icp_iters``, trimmed ICP after the network) on the same frames: the
     objects posed either way are closer to their true pose after it (mean ADD and translation error),
-    from the network's own points and from ``model.icp_num_points`` of their own."""
+    from the network's own points and from ``model.icp_num_points`` of their own, with the shipped
+    point-to-plane steps and with point-to-point ones."""
     from mpf6d.inference import Estimator
 
     est = Estimator.from_checkpoint(DEMO_SMALL, device="cpu")
+    assert est.icp_metric == "plane"  # as shipped (docs/models.md, sitting 20)
     ds = open_dataset(frames, "test")
-    errors: dict[tuple[int, int], list[tuple[int, int, float, float]]] = {(0, 0): [], (40, 0): [], (40, 512): []}
-    for iters, points in errors:
+    errors: dict[tuple[int, int, str], list[tuple[int, int, float, float]]] = {
+        (0, 0, "plane"): [], (40, 0, "plane"): [], (40, 512, "plane"): [], (40, 512, "point"): []}
+    for iters, points, metric in errors:
         est.icp_iters = iters
         est.icp_num_points = points
+        est.icp_metric = metric
         for i in range(len(ds)):
             f = ds[i]
             gt = {inst.obj_id: inst for inst in f.instances}
@@ -109,12 +113,13 @@ def test_depth_refinement_brings_the_shipped_demo_poses_closer(frames):
                     x = est.objects[p.obj_id].points
                     g = gt[p.obj_id]
                     add = np.linalg.norm(x @ p.R.T + p.t - (x @ g.R.T + g.t), axis=1).mean()
-                    errors[iters, points].append((i, p.obj_id, float(add), float(np.linalg.norm(p.t - g.t))))
-    before = np.array(errors[0, 0])[:, 2:]
+                    errors[iters, points, metric].append((i, p.obj_id, float(add), float(np.linalg.norm(p.t - g.t))))
+    before = np.array(errors[0, 0, "plane"])[:, 2:]
     assert len(before) >= 4
-    for key in ((40, 0), (40, 512)):
-        assert [e[:2] for e in errors[0, 0]] == [e[:2] for e in errors[key]]  # the same objects
+    for key in list(errors)[1:]:
+        assert [e[:2] for e in errors[0, 0, "plane"]] == [e[:2] for e in errors[key]]  # the same objects
         after = np.array(errors[key])[:, 2:]
         assert after[:, 0].mean() < 0.8 * before[:, 0].mean(), (key, before, after)
         assert after[:, 1].mean() < before[:, 1].mean(), (key, before, after)
-    assert not np.allclose(np.array(errors[40, 0])[:, 2:], np.array(errors[40, 512])[:, 2:])  # its own points
+    assert not np.allclose(np.array(errors[40, 512, "point"])[:, 2:], np.array(errors[40, 512, "plane"])[:, 2:])
+    assert not np.allclose(np.array(errors[40, 0, "plane"])[:, 2:], np.array(errors[40, 512, "plane"])[:, 2:])

@@ -228,7 +228,8 @@ def test_a_refiner_trained_on_a_frozen_estimator_leaves_every_other_tensor_alone
 def test_validation_reports_the_poses_after_the_depth_refinement_beside_the_networks(tmp_path):
     """``model.icp_iters`` > 0: validation adds the ``_icp`` figures (ICP to the model points the
     checkpoint carries) and leaves the network's own figures, which drive ``best``, as they were; with
-    ``model.icp_num_points`` the refinement registers its own draw of observed points (other figures)."""
+    ``model.icp_num_points`` the refinement registers its own draw of observed points (other figures); with
+    ``model.icp_metric=plane`` point-to-plane steps to the checkpoint points' normals (other figures again)."""
     import torch
 
     from mpf6d.training.distributed import DistContext
@@ -236,27 +237,32 @@ def test_validation_reports_the_poses_after_the_depth_refinement_beside_the_netw
 
     data = write_bop(tmp_path / "ds", num_frames=3)
     runs = {}
-    for iters, points in ((0, 0), (10, 0), (10, 300)):
+    for iters, points, metric in ((0, 0, "point"), (10, 0, "point"), (10, 300, "point"), (10, 0, "plane")):
         # thresholds of a metre: an untrained network's poses are far off, pairs must still be kept
         cfg = load_config("small", FAST + [f"model.icp_iters={iters}", "model.icp_max_distance=[1.0,0.5]",
-                                           f"model.icp_num_points={points}"])
-        trainer = Trainer(plan_run(cfg, data, tmp_path / f"v{iters}_{points}", val_split="heldout"), DistContext())
+                                           f"model.icp_num_points={points}", f"model.icp_metric={metric}"])
+        trainer = Trainer(plan_run(cfg, data, tmp_path / f"v{iters}_{points}_{metric}", val_split="heldout"),
+                          DistContext())
         heads = trainer.eval_module.pose_net.heads  # the network validate() scores
         with torch.no_grad():  # poses ICP can start from: the cloud's median, no rotation (random ones are
             for head, bias in ((heads.rotation, (1.0, 0.0, 0.0, 0.0)), (heads.translation, (0.0, 0.0, 0.0))):
                 head[-1].weight.zero_()  # so far off that every point meets the same model point)
                 head[-1].bias.copy_(torch.tensor(bias).repeat(head[-1].bias.numel() // len(bias)))
         try:
-            runs[iters, points] = trainer.validate()
+            runs[iters, points, metric] = trainer.validate()
         finally:
             trainer.logger.close()
-    plain, icp, icp_more = runs[0, 0], runs[10, 0], runs[10, 300]
+        assert (trainer._icp_normals is not None) == (metric == "plane")
+    plain, icp, icp_more = runs[0, 0, "point"], runs[10, 0, "point"], runs[10, 300, "point"]
+    icp_plane = runs[10, 0, "plane"]
     assert not any(k.endswith("_icp") for k in plain)
     assert {"val/acc_gt_icp", "val/acc_pred_icp", "val/add_gt_icp", "val/terr_gt_icp"} <= set(icp)
     assert {k: v for k, v in icp.items() if not k.endswith("_icp")} == plain  # same seed, same weights
     assert icp["val/add_gt_icp"] != pytest.approx(icp["val/add_gt"], rel=1e-6)  # ICP moved the poses
     assert {k: v for k, v in icp_more.items() if not k.endswith("_icp")} == plain  # its own draws
     assert icp_more["val/add_gt_icp"] != pytest.approx(icp["val/add_gt_icp"], rel=1e-6)  # other points
+    assert {k: v for k, v in icp_plane.items() if not k.endswith("_icp")} == plain
+    assert icp_plane["val/add_gt_icp"] != pytest.approx(icp["val/add_gt_icp"], rel=1e-6)  # other steps
 
 
 def test_mask_gap_counts_sorts_each_failure_once():

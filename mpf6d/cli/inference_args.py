@@ -1,13 +1,14 @@
 """The inference options that ``mpf6d eval`` and ``mpf6d predict`` share: the depth refinement (``--icp-iters``,
-``--icp-points``, ``--icp-starts``, ``--icp-start-margin``), the segmentation's test-time flip (``--seg-flip`` /
-``--no-seg-flip``) and the mask hypotheses (``--mask-components``); defaults from the checkpoint's
+``--icp-points``, ``--icp-starts``, ``--icp-start-margin``, ``--icp-metric``), the segmentation's test-time flip
+(``--seg-flip`` / ``--no-seg-flip``) and the mask hypotheses (``--mask-components``); defaults from the checkpoint's
 ``model.icp_iters`` / ``model.icp_num_points`` / ``model.icp_starts`` / ``model.icp_start_margin`` /
-``model.seg_test_flip`` / ``model.mask_components``."""
+``model.icp_metric`` / ``model.seg_test_flip`` / ``model.mask_components``."""
 from __future__ import annotations
 
 import argparse
 
 from mpf6d.errors import Mpf6dError
+from mpf6d.geometry.icp import ICP_METRICS
 from mpf6d.geometry.multi_start_icp import START_SETS, describe_start_sets
 
 
@@ -27,6 +28,10 @@ def add_inference_args(p: argparse.ArgumentParser) -> None:
                         "model.icp_starts): another start replaces the network's only when the depth agrees with "
                         "it better by more than this share of the model points, 0 <= SHARE < 2 (default: the "
                         "checkpoint's model.icp_start_margin; 0: the best agreement wins)")
+    p.add_argument("--icp-metric", choices=ICP_METRICS, default=None,
+                   help="what each ICP iteration minimises: point (point-to-point distances) or plane "
+                        "(point-to-plane, normals from the model points) (default: the checkpoint's "
+                        "model.icp_metric)")
     p.add_argument("--seg-flip", action=argparse.BooleanOptionalAction, default=None,
                    help="segment the mirrored frame too and average the logits (test-time flip; default: the "
                         "checkpoint's model.seg_test_flip; twice the segmentation's time)")
@@ -38,8 +43,8 @@ def add_inference_args(p: argparse.ArgumentParser) -> None:
 
 def apply_inference_args(est, args: argparse.Namespace) -> None:
     """Set ``est.icp_iters`` / ``est.icp_num_points`` / ``est.icp_starts`` / ``est.icp_start_margin`` /
-    ``est.seg_test_flip`` / ``est.mask_components`` from the options given (a one-line error if out of range,
-    or a flip that an ONNX bundle's graph does not have)."""
+    ``est.icp_metric`` / ``est.seg_test_flip`` / ``est.mask_components`` from the options given (a one-line error
+    if out of range, or a flip that an ONNX bundle's graph does not have)."""
     for flag, value, attr in (("--icp-iters", args.icp_iters, "icp_iters"),
                               ("--icp-points", args.icp_points, "icp_num_points")):
         if value is None:
@@ -51,6 +56,8 @@ def apply_inference_args(est, args: argparse.Namespace) -> None:
         est.icp_starts = args.icp_starts
     if args.icp_start_margin is not None:
         est.icp_start_margin = args.icp_start_margin
+    if args.icp_metric is not None:
+        est.icp_metric = args.icp_metric
     if args.seg_flip is not None:
         est.seg_test_flip = args.seg_flip
     if args.mask_components is not None:

@@ -9,6 +9,8 @@ spread evenly by area (trimesh's Poisson-disk-like :func:`trimesh.sample.sample_
 """
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
 from mpf6d.data.types import ObjectModel
@@ -40,7 +42,14 @@ def surface_points(model: ObjectModel, count: int, seed: int = 0) -> np.ndarray 
     scale = _unit_scale(np.asarray(mesh.vertices, np.float64), np.asarray(model.points, np.float64))
     if scale is None:
         return None
-    samples, _ = trimesh.sample.sample_surface_even(mesh, int(count), seed=seed)
+    # fewer than asked is expected (see Args), and a point count is not a user's to mend: no warning of it
+    sampler_log = logging.getLogger("trimesh.sample")
+    level = sampler_log.level
+    sampler_log.setLevel(max(level, logging.ERROR))
+    try:
+        samples, _ = trimesh.sample.sample_surface_even(mesh, int(count), seed=seed)
+    finally:
+        sampler_log.setLevel(level)
     if len(samples) < 4:
         return None
     return np.asarray(samples, np.float64) * scale

@@ -128,7 +128,8 @@ def depth_agreement(depth: Tensor, K: Tensor, frame: Tensor, model_points: Tenso
 def multi_start_icp(points: Tensor, model_points: Tensor, R: Tensor, t: Tensor, iters: int,
                     max_distance: tuple[float, float], trim: float, active: Tensor | None, *, starts: Tensor,
                     depth: Tensor, K: Tensor, frame: Tensor, tolerance: float = 0.01,
-                    margin: float = 0.0, search_iters: int = 0) -> tuple[Tensor, Tensor]:
+                    margin: float = 0.0, search_iters: int = 0, model_normals: Tensor | None = None
+                    ) -> tuple[Tensor, Tensor]:
     """ICP (:func:`~mpf6d.geometry.icp.icp_refine`) from each start, the refined pose the depth agrees with.
 
     Args:
@@ -144,12 +145,13 @@ def multi_start_icp(points: Tensor, model_points: Tensor, R: Tensor, t: Tensor, 
             schedule), then only the network's start and the other start the depth agrees with best run
             the remaining ``iters`` − s and the choice is made between those two — about
             (K·s + 2·(iters − s)) / (K·iters) of the cost; 0 (or ≥ ``iters``): every start all ``iters``.
+        model_normals: ``(I, M, 3)``, as :func:`icp_refine`'s (point-to-plane; None: point to point).
     Returns:
         R ``(I, 3, 3)``, t ``(I, 3)`` (``R`` / ``t``'s dtypes); instances not ``active`` keep their pose.
     """
     I, Kn = R.shape[0], starts.shape[0]
     if I == 0 or iters <= 0 or Kn == 1:
-        return icp_refine(points, model_points, R, t, iters, max_distance, trim, active)
+        return icp_refine(points, model_points, R, t, iters, max_distance, trim, active, model_normals)
 
     def rep(a: Tensor | None, n: int) -> Tensor | None:  # (I, ...) → (I·n, ...), an instance's copies together
         return None if a is None else a.repeat_interleave(n, 0)
@@ -162,7 +164,7 @@ def multi_start_icp(points: Tensor, model_points: Tensor, R: Tensor, t: Tensor, 
 
     R0 = (R.to(starts.dtype)[:, None] @ starts.to(R.device)[None]).reshape(-1, 3, 3).to(R.dtype)
     Rk, tk = icp_refine(rep(points, Kn), rep(model_points, Kn), R0, rep(t, Kn), s, (first, threshold(s - 1)), trim,
-                        rep(active, Kn))
+                        rep(active, Kn), rep(model_normals, Kn))
     ar = torch.arange(I, device=R.device)
     if s < iters:  # the network's start and the best other go on
         score = depth_agreement(depth, K, rep(frame, Kn), rep(model_points, Kn), Rk.double(), tk.double(),
@@ -171,7 +173,7 @@ def multi_start_icp(points: Tensor, model_points: Tensor, R: Tensor, t: Tensor, 
         keep = torch.stack([ar * Kn, ar * Kn + other], 1).reshape(-1)
         Kn = 2
         Rk, tk = icp_refine(rep(points, Kn), rep(model_points, Kn), Rk[keep], tk[keep], iters - s,
-                            (threshold(s), last), trim, rep(active, Kn))
+                            (threshold(s), last), trim, rep(active, Kn), rep(model_normals, Kn))
     score = depth_agreement(depth, K, rep(frame, Kn), rep(model_points, Kn), Rk.double(), tk.double(),
                             tolerance).view(I, Kn)
     best = score.argmax(1)  # the first maximum: ties keep the network's start

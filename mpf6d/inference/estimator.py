@@ -38,7 +38,7 @@ from mpf6d.data.names import default_name
 from mpf6d.data.surface import surface_points
 from mpf6d.data.types import ObjectModel
 from mpf6d.errors import ConfigError, Mpf6dError
-from mpf6d.geometry.icp import class_point_table
+from mpf6d.geometry.icp import ICP_METRICS, class_normal_table, class_point_table
 from mpf6d.geometry.multi_start_icp import START_SETS
 from mpf6d.inference.backends import BACKENDS, OnnxBackend, TorchBackend
 from mpf6d.inference.frames import InputFrame, iter_frames
@@ -162,6 +162,8 @@ class Estimator:
         icp_start_margin: another start replaces the network's only when the depth agrees with it better by
             more than this share of the model points (``model.icp_start_margin``; 0: the best agreement
             wins); may be set on the instance.
+        icp_metric: what each ICP iteration minimises, "point" (point-to-point) or "plane" (point-to-plane,
+            normals from the model points; ``model.icp_metric``); may be set on the instance.
         seg_test_flip: the segmentation also on the mirrored frame, logits averaged (``model.seg_test_flip``);
             may be set on the instance on the torch backend (an ONNX bundle has it in its graph).
         mask_components: pose hypotheses per class (``model.mask_components``; 1: the largest mask
@@ -185,12 +187,14 @@ class Estimator:
         self.icp_num_points = int(model_config.icp_num_points)
         self._icp_starts = model_config.icp_starts
         self._icp_start_margin = float(model_config.icp_start_margin)
+        self._icp_metric = model_config.icp_metric
         self._mask_components = int(model_config.mask_components)
         self.source = source
         self._glue = Glue(model_config, len(self.obj_ids))
         self._lock = threading.Lock()
         self._tmp: tempfile.TemporaryDirectory | None = None  # an on-the-fly ONNX export, removed with us
         self._icp_points: tuple[Tensor, Tensor] | None = None  # model points per class (Estimator._model_points)
+        self._icp_normals: Tensor | None = None  # their normals, for point-to-plane (Estimator._model_normals)
 
     # ------------------------------------------------------------------------------------ construction
     @property
@@ -292,7 +296,7 @@ class Estimator:
         wanted = [o for o in models if not (only_missing and o in self.objects)]
         for obj_id, m in _object_infos(wanted, models).items():
             self.objects[obj_id] = m
-            self._icp_points = None  # the depth refinement registers to these models' points now
+            self._icp_points = self._icp_normals = None  # the depth refinement registers to these models' points now
 
     # ------------------------------------------------------------------------------------ inference
     def predict(self, rgb: Any, depth: Any, K: Any, depth_scale: float | None = None) -> list[ObjectPose]:
@@ -443,8 +447,10 @@ class Estimator:
         n = self.icp_num_points
         observed = self._glue.depth_points(props, *frames, n, generator) if n > 0 else props.points
         _, depth, K = frames
+        normals = self._model_normals()[cls] if self.icp_metric == "plane" else None
         return depth_refine(self.model_config, observed, points[cls], R, t, known[cls], depth, K, props.inst_frame,
-                            iters=iters, starts=self.icp_starts, margin=self.icp_start_margin)
+                            iters=iters, starts=self.icp_starts, margin=self.icp_start_margin,
+                            metric=self.icp_metric, model_normals=normals)
 
     def _model_points(self) -> tuple[Tensor, Tensor]:
         """Model points per class ``(C+1, P, 3)`` metres and which classes have them ``(C+1,)``
@@ -454,6 +460,24 @@ class Estimator:
                                               for o in self.obj_ids])
             self._icp_points = (table.to(self.device), known.to(self.device))
         return self._icp_points
+
+    def _model_normals(self) -> Tensor:
+        """The normals ``(C+1, P, 3)`` of :meth:`_model_points`' points, row for row
+        (:func:`~mpf6d.geometry.icp.class_normal_table`); cached until :meth:`set_models`."""
+        if self._icp_normals is None:
+            self._icp_normals = class_normal_table([self.objects[o].points if o in self.objects else None
+                                                    for o in self.obj_ids]).to(self.device)
+        return self._icp_normals
+
+    @property
+    def icp_metric(self) -> str:
+        return self._icp_metric
+
+    @icp_metric.setter
+    def icp_metric(self, value: str) -> None:
+        if value not in ICP_METRICS:
+            raise Mpf6dError(f"unknown ICP metric {value!r}: one of {', '.join(ICP_METRICS)}")
+        self._icp_metric = value
 
     @property
     def icp_starts(self) -> str:
@@ -505,7 +529,7 @@ class Estimator:
         return (f"Estimator({self.model_config.architecture}, {len(self.obj_ids)} objects, backend={self.backend}, "
                 f"device={self.device}, refine_iters={self.refine_iters}, icp_iters={self.icp_iters}, "
                 f"icp_num_points={self.icp_num_points}, icp_starts={self.icp_starts!r}, "
-                f"icp_start_margin={self.icp_start_margin}, "
+                f"icp_start_margin={self.icp_start_margin}, icp_metric={self.icp_metric!r}, "
                 f"seg_test_flip={self.seg_test_flip}, mask_components={self.mask_components}, "
                 f"from {self.source})")
 

@@ -110,7 +110,7 @@ def evaluate(est: Any, dataset: Any, protocol: str, out: str | Path, *, max_fram
     metrics["estimator"] = {"checkpoint": checkpoint, "backend": est.backend, "device": str(est.device),
                             "refine_iters": est.refine_iters, "icp_iters": est.icp_iters,
                             "icp_num_points": est.icp_num_points, "icp_starts": est.icp_starts,
-                            "icp_start_margin": est.icp_start_margin,
+                            "icp_start_margin": est.icp_start_margin, "icp_metric": est.icp_metric,
                             "seg_test_flip": est.seg_test_flip, "mask_components": est.mask_components,
                             "config": est.config.get("name")}
     metrics["timing"] = {"seconds_per_frame_mean": total / len(times), "seconds_per_frame_median":
@@ -123,6 +123,7 @@ def evaluate(est: Any, dataset: Any, protocol: str, out: str | Path, *, max_fram
                  f"(median {metrics['timing']['seconds_per_frame_median'] * 1000:.1f} ms), "
                  f"{len(times) / total:.2f} frames/s; backend {est.backend} on {est.device}, "
                  f"{est.refine_iters} refiner iterations, {est.icp_iters} ICP iterations"
+                 f"{' (point to plane)' if est.icp_iters and est.icp_metric == 'plane' else ''}"
                  f"{starts_md}"
                  f"{', segmentation with test-time flip' if est.seg_test_flip else ''}"
                  f"{f', the best of {est.mask_components} mask components a class' if est.mask_components > 1 else ''}"

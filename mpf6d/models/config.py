@@ -17,6 +17,7 @@ import math
 from dataclasses import dataclass
 
 from mpf6d.errors import ConfigError
+from mpf6d.geometry.icp import ICP_METRICS
 from mpf6d.geometry.multi_start_icp import START_SETS
 
 ARCHITECTURES = ("mpf6d", "densefusion")
@@ -143,6 +144,9 @@ class ModelConfig:
             iterations; then the network's start and the best other (by the depth's agreement) finish
             (:func:`~mpf6d.geometry.multi_start_icp.multi_start_icp`'s ``search_iters``); 0: every start
             runs all ``icp_iters``.
+        icp_metric: what each ICP iteration minimises over its kept pairs: "point" (default: point-to-point
+            distances, the least-squares rigid fit) or "plane" (point-to-plane distances to the model's
+            surface, normals estimated from the model points; one Gauss–Newton step an iteration).
     """
 
     architecture: str = "mpf6d"
@@ -210,6 +214,7 @@ class ModelConfig:
     icp_verify_distance: float = 0.01
     icp_start_margin: float = 0.1
     icp_start_search_iters: int = 0
+    icp_metric: str = "point"
     zero_init_residual: bool | str = False
     seg_background_logit_bias: float | None = None
 
@@ -281,6 +286,8 @@ class ModelConfig:
             raise bad("icp_start_margin", "must be in [0, 2) (a share of the model points)")
         if self.icp_start_search_iters < 0:
             raise bad("icp_start_search_iters", "must be ≥ 0 (0: every start runs all icp_iters)")
+        if self.icp_metric not in ICP_METRICS:
+            raise bad("icp_metric", f"must be one of {', '.join(ICP_METRICS)}")
         if self.refine_iters_train < 0 or self.refine_iters_eval < 0:
             raise ConfigError("model.refine_iters_*: must be ≥ 0")
         if self.crop_margin < 0:

@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from mpf6d.geometry.icp import point_normals
 from mpf6d.geometry.multi_start_icp import multi_start_icp, start_rotations
 from mpf6d.models.config import ModelConfig
 from mpf6d.models.crop import crop_objects, densefusion_boxes, square_boxes
@@ -467,20 +468,27 @@ def icp_observed_points(out: MPF6DOutput, rgb: Tensor, depth: Tensor, K: Tensor,
 
 def depth_refine(cfg: ModelConfig, observed: Tensor, model_points: Tensor, R: Tensor, t: Tensor,
                  active: Tensor | None, depth: Tensor, K: Tensor, inst_frame: Tensor, iters: int | None = None,
-                 starts: str | None = None, margin: float | None = None) -> tuple[Tensor, Tensor]:
+                 starts: str | None = None, margin: float | None = None, metric: str | None = None,
+                 model_normals: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """The depth refinement as ``cfg`` sets it (``icp_*``; :func:`~mpf6d.geometry.multi_start_icp.multi_start_icp`)
     of poses R ``(I, 3, 3)``, t ``(I, 3)`` metres: the observed clouds ``(I, N, 3)`` (camera frame, metres;
     :func:`icp_observed_points`) registered to the model points ``(I, M, 3)`` (object frame, metres), from
     the rotations of the start set, the result the frames' depth ``(B, H, W)`` metres (intrinsics ``K``
     ``(B, 3, 3)``, each instance's frame ``inst_frame`` ``(I,)``) agrees with kept; ``active`` ``(I,)``:
-    the instances refined (None: all). ``iters`` / ``starts`` / ``margin``: instead of ``cfg.icp_iters`` /
-    ``cfg.icp_starts`` / ``cfg.icp_start_margin`` (an Estimator's settings of the moment). Returns float32 R, t."""
+    the instances refined (None: all). ``iters`` / ``starts`` / ``margin`` / ``metric``: instead of
+    ``cfg.icp_iters`` / ``cfg.icp_starts`` / ``cfg.icp_start_margin`` / ``cfg.icp_metric`` (an Estimator's
+    settings of the moment). ``model_normals`` ``(I, M, 3)``: the model points' normals for point-to-plane
+    (:func:`~mpf6d.geometry.icp.class_normal_table`, computed once per class); None: estimated here from
+    ``model_points``. Returns float32 R, t."""
+    iters = cfg.icp_iters if iters is None else iters
+    plane = (cfg.icp_metric if metric is None else metric) == "plane" and iters > 0
+    normals = (point_normals(model_points) if model_normals is None else model_normals) if plane else None
     return multi_start_icp(observed.float(), model_points, R.float(), t.float(),
-                           cfg.icp_iters if iters is None else iters, tuple(cfg.icp_max_distance), cfg.icp_trim,
+                           iters, tuple(cfg.icp_max_distance), cfg.icp_trim,
                            active, starts=start_rotations(cfg.icp_starts if starts is None else starts), depth=depth,
                            K=K, frame=inst_frame, tolerance=cfg.icp_verify_distance,
                            margin=cfg.icp_start_margin if margin is None else margin,
-                           search_iters=cfg.icp_start_search_iters)
+                           search_iters=cfg.icp_start_search_iters, model_normals=normals)
 
 
 def instance_mask_iou(masks: Tensor, stride: int, gt_masks: Tensor) -> Tensor:

@@ -40,7 +40,7 @@ from mpf6d.data.augment import SensorNoise
 from mpf6d.data.batch import FrameBatch
 from mpf6d.data.loader import worker_context
 from mpf6d.errors import ConfigError, DataError, Mpf6dError
-from mpf6d.geometry.icp import class_point_table
+from mpf6d.geometry.icp import class_normal_table, class_point_table
 from mpf6d.training.distributed import (
     DistContext,
     all_min,
@@ -76,7 +76,7 @@ RESUME_MUTABLE = ("train.epochs", "train.max_steps", "train.workers", "train.pre
                   # only the validation's depth-refinement figures depend on these
                   "model.icp_iters", "model.icp_max_distance", "model.icp_trim",
                   "model.icp_num_points", "model.icp_starts", "model.icp_verify_distance", "model.icp_start_margin",
-                  "model.icp_start_search_iters",
+                  "model.icp_start_search_iters", "model.icp_metric",
                   # only the validation's figures (inference's segmentation; training never flips)
                   "model.seg_test_flip")
 #: schedule events a resumed run may be given (a decision taken on the run's learning curves, e.g. starting
@@ -567,6 +567,7 @@ class Trainer:
         self._train_sampler: ShardedBatchSampler | None = None
         self._val_loader: DataLoader | None = None
         self._icp_points: torch.Tensor | None = None  # (C+1, P, 3) m: the checkpoint's model points per class
+        self._icp_normals: torch.Tensor | None = None  # (C+1, P, 3): their normals (point-to-plane ICP)
 
     # -- set-up
     def _make_optimizer(self) -> torch.optim.Optimizer:
@@ -842,9 +843,12 @@ class Trainer:
         if self._icp_points is None:
             self._icp_points = class_point_table([i.points for i in self.object_infos])[0].to(self.device)
         R, tt = self._final_pose(out, refined)
+        if m.icp_metric == "plane" and self._icp_normals is None:
+            self._icp_normals = class_normal_table([i.points for i in self.object_infos]).to(self.device)
+        normals = self._icp_normals[batch.inst_class] if m.icp_metric == "plane" else None
         observed = icp_observed_points(out, batch.rgb, batch.depth, batch.K, batch.inst_frame, m, generator)
         return depth_refine(m, observed, self._icp_points[batch.inst_class], R, tt, out.valid, batch.depth, batch.K,
-                            batch.inst_frame)
+                            batch.inst_frame, model_normals=normals)
 
     def _pose_stats(self, out, batch, refined: bool, pose: tuple[torch.Tensor, torch.Tensor] | None = None
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
