@@ -37,7 +37,7 @@ from torch import Tensor
 from mpf6d.checkpoint import load_checkpoint, refiner_trained
 from mpf6d.config import config_from_dict
 from mpf6d.configtools import merge, parse_overrides
-from mpf6d.geometry.icp import class_point_table, icp_refine
+from mpf6d.geometry.icp import class_normal_table, class_point_table, icp_refine
 from mpf6d.geometry.multi_start_icp import START_SETS, depth_agreement, start_rotations
 from mpf6d.models.mpf6d import icp_observed_points
 from mpf6d.models.mask_postprocess import mask_boxes
@@ -99,6 +99,8 @@ def main(argv: list[str] | None = None) -> int:
         trainer.load_weights(ckpt.model_state)
         model = trainer.module.eval()
         table = class_point_table([i.points for i in trainer.object_infos])[0].to(trainer.device)
+        normals = (class_normal_table([i.points for i in trainer.object_infos]).to(trainer.device)
+                   if m.icp_metric == "plane" else None)  # the checkpoint's ICP step, as inference takes it
         refine = m.refine_iters_eval if refiner_trained(ckpt) else 0  # as inference runs it
         loader = trainer._loader(trainer.val_set, ShardedBatchSampler(trainer.plan.val_indices, 8, shuffle=False,
                                                                         pad=False))
@@ -134,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
                         R0 = (R_net.float()[:, None] @ G.to(trainer.device)[None]).reshape(-1, 3, 3)
                         P, X = rep(observed.float()), rep(table[cls])
                         R, t = icp_refine(P, X, R0, rep(t_net.float()), iters, tuple(m.icp_max_distance),
-                                          m.icp_trim, rep(out.valid))
+                                          m.icp_trim, rep(out.valid), None if normals is None else rep(normals[cls]))
                         d = add_distance(R, t, rep(batch.inst_R), rep(batch.inst_t), rep(x), rep(sym)).view(I, K)
                         ok = (d < 0.1 * diam[:, None]) & out.valid[:, None]
                         rows = {"first": ok[:, 0], "oracle": ok.any(1)}

@@ -121,8 +121,8 @@ def test_class_normal_table_follows_the_point_table_row_for_row():
 
 
 def test_depth_refine_takes_the_metric_from_the_config_or_the_call():
-    """``model.icp_metric`` picks the step; ``metric=`` overrides it; normals handed in (the per-class table)
-    give what normals estimated on the fly give."""
+    """``model.icp_metric`` picks the step; ``metric=`` overrides it; the per-class normal table handed in
+    gives what normals estimated on the fly give."""
     from mpf6d.models.mpf6d import depth_refine
 
     X, R, t, obs, R0, t0 = _partial_view_scene()
@@ -132,8 +132,10 @@ def test_depth_refine_takes_the_metric_from_the_config_or_the_call():
     args = (models, R0.float(), t0.float(), None, depth, K, frame)
     Rp, tp = depth_refine(plane_cfg, obs.float(), *args)
     assert angle_deg(Rp.double(), R).max() < 1.0
-    Rn, tn = depth_refine(plane_cfg, obs.float(), *args, model_normals=point_normals(models))
-    torch.testing.assert_close(Rn, Rp) and torch.testing.assert_close(tn, tp)
+    table = class_normal_table([X.numpy()])  # the per-class table inference hands in (2,000 points: no repeats)
+    Rn, tn = depth_refine(plane_cfg, obs.float(), *args, model_normals=table[torch.ones(4, dtype=torch.long)])
+    torch.testing.assert_close(Rn, Rp, atol=1e-5, rtol=0)
+    torch.testing.assert_close(tn, tp, atol=1e-6, rtol=0)
     Rq, _ = depth_refine(plane_cfg, obs.float(), *args, metric="point")
     assert angle_deg(Rq.double(), R).max() > 2.0
     point_cfg = ModelConfig(icp_iters=5, icp_trim=0.8)
@@ -196,3 +198,12 @@ def test_the_estimator_hands_its_cached_normals_to_the_refinement(monkeypatch):
     est.icp_metric = "point"
     est.predict(rgb, depth, K)
     assert seen[-1] == ("point", None)
+    # other models handed in: the normals are made again from their points
+    from mpf6d.data.types import ObjectModel
+
+    est.icp_metric = "plane"
+    points = box_surface(300, seed=4).numpy()
+    est.set_models({1: ObjectModel(1, "box", points, 0.125)})
+    assert est._icp_normals is None
+    est.predict(rgb, depth, K)
+    torch.testing.assert_close(est._icp_normals[1, :300], point_normals(torch.from_numpy(points)[None])[0].float())

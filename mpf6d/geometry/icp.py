@@ -1,4 +1,4 @@
-"""Depth refinement of estimated poses: trimmed point-to-point ICP, batched in torch.
+"""Depth refinement of estimated poses: trimmed point-to-point or point-to-plane ICP, batched in torch.
 
 The nearest model points come from SciPy's k-d trees on the CPU (one per instance, built once per
 call, searched only up to the iteration's pair threshold, the instances on the torch threads) and from
@@ -17,7 +17,8 @@ so that a partial view of the surface still finds its correspondences), pairs fa
 threshold — shrinking linearly over the iterations, so the first ones can pull a pose from a few
 centimetres — or beyond the ``trim`` quantile of the instance's distances (background under a dilated
 mask, occluders) are dropped, and the pose becomes the least-squares rigid fit of the kept pairs
-(Kabsch / Umeyama without scale).
+(Kabsch / Umeyama without scale) or, with the model points' normals (``model.icp_metric = "plane"``),
+one Gauss–Newton step towards the tangent planes at their model points (point to plane, Chen & Medioni).
 """
 from __future__ import annotations
 
@@ -193,8 +194,9 @@ def plane_fit(local: Tensor, matched: Tensor, normals: Tensor, weight: Tensor) -
             and the model points' unit normals; weight ``(I, N)`` ≥ 0.
     Returns:
         δR ``(I, 3, 3)``, τ ``(I, 3)`` (the points' unit) and ``(I,)`` bool, whether the step is
-        determined (six or more pairs). Directions the planes leave free (the rotation about a flat
-        patch's normal, a slide along it) are damped to no motion rather than guessed.
+        determined (six or more pairs; the rank is not checked). A direction the planes leave exactly
+        free (the rotation about one flat patch's normal, a slide along it) gets no motion (a tiny damping
+        keeps the solve regular); a weakly constrained one is not regularised and may move with the noise.
     """
     w = weight.to(local.dtype)
     total = w.sum(dim=1).clamp_min(1e-12)
@@ -218,7 +220,8 @@ def plane_fit(local: Tensor, matched: Tensor, normals: Tensor, weight: Tensor) -
 def icp_refine(points: Tensor, model_points: Tensor, R: Tensor, t: Tensor, iters: int,
                max_distance: tuple[float, float] = (0.05, 0.005), trim: float = 0.9,
                active: Tensor | None = None, model_normals: Tensor | None = None) -> tuple[Tensor, Tensor]:
-    """Refine poses (object → camera) by trimmed point-to-point ICP of observed clouds to model points.
+    """Refine poses (object → camera) by trimmed ICP of observed clouds to model points (point to point,
+    or point to plane with ``model_normals``).
 
     Args:
         points: ``(I, N, 3)`` observed points, camera frame, metres (e.g. the crops' sampled cloud;
@@ -235,8 +238,8 @@ def icp_refine(points: Tensor, model_points: Tensor, R: Tensor, t: Tensor, iters
 
     Returns:
         refined R ``(I, 3, 3)``, t ``(I, 3)`` (same dtype as ``R`` / ``t``). An iteration that keeps fewer
-        than three pairs of an instance, or pairs whose fit is degenerate (one point repeated, points on
-        a line: a mask with one or two depth pixels), leaves its pose as it was.
+        than three pairs of an instance (six for point to plane), or pairs whose fit is degenerate (one
+        point repeated, points on a line: a mask with one or two depth pixels), leaves its pose as it was.
     """
     if iters < 0:
         raise ValueError(f"iters must be ≥ 0, got {iters}")

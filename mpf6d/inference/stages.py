@@ -20,8 +20,8 @@ fusion_heads       :class:`HeadsStage`: Pyramid Fusion / dense fusion, heads, po
                    K mask components a class, the one kept (:meth:`Glue.choose`, glue)
 refinement         :class:`RefinerStage`, one iteration per call (network, looped in Python)
 icp                depth refinement after the network, ``model.icp_iters`` iterations of trimmed
-                   point-to-point ICP to the objects' model points (:mod:`mpf6d.geometry.icp`;
-                   glue, torch, off by default)
+                   ICP (point to point or point to plane, ``model.icp_metric``) to the objects' model
+                   points (:mod:`mpf6d.geometry.icp`; glue, torch, off by default)
 =================  ===========================================================================
 
 The stage modules are thin wrappers of the network's own modules (no copy of any weight); the torch

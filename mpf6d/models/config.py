@@ -121,7 +121,7 @@ class ModelConfig:
         refine_iters_eval: refiner iterations of :meth:`MPF6D.detect` by default (DenseFusion: 4 on
             LineMOD, 2 on YCB-Video).
         icp_iters: iterations of the depth refinement inference runs after the network (trimmed
-            point-to-point ICP of each object's observed cloud to its model points,
+            ICP of each object's observed cloud to its model points, ``icp_metric``'s steps,
             :func:`mpf6d.geometry.icp.icp_refine`); 0 (the paper): none. :meth:`MPF6D.detect` is the
             network alone (it has no model points); the :class:`~mpf6d.inference.Estimator` and
             validation run it.

@@ -479,7 +479,8 @@ def depth_refine(cfg: ModelConfig, observed: Tensor, model_points: Tensor, R: Te
     ``cfg.icp_iters`` / ``cfg.icp_starts`` / ``cfg.icp_start_margin`` / ``cfg.icp_metric`` (an Estimator's
     settings of the moment). ``model_normals`` ``(I, M, 3)``: the model points' normals for point-to-plane
     (:func:`~mpf6d.geometry.icp.class_normal_table`, computed once per class); None: estimated here from
-    ``model_points``. Returns float32 R, t."""
+    the rows of ``model_points`` as given (each call, I·M² work; a row repeated to a class table's length
+    gets rougher normals than its own points would). Returns float32 R, t."""
     iters = cfg.icp_iters if iters is None else iters
     plane = (cfg.icp_metric if metric is None else metric) == "plane" and iters > 0
     normals = (point_normals(model_points) if model_normals is None else model_normals) if plane else None
