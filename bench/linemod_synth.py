@@ -44,7 +44,9 @@ Steps, every one an ``mpf6d`` subcommand run as a subprocess (printed as it goes
 6. The table (ADD(-S) < 0.1 d, %, rows: objects + average, columns: configs; cells mean (std) over seeds
    and a best-of-N column for `small`; then mean ADD(-S), wall times and inference time per frame),
    the validation curves on the way (table, and OUT/validation.png), budget, seeds, data sizes and command:
-   printed, written to OUT/table.md, all numbers in OUT/results.json.
+   printed, written to OUT/table.md, all numbers in OUT/results.json. Both are also written after each
+   run is evaluated and timed (titled "interim", ``"complete": false``, the runs still to come ``pending``),
+   so that a sitting ended midway leaves the table of what it finished.
 """
 from __future__ import annotations
 
@@ -986,6 +988,61 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return a
 
 
+def kept_costs(configs: list[str], out: Path, earlier_costs: dict) -> dict:
+    """Each config's costs without timing again: the last ``--retime`` in OUT, else an earlier sitting's
+    (``--results-from``); a config with neither is left out."""
+    kept = {}
+    for c in configs:
+        if (stored := _read_json(out / "costs" / f"{c}.json")) is not None:
+            kept[c] = stored
+        elif c in earlier_costs:
+            kept[c] = earlier_costs[c]
+    return kept
+
+
+def write_results(a: argparse.Namespace, out: Path, records: list[RunRecord], sizes: dict, command: str,
+                  costs: dict, data: tuple[Path, Path], final: bool = True) -> dict:
+    """Write OUT/table.md, OUT/results.json and OUT/validation.png from what ``records`` hold now; return the
+    aggregate. ``final`` False: an interim write after one run of a sitting whose other runs are still to
+    come (their status ``pending``: the table's missing runs), so that a sitting ended midway leaves its
+    finished runs' table behind; results.json's ``complete`` says which."""
+    train_data, test_data = data
+    agg = aggregate(records, a.configs)
+    plot_validation(records, out / "validation.png")
+    table = render_table(a, agg, records, sizes, command, costs)
+    if final:
+        print("\n" + table)
+    pending = sum(r.status == "pending" for r in records)
+    title = "# Synthetic-LineMOD ablation benchmark" + ("" if final else
+                                                        f" (interim: {pending} of {len(records)} runs to come)")
+    (out / "table.md").write_text(title + "\n\n" + table)
+    _write_json(out / "results.json", {
+        "complete": final, "command": command, "machine": _machine(a.device),
+        "budget": {"steps": a.steps, "seeds": list(range(a.seeds)),
+                   "seeds_of": {c: list(range(seeds_of(a, c))) for c in a.configs},
+                   "eval_checkpoint": a.eval_checkpoint,
+                   "extra_overrides": a.extra_set, "device": a.device, "full": FULL.__dict__},
+        "data": {"models": str(a.models), "synth": SYNTH_SCENE, "train_seed": a.data_seed, "test_seed": a.test_seed,
+                 "train": {"path": str(train_data), "split": "train", "frames": sizes["train"][0],
+                           "instances": sizes["train"][1]},
+                 "val": {"path": str(train_data), "split": "test", "frames": sizes["val"][0],
+                         "instances": sizes["val"][1]},
+                 "test": {"path": str(test_data), "split": "test", "frames": sizes["test"][0],
+                          "instances": sizes["test"][1]}},
+        "aggregate": agg,
+        "aggregate_network": aggregate(records, a.configs, "metrics_network"),
+        "runs": [{"config": r.config, "seed": r.seed, "status": r.status, "run_dir": str(r.run_dir),
+                  "checkpoint": str(r.checkpoint) if r.checkpoint else None, "train_wall_s": r.train_wall_s,
+                  "train_s": r.train_s, "eval_wall_s": r.eval_wall_s,
+                  "eval_network_wall_s": r.eval_network_wall_s, "notes": r.notes, "inference": r.inference,
+                  "source": r.source, "validation": r.validation,
+                  "metrics": _kept_metrics(r.metrics), "metrics_network": _kept_metrics(r.metrics_network)}
+                 for r in records],
+        "costs": costs,
+    })
+    return agg
+
+
 def main(argv: list[str] | None = None) -> int:
     a = parse_args(argv)
     out = a.out
@@ -1021,6 +1078,8 @@ def main(argv: list[str] | None = None) -> int:
             evaluate_one(r, a, test_data, out)
             time_one(r, a, out)
             read_validation(r)
+            write_results(a, out, records, sizes, command, kept_costs(a.configs, out, earlier_costs),
+                          (train_data, test_data), final=False)
         except (StepFailed, Mpf6dError) as e:  # Mpf6dError: a config that does not load
             r.status = f"failed: {e}"
             print(f"linemod_synth: {e}", file=sys.stderr)
@@ -1040,39 +1099,9 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"linemod_synth: {e}", file=sys.stderr)
                 if not a.keep_going:
                     return 2
-        elif (stored := _read_json(out / "costs" / f"{c}.json")) is not None:
-            costs[c] = stored  # the last --retime in OUT
-        elif c in earlier_costs:
-            costs[c] = earlier_costs[c]
-    agg = aggregate(records, a.configs)
-    plot_validation(records, out / "validation.png")
-    table = render_table(a, agg, records, sizes, command, costs)
-    print("\n" + table)
-    (out / "table.md").write_text("# Synthetic-LineMOD ablation benchmark\n\n" + table)
-    _write_json(out / "results.json", {
-        "command": command, "machine": _machine(a.device),
-        "budget": {"steps": a.steps, "seeds": list(range(a.seeds)),
-                   "seeds_of": {c: list(range(seeds_of(a, c))) for c in a.configs},
-                   "eval_checkpoint": a.eval_checkpoint,
-                   "extra_overrides": a.extra_set, "device": a.device, "full": FULL.__dict__},
-        "data": {"models": str(a.models), "synth": SYNTH_SCENE, "train_seed": a.data_seed, "test_seed": a.test_seed,
-                 "train": {"path": str(train_data), "split": "train", "frames": sizes["train"][0],
-                           "instances": sizes["train"][1]},
-                 "val": {"path": str(train_data), "split": "test", "frames": sizes["val"][0],
-                         "instances": sizes["val"][1]},
-                 "test": {"path": str(test_data), "split": "test", "frames": sizes["test"][0],
-                          "instances": sizes["test"][1]}},
-        "aggregate": agg,
-        "aggregate_network": aggregate(records, a.configs, "metrics_network"),
-        "runs": [{"config": r.config, "seed": r.seed, "status": r.status, "run_dir": str(r.run_dir),
-                  "checkpoint": str(r.checkpoint) if r.checkpoint else None, "train_wall_s": r.train_wall_s,
-                  "train_s": r.train_s, "eval_wall_s": r.eval_wall_s,
-                  "eval_network_wall_s": r.eval_network_wall_s, "notes": r.notes, "inference": r.inference,
-                  "source": r.source, "validation": r.validation,
-                  "metrics": _kept_metrics(r.metrics), "metrics_network": _kept_metrics(r.metrics_network)}
-                 for r in records],
-        "costs": costs,
-    })
+        else:
+            costs |= kept_costs([c], out, earlier_costs)
+    agg = write_results(a, out, records, sizes, command, costs, (train_data, test_data))
     print(f"wrote {out / 'table.md'} and {out / 'results.json'}")
     if a.copy_best_small is not None:
         if agg["configs"]["small"]["best_seed"] is None:

@@ -286,7 +286,8 @@ def test_a_table_only_sitting_imports_earlier_runs_and_trains_nothing(bench, tmp
     assert runs["small"]["source"] == str(earlier) and runs["small"]["status"] == "evaluated"
     assert runs["densefusion"]["status"] == "not run (--no-train)"
     assert res["aggregate"]["configs"]["small"]["average"]["mean"] == pytest.approx(0.60)
-    assert "**Missing runs**" in (out / "table.md").read_text() and "`densefusion` 0/1" in (out / "table.md").read_text()
+    table = (out / "table.md").read_text()
+    assert "**Missing runs**" in table and "`densefusion` 0/1" in table
 
 
 def test_seeds_of_asks_more_seeds_of_one_config_and_the_table_counts_them(bench, tmp_path, monkeypatch):
@@ -392,3 +393,41 @@ def test_an_interrupted_runs_note_outlives_the_sitting_that_resumed_it(bench, tm
     again = bench.RunRecord("small", 0, run, tmp_path / "e")  # the next sitting: trained, skipped
     bench.train_one(again, a, tmp_path / "data", tmp_path)
     assert len(shown) == 1 and again.status == "trained" and again.notes == r.notes
+
+
+def test_each_finished_run_leaves_an_interim_table_before_the_next_one_trains(bench, tmp_path, monkeypatch):
+    """After `small` is trained, evaluated and timed, OUT/results.json and table.md already hold it (complete:
+    false, `densefusion` pending, in the missing runs) while `densefusion` trains; the last write is complete."""
+    sizes = {"train": (1500, 6715), "val": (60, 269), "test": (200, 902)}
+    a = _namespace(["small", "densefusion"])
+    earlier = _results_json(bench, tmp_path / "e.json", a, sizes, [], {})
+    argv = [x for x in _table_only_sitting(bench, tmp_path, monkeypatch, earlier, ["small", "densefusion"])
+            if x != "--no-train"]
+    out = tmp_path / "out"
+    seen = {}
+
+    def fake_train(r, a, train_data, out_dir):
+        if r.config == "densefusion":  # the interim write of `small` is on disk now
+            seen["results"] = bench._read_json(out / "results.json")
+            seen["table"] = (out / "table.md").read_text()
+        r.status = "trained"
+
+    def fake_evaluate(r, a, test_data, out_dir):
+        done = _record(bench, r.config, r.seed, 0.40 if r.config == "small" else 0.2, 0.80, 100.0)
+        r.status, r.metrics, r.inference = "evaluated", done.metrics, done.inference
+
+    monkeypatch.setattr(bench, "train_one", fake_train)
+    monkeypatch.setattr(bench, "evaluate_one", fake_evaluate)
+    monkeypatch.setattr(bench, "time_one", lambda r, a, out_dir: None)
+    monkeypatch.setattr(bench, "read_validation", lambda r: None)
+    assert bench.main(argv) == 0
+    interim = seen["results"]
+    assert interim["complete"] is False
+    assert {r["config"]: r["status"] for r in interim["runs"]} == {"small": "evaluated", "densefusion": "pending"}
+    assert interim["aggregate"]["configs"]["small"]["average"]["mean"] == pytest.approx(0.60)
+    assert seen["table"].startswith("# Synthetic-LineMOD ablation benchmark (interim: 1 of 2 runs to come)")
+    assert "`densefusion` 0/1" in seen["table"]
+    final = bench._read_json(out / "results.json")
+    assert final["complete"] is True and {r["status"] for r in final["runs"]} == {"evaluated"}
+    assert "interim" not in (out / "table.md").read_text().splitlines()[0]
+    assert final["aggregate"]["configs"]["densefusion"]["average"]["mean"] == pytest.approx(0.50)
