@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from mpf6d.cli.inference_args import add_inference_args, apply_inference_args
+from mpf6d.cli.inference_args import add_inference_args, add_runtime_args, estimator_from_args
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -22,13 +22,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--max-frames", type=int, default=None, metavar="N", help="evaluate N frames spread over the split")
     p.add_argument("--overlays", type=int, default=4, metavar="N", help="overlay PNGs of the first N frames (default 4)")
-    p.add_argument("--device", default=None, help="torch device (default: cuda when available)")
-    p.add_argument("--backend", default="torch", choices=("torch", "onnxruntime"), help="execution backend")
-    p.add_argument("--onnx", default=None, help="exported bundle (model.json) for --backend onnxruntime")
-    p.add_argument("--refine-iters", type=int, default=None,
-                   help="refiner iterations (default: the config's; DenseFusion: 4 on LineMOD, 2 on YCB-Video)")
+    add_runtime_args(p)
     add_inference_args(p)
-    p.add_argument("--threads", type=int, default=None, help="CPU threads")
     p.add_argument("--model-points", type=int, default=None, metavar="N", help="subsample model points for scoring")
     p.add_argument("--faithful-densefusion", action="store_true",
                    help="linemod: drop instances without an estimate from the denominator (count still reported)")
@@ -42,17 +37,10 @@ def run(args: argparse.Namespace) -> int:
 
     from mpf6d.data import open_dataset
     from mpf6d.evaluation.report import format_table, metrics_to_json
-    from mpf6d.inference import Estimator
     from mpf6d.inference.evaluate import evaluate
 
-    if args.threads is not None:
-        import torch
-
-        torch.set_num_threads(args.threads)
     ds = open_dataset(args.data, args.split)
-    est = Estimator.from_checkpoint(args.checkpoint, device=args.device, backend=args.backend,
-                                    refine_iters=args.refine_iters, onnx=args.onnx, threads=args.threads)
-    apply_inference_args(est, args)
+    est = estimator_from_args(args)
     run_ = evaluate(est, ds, args.protocol, args.out, max_frames=args.max_frames, overlays=args.overlays,
                     model_points=args.model_points, faithful_densefusion=args.faithful_densefusion,
                     adds_reverse=args.adds_reverse, checkpoint=str(args.checkpoint))

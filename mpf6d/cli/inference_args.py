@@ -1,4 +1,6 @@
-"""The inference options that ``mpf6d eval`` and ``mpf6d predict`` share: the depth refinement (``--icp-iters``,
+"""The inference options that ``mpf6d eval`` and ``mpf6d predict`` share: where and how the network runs
+(``--device``, ``--backend``, ``--onnx``, ``--refine-iters``, ``--threads``: :func:`add_runtime_args`,
+:func:`estimator_from_args`), the depth refinement (``--icp-iters``,
 ``--icp-points``, ``--icp-starts``, ``--icp-start-margin``, ``--icp-metric``), the segmentation's test-time flip
 (``--seg-flip`` / ``--no-seg-flip``) and the mask hypotheses (``--mask-components``); defaults from the checkpoint's
 ``model.icp_iters`` / ``model.icp_num_points`` / ``model.icp_starts`` / ``model.icp_start_margin`` /
@@ -10,6 +12,33 @@ import argparse
 from mpf6d.errors import Mpf6dError
 from mpf6d.geometry.icp import ICP_METRICS
 from mpf6d.geometry.multi_start_icp import START_SETS, describe_start_sets
+
+
+def add_runtime_args(p: argparse.ArgumentParser) -> None:
+    """``--device``, ``--backend``, ``--onnx``, ``--refine-iters``, ``--threads``: what
+    :func:`estimator_from_args` builds the Estimator with."""
+    p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
+    p.add_argument("--backend", default="torch", choices=("torch", "onnxruntime"), help="execution backend")
+    p.add_argument("--onnx", default=None, help="exported bundle (model.json from `mpf6d export`) for "
+                                                "--backend onnxruntime")
+    p.add_argument("--refine-iters", type=int, default=None,
+                   help="refiner iterations (default: the checkpoint's; DenseFusion: 4 on LineMOD, 2 on YCB-Video)")
+    p.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's)")
+
+
+def estimator_from_args(args: argparse.Namespace):
+    """The Estimator of ``args.checkpoint`` with :func:`add_runtime_args`' and :func:`add_inference_args`'
+    options applied (``--threads`` also sets torch's thread count before it loads)."""
+    from mpf6d.inference import Estimator
+
+    if args.threads is not None:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    est = Estimator.from_checkpoint(args.checkpoint, device=args.device, backend=args.backend,
+                                    refine_iters=args.refine_iters, onnx=args.onnx, threads=args.threads)
+    apply_inference_args(est, args)
+    return est
 
 
 def add_inference_args(p: argparse.ArgumentParser) -> None:

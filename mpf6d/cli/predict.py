@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from mpf6d.cli.inference_args import add_inference_args, apply_inference_args
+from mpf6d.cli.inference_args import add_inference_args, add_runtime_args, estimator_from_args
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -29,12 +29,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     cam.add_argument("--depth-scale", type=float, default=None, metavar="S",
                      help="metres per depth unit (0.001 for millimetre PNGs); overrides camera.json's")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
-    p.add_argument("--backend", default="torch", choices=("torch", "onnxruntime"), help="execution backend")
-    p.add_argument("--onnx", default=None, help="exported ONNX bundle (model.json from `mpf6d export`) for --backend onnxruntime")
-    p.add_argument("--refine-iters", type=int, default=None, help="refiner iterations (default: the checkpoint's)")
+    add_runtime_args(p)
     add_inference_args(p)
-    p.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's)")
     p.add_argument("--no-overlay", action="store_true", help="do not write overlay PNGs")
     p.add_argument("--quiet", action="store_true", help="do not print each pose (name, confidence, t, R)")
     p.set_defaults(func=run)
@@ -44,22 +40,15 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from mpf6d.errors import Mpf6dError
-    from mpf6d.inference import Estimator
     from mpf6d.inference.predict import predict_to_folder, resolve_source
 
-    if args.threads is not None:
-        import torch
-
-        torch.set_num_threads(args.threads)
     source, camera, dataset = resolve_source(
         rgb=args.rgb, depth=args.depth, frames=args.frames, data=args.data, split=args.split,
         camera=args.camera, K=args.K, depth_scale=args.depth_scale,
     )
     if args.max_frames is not None and args.max_frames < 1:
         raise Mpf6dError(f"--max-frames must be ≥ 1, got {args.max_frames}")
-    est = Estimator.from_checkpoint(args.checkpoint, device=args.device, backend=args.backend,
-                                    refine_iters=args.refine_iters, onnx=args.onnx, threads=args.threads)
-    apply_inference_args(est, args)
+    est = estimator_from_args(args)
     if dataset is not None:
         est.set_models(dataset.models, only_missing=True)
     from tqdm import tqdm
