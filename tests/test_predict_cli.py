@@ -135,3 +135,30 @@ def test_predict_on_image_files_and_folders(tmp_path, capsys):
         assert main(["predict", "--checkpoint", str(ckpt), *argv, "--out", str(tmp_path / "bad")]) == 2
         err = capsys.readouterr().err
         assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_eval_and_predict_build_the_estimator_from_the_same_options(monkeypatch):
+    """`mpf6d eval` and `mpf6d predict` parse the runtime options (device, backend, refiner iterations,
+    threads) and the inference ones alike; the Estimator gets them, and --threads sets torch's threads."""
+    import argparse
+
+    import torch
+
+    from mpf6d.cli import eval as eval_cli
+    from mpf6d.cli import predict as predict_cli
+    from mpf6d.cli.inference_args import estimator_from_args
+
+    ckpt = trained_checkpoint()
+    argv = ["--checkpoint", str(ckpt), "--out", "x", "--device", "cpu", "--refine-iters", "1", "--threads", "1",
+            "--icp-iters", "3", "--icp-metric", "plane"]
+    for cli, extra in ((eval_cli, ["--data", "d", "--protocol", "linemod"]), (predict_cli, [])):
+        sub = argparse.ArgumentParser().add_subparsers()
+        cli.register(sub)
+        args = next(iter(sub.choices.values())).parse_args(argv + extra)
+        seen: list[int] = []
+        monkeypatch.setattr(torch, "set_num_threads", seen.append)
+        est = estimator_from_args(args)
+        monkeypatch.undo()
+        assert seen and set(seen) == {1}
+        assert est.device.type == "cpu" and est.refine_iters == 1
+        assert est.icp_iters == 3 and est.icp_metric == "plane"
