@@ -26,7 +26,7 @@ class TrainConfig:
     max_steps: int | None = None
     """Stop after this many optimiser steps in total (None: run all epochs); a `last` checkpoint is written."""
     max_minutes: float | None = None
-    """Stop after this many minutes of training (wall clock, validation included, summed over resumes) as
+    """Stop after this many minutes of training (training time, validations left out, summed over resumes) as
     max_steps does; for fixed-time benchmarks (a step budget is reproducible, a time budget is not)."""
     batch_size: int = 8
     """Frames per optimiser step per process (under DDP the global batch is batch_size × world size)."""
