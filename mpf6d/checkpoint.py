@@ -335,27 +335,6 @@ def refiner_trained(ckpt: Checkpoint) -> bool:
     return refined is None or float(refined) > 0
 
 
-def config_mismatch(expected: dict, actual: dict, ignore: tuple[str, ...] = ()) -> list[str]:
-    """Human-readable differences ``key: a -> b`` between two resolved config dicts (dotted keys;
-    a key equal to or under an entry of ``ignore`` is skipped)."""
-    # lazily: the experiment config pulls in the training package, which inference does not need
-    from mpf6d.config import config_differences
-
-    return [f"{key}: {a!r} -> {b!r}" for key, a, b in config_differences(expected, actual)
-            if not any(key == i or key.startswith(i + ".") for i in ignore)]
-
-
-def check_config(ckpt: Checkpoint, config: dict, ignore: tuple[str, ...] = ()) -> None:
-    """Raise :class:`ConfigError` naming every key where ``config`` differs from the checkpoint's (keys added
-    to the configs since either was written compare at their defaults, as ``--resume`` compares them)."""
-    from mpf6d.config import with_defaults
-
-    diffs = config_mismatch(with_defaults(ckpt.config), with_defaults(config), ignore)
-    if diffs:
-        shown = "; ".join(diffs[:5]) + (f"; and {len(diffs) - 5} more" if len(diffs) > 5 else "")
-        raise ConfigError(f"config differs from the checkpoint's (checkpoint -> now): {shown}", ckpt.path)
-
-
 def load_model(path: str | Path, device: str | torch.device = "cpu") -> tuple[torch.nn.Module, Checkpoint]:
     """Build the network of a checkpoint, load its weights, put it in eval mode on ``device``.
 

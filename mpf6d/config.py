@@ -13,6 +13,7 @@ import copy
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import yaml
 
@@ -20,6 +21,9 @@ from mpf6d.configtools import from_dict, merge, parse_overrides, read_yaml, to_d
 from mpf6d.errors import ConfigError
 from mpf6d.models.config import ModelConfig, resolve_background_bias
 from mpf6d.training.config import TrainConfig
+
+if TYPE_CHECKING:
+    from mpf6d.checkpoint import Checkpoint
 
 
 @dataclass
@@ -166,3 +170,19 @@ def config_differences(a: dict, b: dict, prefix: str = "") -> list[tuple[str, ob
         elif va != vb:
             out.append((key, va, vb))
     return out
+
+
+def config_mismatch(expected: dict, actual: dict, ignore: tuple[str, ...] = ()) -> list[str]:
+    """Human-readable differences ``key: a -> b`` between two resolved config dicts (dotted keys;
+    a key equal to or under an entry of ``ignore`` is skipped)."""
+    return [f"{key}: {a!r} -> {b!r}" for key, a, b in config_differences(expected, actual)
+            if not any(key == i or key.startswith(i + ".") for i in ignore)]
+
+
+def check_config(ckpt: Checkpoint, config: dict, ignore: tuple[str, ...] = ()) -> None:
+    """Raise :class:`ConfigError` naming every key where ``config`` differs from the checkpoint's (keys added
+    to the configs since either was written compare at their defaults, as ``--resume`` compares them)."""
+    diffs = config_mismatch(with_defaults(ckpt.config), with_defaults(config), ignore)
+    if diffs:
+        shown = "; ".join(diffs[:5]) + (f"; and {len(diffs) - 5} more" if len(diffs) > 5 else "")
+        raise ConfigError(f"config differs from the checkpoint's (checkpoint -> now): {shown}", ckpt.path)

@@ -9,12 +9,11 @@ import torch
 
 from mpf6d.checkpoint import (
     ObjectInfo,
-    check_config,
     load_checkpoint,
     save_checkpoint,
     strip_prefixes,
 )
-from mpf6d.config import available_configs, config_to_dict, load_config, save_config
+from mpf6d.config import available_configs, check_config, config_to_dict, load_config, save_config
 from mpf6d.data.types import ObjectModel
 from mpf6d.errors import ConfigError, Mpf6dError
 from mpf6d.training.sampler import ShardedBatchSampler

@@ -54,7 +54,8 @@ def load_network(path: str | Path, expect_config: dict | None = None) -> tuple[n
     Raises :class:`ConfigError` naming what differs when the model config or the weights do not fit
     this version of mpf6d, or when ``expect_config`` differs from the checkpoint's config.
     """
-    from mpf6d.checkpoint import check_config, load_checkpoint
+    from mpf6d.checkpoint import load_checkpoint
+    from mpf6d.config import check_config  # the experiment config: only to compare with one
     from mpf6d.models import build_model
 
     ckpt = load_checkpoint(path)

@@ -33,9 +33,9 @@ import yaml
 from torch import nn
 from torch.utils.data import DataLoader
 
-from mpf6d.checkpoint import Checkpoint, ObjectInfo, config_mismatch, load_checkpoint, save_checkpoint
-from mpf6d.config import (ExperimentConfig, config_differences, config_from_dict, config_to_dict, save_config,
-                          with_defaults)
+from mpf6d.checkpoint import Checkpoint, ObjectInfo, load_checkpoint, save_checkpoint
+from mpf6d.config import (ExperimentConfig, config_differences, config_from_dict, config_mismatch, config_to_dict,
+                          save_config, with_defaults)
 from mpf6d.data.augment import SensorNoise
 from mpf6d.data.batch import FrameBatch
 from mpf6d.data.loader import worker_context
