@@ -44,9 +44,10 @@ Steps, every one an ``mpf6d`` subcommand run as a subprocess (printed as it goes
 6. The table (ADD(-S) < 0.1 d, %, rows: objects + average, columns: configs; cells mean (std) over seeds
    and a best-of-N column for `small`; then mean ADD(-S), wall times and inference time per frame),
    the validation curves on the way (table, and OUT/validation.png), budget, seeds, data sizes and command:
-   printed, written to OUT/table.md, all numbers in OUT/results.json. Both are also written after each
-   run is evaluated and timed (titled "interim", ``"complete": false``, the runs still to come ``pending``),
-   so that a sitting ended midway leaves the table of what it finished.
+   printed, written to OUT/table.md, all numbers in OUT/results.json. After each run (evaluated and timed,
+   or failed) the same goes to OUT/table.interim.md and OUT/results.interim.json (``"complete": false``,
+   the runs still to come ``pending``; removed by the final write), so that a sitting ended midway leaves
+   the table of what it finished, and an earlier sitting's complete files stand.
 """
 from __future__ import annotations
 
@@ -1000,23 +1001,38 @@ def kept_costs(configs: list[str], out: Path, earlier_costs: dict) -> dict:
     return kept
 
 
+#: where an interim write goes (never over a sitting's complete table.md / results.json)
+INTERIM_FILES = {"table.md": "table.interim.md", "results.json": "results.interim.json"}
+
+
+def write_interim(*args, **kw) -> None:
+    """:func:`write_results` with ``final=False``; a failure is a warning (the sitting goes on)."""
+    try:
+        write_results(*args, **kw, final=False)
+    except Exception as e:  # an interim table must never stop the runs
+        print(f"linemod_synth: interim table not written: {e!r}", file=sys.stderr)
+
+
 def write_results(a: argparse.Namespace, out: Path, records: list[RunRecord], sizes: dict, command: str,
                   costs: dict, data: tuple[Path, Path], final: bool = True) -> dict:
     """Write OUT/table.md, OUT/results.json and OUT/validation.png from what ``records`` hold now; return the
     aggregate. ``final`` False: an interim write after one run of a sitting whose other runs are still to
-    come (their status ``pending``: the table's missing runs), so that a sitting ended midway leaves its
-    finished runs' table behind; results.json's ``complete`` says which."""
+    come (their status ``pending``: the table's missing runs), into :data:`INTERIM_FILES` instead, so that
+    a sitting ended midway leaves its finished runs' table behind and an earlier sitting's complete one
+    stands; results.json's ``complete`` says which."""
     train_data, test_data = data
     agg = aggregate(records, a.configs)
-    plot_validation(records, out / "validation.png")
+    if final:
+        plot_validation(records, out / "validation.png")
     table = render_table(a, agg, records, sizes, command, costs)
     if final:
         print("\n" + table)
     pending = sum(r.status == "pending" for r in records)
     title = "# Synthetic-LineMOD ablation benchmark" + ("" if final else
                                                         f" (interim: {pending} of {len(records)} runs to come)")
-    (out / "table.md").write_text(title + "\n\n" + table)
-    _write_json(out / "results.json", {
+    name = (lambda n: n) if final else INTERIM_FILES.get
+    (out / name("table.md")).write_text(title + "\n\n" + table)
+    _write_json(out / name("results.json"), {
         "complete": final, "command": command, "machine": _machine(a.device),
         "budget": {"steps": a.steps, "seeds": list(range(a.seeds)),
                    "seeds_of": {c: list(range(seeds_of(a, c))) for c in a.configs},
@@ -1063,11 +1079,16 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     records = [RunRecord(c, s, out / "runs" / c / f"seed{s}", out / "eval" / c / f"seed{s}")
                for c in a.configs for s in range(seeds_of(a, c))]
-    for r in records:
+    def imported(r: RunRecord) -> bool:
         # a run begun or evaluated in OUT is this sitting's; otherwise an earlier sitting's stands for it
-        if ((r.config, r.seed) in earlier and r.config not in a.retrain
-                and not ((r.eval_dir / EVAL_MARKER).is_file() or (r.run_dir / "last.pt").is_file())):
+        return ((r.config, r.seed) in earlier and r.config not in a.retrain
+                and not ((r.eval_dir / EVAL_MARKER).is_file() or (r.run_dir / "last.pt").is_file()))
+
+    for r in records:  # the imported runs first, so that an interim table holds them from the start
+        if imported(r):
             import_run(r, earlier[(r.config, r.seed)])
+    for r in records:
+        if r.source is not None:
             continue
         if a.no_train and (_read_json(r.run_dir / TRAIN_MARKER) or {}).get("steps") != a.steps:
             r.status = "not run (--no-train)"
@@ -1078,13 +1099,15 @@ def main(argv: list[str] | None = None) -> int:
             evaluate_one(r, a, test_data, out)
             time_one(r, a, out)
             read_validation(r)
-            write_results(a, out, records, sizes, command, kept_costs(a.configs, out, earlier_costs),
-                          (train_data, test_data), final=False)
         except (StepFailed, Mpf6dError) as e:  # Mpf6dError: a config that does not load
             r.status = f"failed: {e}"
             print(f"linemod_synth: {e}", file=sys.stderr)
             if not a.keep_going:
+                write_interim(a, out, records, sizes, command, kept_costs(a.configs, out, earlier_costs),
+                              (train_data, test_data))
                 return 2
+        write_interim(a, out, records, sizes, command, kept_costs(a.configs, out, earlier_costs),
+                      (train_data, test_data))
     costs: dict[str, dict] = {}
     for c in a.configs:
         if a.retime:  # after all training and evaluation, back to back on idle cores
@@ -1102,6 +1125,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             costs |= kept_costs([c], out, earlier_costs)
     agg = write_results(a, out, records, sizes, command, costs, (train_data, test_data))
+    for name in INTERIM_FILES.values():
+        (out / name).unlink(missing_ok=True)
     print(f"wrote {out / 'table.md'} and {out / 'results.json'}")
     if a.copy_best_small is not None:
         if agg["configs"]["small"]["best_seed"] is None:

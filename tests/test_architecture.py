@@ -42,25 +42,43 @@ def _resolve(name: str, modules: dict[str, Path]) -> str | None:
     return name or None
 
 
-def _imports(modules: dict[str, Path]) -> dict[str, set[str]]:
-    """module -> the package's modules it imports anywhere in its file (module level or in a function)."""
+#: what the package root hands out lazily (its ``__getattr__``): ``from mpf6d import NAME`` imports this module
+ROOT_EXPORTS = {"Estimator": "mpf6d.inference.estimator"}
+
+
+def _imports(modules: dict[str, Path], packages: bool = False) -> dict[str, set[str]]:
+    """module -> the package's modules it imports anywhere in its file (module level or in a function).
+    ``packages``: also the packages above each one that lie outside the module's own (importing
+    ``mpf6d.training.config`` runs ``mpf6d/training/__init__.py`` first)."""
     graph: dict[str, set[str]] = {}
     for mod, path in modules.items():
         found = set()
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
             if isinstance(node, ast.ImportFrom) and node.level == 0 and (node.module or "").startswith("mpf6d"):
-                if node.module == "mpf6d":  # the package root: only __version__ and the lazy Estimator
-                    found |= {m for a in node.names if a.name != "__version__"
-                              for m in [_resolve(f"mpf6d.{a.name}", modules)] if m and m != "mpf6d"}
+                if node.module == "mpf6d":  # the root: __version__ (a constant there) and its lazy exports
+                    found |= {ROOT_EXPORTS.get(a.name) for a in node.names}
                     continue
                 found |= {_resolve(f"{node.module}.{a.name}", modules) or _resolve(node.module, modules)
                           for a in node.names}
             elif isinstance(node, ast.Import):
                 found |= {_resolve(a.name, modules) for a in node.names if a.name.startswith("mpf6d.")}
+        if packages:  # the packages entered from outside (a module's own package is running already)
+            found |= {pkg for m in found if m for k in range(1, m.count("."))
+                      for pkg in [m.rsplit(".", k)[0]] if not mod.startswith(pkg + ".")}
         graph[mod] = {m for m in found if m and m != mod}
     # the root's __getattr__ imports the Estimator only when it is asked for: not a dependency of the package
     graph["mpf6d"] = set()
     return graph
+
+
+def test_the_import_graph_is_read():
+    """The checks below see the imports they are meant to (a reader that found none would pass them all)."""
+    graph = _imports(_modules())
+    assert "mpf6d.config" in graph["mpf6d.inference.network"]  # a lazy import in a function
+    assert "mpf6d.checkpoint" in graph["mpf6d.training.trainer"]  # module level
+    assert "mpf6d.models.config" in graph["mpf6d.config"]
+    assert "mpf6d.training" in _imports(_modules(), packages=True)["mpf6d.config"]  # its __init__ runs
+    assert sum(map(len, graph.values())) > 200
 
 
 def _part(mod: str) -> str:
@@ -83,7 +101,7 @@ def test_imports_go_down_the_layers_only():
 
 
 def test_no_two_modules_import_each_other_even_round_a_loop():
-    graph = _imports(_modules())
+    graph = _imports(_modules(), packages=True)
     index: dict[str, int] = {}
     low: dict[str, int] = {}
     stack: list[str] = []
@@ -115,8 +133,9 @@ def test_no_two_modules_import_each_other_even_round_a_loop():
 
 
 def test_inference_never_reaches_the_training_loop():
-    """What inference imports, however indirectly, holds no training code beyond its config dataclass."""
-    graph = _imports(_modules())
+    """What inference imports, however indirectly (packages' ``__init__`` included), holds no training code
+    beyond its config dataclass."""
+    graph = _imports(_modules(), packages=True)
     seen: set[str] = set()
     todo = [m for m in graph if m.startswith("mpf6d.inference")]
     while todo:

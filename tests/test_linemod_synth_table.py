@@ -396,20 +396,27 @@ def test_an_interrupted_runs_note_outlives_the_sitting_that_resumed_it(bench, tm
 
 
 def test_each_finished_run_leaves_an_interim_table_before_the_next_one_trains(bench, tmp_path, monkeypatch):
-    """After `small` is trained, evaluated and timed, OUT/results.json and table.md already hold it (complete:
-    false, `densefusion` pending, in the missing runs) while `densefusion` trains; the last write is complete."""
+    """After `small` is trained, evaluated and timed, OUT/results.interim.json and table.interim.md hold it
+    (complete: false, `densefusion` pending, in the missing runs) while `densefusion` trains, and an earlier
+    sitting's complete results.json stands beside them; the final write replaces that and removes the interim
+    files. A run that fails (without --keep-going) leaves the interim files saying so."""
     sizes = {"train": (1500, 6715), "val": (60, 269), "test": (200, 902)}
     a = _namespace(["small", "densefusion"])
     earlier = _results_json(bench, tmp_path / "e.json", a, sizes, [], {})
     argv = [x for x in _table_only_sitting(bench, tmp_path, monkeypatch, earlier, ["small", "densefusion"])
             if x != "--no-train"]
     out = tmp_path / "out"
+    out.mkdir()
+    (out / "results.json").write_text('{"complete": true, "runs": []}')  # an earlier sitting's
     seen = {}
 
     def fake_train(r, a, train_data, out_dir):
         if r.config == "densefusion":  # the interim write of `small` is on disk now
-            seen["results"] = bench._read_json(out / "results.json")
-            seen["table"] = (out / "table.md").read_text()
+            seen["results"] = bench._read_json(out / "results.interim.json")
+            seen["table"] = (out / "table.interim.md").read_text()
+            seen["earlier"] = bench._read_json(out / "results.json")
+            if seen.get("fail"):
+                raise bench.StepFailed("densefusion broke")
         r.status = "trained"
 
     def fake_evaluate(r, a, test_data, out_dir):
@@ -422,7 +429,7 @@ def test_each_finished_run_leaves_an_interim_table_before_the_next_one_trains(be
     monkeypatch.setattr(bench, "read_validation", lambda r: None)
     assert bench.main(argv) == 0
     interim = seen["results"]
-    assert interim["complete"] is False
+    assert interim["complete"] is False and seen["earlier"] == {"complete": True, "runs": []}
     assert {r["config"]: r["status"] for r in interim["runs"]} == {"small": "evaluated", "densefusion": "pending"}
     assert interim["aggregate"]["configs"]["small"]["average"]["mean"] == pytest.approx(0.60)
     assert seen["table"].startswith("# Synthetic-LineMOD ablation benchmark (interim: 1 of 2 runs to come)")
@@ -431,3 +438,11 @@ def test_each_finished_run_leaves_an_interim_table_before_the_next_one_trains(be
     assert final["complete"] is True and {r["status"] for r in final["runs"]} == {"evaluated"}
     assert "interim" not in (out / "table.md").read_text().splitlines()[0]
     assert final["aggregate"]["configs"]["densefusion"]["average"]["mean"] == pytest.approx(0.50)
+    assert not (out / "results.interim.json").exists() and not (out / "table.interim.md").exists()
+    # a failing run: the sitting stops (2) and its interim files say which run failed
+    seen["fail"] = True
+    assert bench.main(argv) == 2
+    interim = bench._read_json(out / "results.interim.json")
+    assert {r["config"]: r["status"] for r in interim["runs"]} == {"small": "evaluated",
+                                                                    "densefusion": "failed: densefusion broke"}
+    assert bench._read_json(out / "results.json")["complete"] is True

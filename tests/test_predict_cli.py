@@ -138,27 +138,41 @@ def test_predict_on_image_files_and_folders(tmp_path, capsys):
 
 
 def test_eval_and_predict_build_the_estimator_from_the_same_options(monkeypatch):
-    """`mpf6d eval` and `mpf6d predict` parse the runtime options (device, backend, refiner iterations,
-    threads) and the inference ones alike; the Estimator gets them, and --threads sets torch's threads."""
-    import argparse
-
+    """`mpf6d eval` and `mpf6d predict` hand the runtime options (device, backend, ONNX bundle, refiner
+    iterations, threads) to the Estimator alike and apply the inference ones; --threads also sets torch's."""
     import torch
 
-    from mpf6d.cli import eval as eval_cli
-    from mpf6d.cli import predict as predict_cli
-    from mpf6d.cli.inference_args import estimator_from_args
+    from mpf6d.inference import Estimator
 
-    ckpt = trained_checkpoint()
-    argv = ["--checkpoint", str(ckpt), "--out", "x", "--device", "cpu", "--refine-iters", "1", "--threads", "1",
-            "--icp-iters", "3", "--icp-metric", "plane"]
-    for cli, extra in ((eval_cli, ["--data", "d", "--protocol", "linemod"]), (predict_cli, [])):
-        sub = argparse.ArgumentParser().add_subparsers()
-        cli.register(sub)
-        args = next(iter(sub.choices.values())).parse_args(argv + extra)
-        seen: list[int] = []
-        monkeypatch.setattr(torch, "set_num_threads", seen.append)
-        est = estimator_from_args(args)
-        monkeypatch.undo()
-        assert seen and set(seen) == {1}
-        assert est.device.type == "cpu" and est.refine_iters == 1
-        assert est.icp_iters == 3 and est.icp_metric == "plane"
+    data, ckpt = synth_dataset(), trained_checkpoint()
+    built: list[dict] = []
+
+    class Built(Exception):
+        pass
+
+    def from_checkpoint(cls, path, **kw):
+        built.append({"path": str(path), **kw})
+        raise Built  # enough: the options have arrived (there is no ONNX bundle to load)
+
+    monkeypatch.setattr(Estimator, "from_checkpoint", classmethod(from_checkpoint))
+    threads: list[int] = []
+    monkeypatch.setattr(torch, "set_num_threads", threads.append)
+    common = ["--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--device", "cpu",
+              "--backend", "onnxruntime", "--onnx", "bundle/model.json", "--refine-iters", "1", "--threads", "1",
+              "--icp-iters", "3", "--icp-metric", "plane"]
+    for argv in (["eval", *common, "--protocol", "linemod", "--out", "e"], ["predict", *common, "--out", "p"]):
+        with pytest.raises(Built):
+            main(argv)
+    monkeypatch.undo()
+    assert len(built) == 2 and set(threads) == {1}
+    for kw in built:
+        assert kw == {"path": str(ckpt), "device": "cpu", "backend": "onnxruntime", "refine_iters": 1,
+                      "onnx": "bundle/model.json", "threads": 1}
+    # the inference options are applied after from_checkpoint returns: checked on a real one
+    from mpf6d.cli.inference_args import estimator_from_args
+    from mpf6d.cli.main import build_parser
+
+    est = estimator_from_args(build_parser().parse_args(["predict", "--checkpoint", str(ckpt), "--out", "p",
+                                                         "--threads", "1", "--icp-iters", "3",
+                                                         "--icp-metric", "plane"]))
+    assert est.icp_iters == 3 and est.icp_metric == "plane"

@@ -22,7 +22,8 @@ def add_runtime_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--onnx", default=None, help="exported bundle (model.json from `mpf6d export`) for "
                                                 "--backend onnxruntime")
     p.add_argument("--refine-iters", type=int, default=None,
-                   help="refiner iterations (default: the checkpoint's; DenseFusion: 4 on LineMOD, 2 on YCB-Video)")
+                   help="refiner iterations (default: the checkpoint's model.refine_iters_eval; 0 when its refiner was "
+                        "never trained; DenseFusion's paper used 4 on LineMOD, 2 on YCB-Video)")
     p.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's)")
 
 
