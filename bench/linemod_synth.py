@@ -42,7 +42,8 @@ Steps, every one an ``mpf6d`` subcommand run as a subprocess (printed as it goes
    one sitting and whose run folders do not outlive it.
    ``--seeds-of CONFIG=N`` gives some configs more (or fewer) training seeds than ``--seeds``.
 6. The table (ADD(-S) < 0.1 d, %, rows: objects + average, columns: configs; cells mean (std) over seeds
-   and a best-of-N column for `small`; then mean ADD(-S), wall times and inference time per frame),
+   and a best-of-N column for `small`; then mean ADD(-S), wall times and inference time per frame; then
+   the same objects beside the paper's ablation table, :data:`PAPER_ABLATION`, with both orders by average),
    the validation curves on the way (table, and OUT/validation.png), budget, seeds, data sizes and command:
    printed, written to OUT/table.md, all numbers in OUT/results.json. After each run (evaluated and timed,
    or failed) the same goes to OUT/table.interim.md and OUT/results.interim.json (``"complete": false``,
@@ -84,6 +85,17 @@ COLUMN_NAMES = {
     "densefusion": "DenseFusion (`densefusion`)",
 }
 ACC_KEY = "accuracy_add_s_0.1d"
+#: the paper's Table "Ablation studies (using the ADD) on the LineMOD dataset" (real LineMOD, 50 epochs; ADD-S
+#: for eggbox and glue), % per LineMOD obj_id: (MPF6D, ablation 1, ablation 2, ablation 3); its Average row is
+#: the mean of these 13 rows (92.4, 78.1, 82.4, 79.0). DenseFusion is not in that table.
+PAPER_ABLATION = {
+    1: (90.3, 75.2, 79.5, 75.5), 2: (90.5, 73.1, 79.8, 75.3), 4: (96.7, 78.7, 85.4, 82.0),
+    5: (90.3, 79.9, 78.8, 77.6), 6: (96.2, 77.4, 82.0, 84.1), 8: (90.9, 77.9, 81.0, 80.1),
+    9: (90.3, 81.1, 77.6, 77.0), 10: (96.9, 78.4, 87.0, 82.4), 11: (96.8, 82.1, 89.9, 83.4),
+    12: (90.9, 80.9, 83.0, 78.8), 13: (90.8, 76.8, 81.4, 78.2), 14: (90.8, 76.0, 83.4, 75.2),
+    15: (90.2, 77.9, 82.2, 77.9),
+}
+PAPER_COLUMNS = CONFIGS[:4]  # the configs PAPER_ABLATION's columns stand for
 TRAIN_MARKER = "bench_train.json"
 EVAL_MARKER = "bench_eval.json"
 INFER_MARKER = "bench_infer.json"
@@ -713,6 +725,47 @@ def accuracy_table(agg: dict, configs: list[str]) -> str:
     return "\n".join(lines)
 
 
+def paper_table(agg: dict, agg_net: dict, configs: list[str]) -> str | None:
+    """The table's objects and average beside the paper's ablation table (:data:`PAPER_ABLATION`): each cell
+    ours with the depth refinement / ours, the network alone (the paper's setting) / the paper's; then the
+    orders of the configs by average. None without a config of that table."""
+    cols = [c for c in PAPER_COLUMNS if c in configs]
+    if not cols:
+        return None
+    objs = [oid for oid in sorted(agg["objects"], key=int) if int(oid) in PAPER_ABLATION]
+
+    def paper(c: str, oid: str) -> float:
+        return PAPER_ABLATION[int(oid)][PAPER_COLUMNS.index(c)]
+
+    def ours(g: dict, c: str, oid: str | None) -> float | None:
+        cfg = g["configs"][c]
+        m = cfg["average"]["mean"] if oid is None else cfg["objects"].get(oid, {}).get("mean")
+        return None if m is None else 100 * m
+
+    def cell(c: str, oid: str | None, theirs: float) -> str:
+        mine = [ours(g, c, oid) for g in (agg, agg_net)]
+        return " / ".join("n/a" if v is None else f"{v:.1f}" for v in mine) + f" / {theirs:.1f}"
+
+    lines = ["| Objects | " + " | ".join(COLUMN_NAMES[c] for c in cols) + " |", "|---|" + "---|" * len(cols)]
+    for oid in objs:
+        name = display_name(int(oid), agg["objects"][oid]["name"])
+        label = f"*{name}*" if agg["objects"][oid]["symmetric"] else name
+        lines.append(f"| {label} | " + " | ".join(cell(c, oid, paper(c, oid)) for c in cols) + " |")
+    here = {c: statistics.mean(paper(c, o) for o in objs) for c in cols} if objs else {}
+    if here:
+        lines.append("| **Average** (these objects) | " + " | ".join(cell(c, None, here[c]) for c in cols) + " |")
+    lines.append("| Average of the paper's 13 objects | " + " | ".join(
+        f"— / — / {statistics.mean(paper(c, str(o)) for o in PAPER_ABLATION):.1f}" for c in cols) + " |")
+
+    def order(avg: dict) -> str:
+        ranked = sorted((c for c in cols if avg.get(c) is not None), key=lambda c: -avg[c])
+        return " > ".join(f"{COLUMN_NAMES[c].split(' (')[0]} {avg[c]:.1f}" for c in ranked) or "n/a"
+
+    return ("\n".join(lines) + "\n\nOrder by average: ours with the depth refinement "
+            + order({c: ours(agg, c, None) for c in cols}) + "; ours, the network alone "
+            + order({c: ours(agg_net, c, None) for c in cols}) + "; the paper's (these objects) " + order(here) + ".")
+
+
 def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], sizes: dict, command: str,
                  costs: dict | None = None) -> str:
     """The markdown table and its notes; ``costs``: config -> :func:`measure_costs`'s figures (``--retime``)."""
@@ -840,6 +893,11 @@ def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], siz
            + (" Fewer runs scored so than above (cells average those): " + ", ".join(net_short) + "."
               if net_short else ""),
            "", net_table, ""] if net_table else []),
+        *(["Beside the paper's ablation table (real LineMOD, 50 epochs, its Table \"Ablation studies ... on the "
+           "LineMOD dataset\": ADD(-S) < 0.1 d with the refiner, no ICP), on this table's objects. Cells: ours "
+           "with the depth refinement (the first table) / ours, the network alone (the second; the paper's "
+           "setting) / the paper's; ours are means over seeds:", "", pt, ""]
+          if (pt := paper_table(agg, agg_net, configs)) else []),
         *(["Validation on the way (the training seed's held-out frames, `metrics.csv` of each run; "
             "`validation.png` draws every validation):", "", vt, ""] if (vt := validation_table(records, configs))
           else []),

@@ -47,8 +47,7 @@ def test_the_table_has_known_cells_the_verdict_and_the_inference_rows(bench):
     assert agg["configs"]["small"]["best_seed"] == 1
     sizes = {"train": (1500, 6715), "val": (60, 269), "test": (200, 902)}
     text = bench.render_table(a, agg, records, sizes, "CMD")
-    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
-            for line in text.splitlines() if line.startswith("| ")}
+    rows = _rows(text)
     assert rows["ape"] == ["55.0 (7.1)", "60.0", "90.0", "10.0"]  # mean (sample std) over small's two seeds
     assert rows["**Average**"] == ["65.0 (7.1)", "70.0", "90.0", "20.0"]
     assert rows["train wall time per run (min)"] == ["10.5", "10.0", "10.0"]  # small: (10 + 11) / 2
@@ -100,8 +99,34 @@ def _costs(bench, step_s: float, ms1: float) -> dict:
 
 
 def _rows(text: str) -> dict:
-    return {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
-            for line in text.splitlines() if line.startswith("| ")}
+    """label -> cells of the first table row with that label (the accuracy table's before the paper's)."""
+    rows: dict[str, list[str]] = {}
+    for line in text.splitlines():
+        if line.startswith("| "):
+            rows.setdefault(line.split("|")[1].strip(), [c.strip() for c in line.split("|")[2:-1]])
+    return rows
+
+
+def test_the_paper_table_sets_ours_beside_the_papers_figures_and_orders_both(bench):
+    """Each cell: ours with ICP / network only / the paper's (its ablation table, these objects); the
+    paper's averages over these objects and over its 13; both orders; DenseFusion is not in that table."""
+    small = _record(bench, "small", 0, 0.50, 0.70, None)
+    small.metrics_network = _record(bench, "small", 0, 0.20, 0.40, None).metrics
+    abl2 = _record(bench, "ablation2_two_level_fusion", 0, 0.80, 0.80, None)  # no network-only score
+    configs = ["small", "ablation2_two_level_fusion", "densefusion"]
+    records = [small, abl2, _record(bench, "densefusion", 0, 0.1, 0.1, None)]
+    text = bench.paper_table(bench.aggregate(records, configs), bench.aggregate(records, configs, "metrics_network"),
+                             configs)
+    rows = _rows(text)
+    assert rows["Objects"] == ["MPF6D (`small`)", "Ablation 2 (2-level Pyramid Fusion)"]
+    assert rows["ape"] == ["50.0 / 20.0 / 90.3", "80.0 / n/a / 79.5"]
+    assert rows["can"] == ["70.0 / 40.0 / 90.3", "80.0 / n/a / 78.8"]
+    assert rows["**Average** (these objects)"] == ["60.0 / 30.0 / 90.3", "80.0 / n/a / 79.2"]  # (79.5 + 78.8) / 2
+    assert rows["Average of the paper's 13 objects"] == ["— / — / 92.4", "— / — / 82.4"]
+    assert ("ours with the depth refinement Ablation 2 80.0 > MPF6D 60.0; ours, the network alone MPF6D 30.0; "
+            "the paper's (these objects) MPF6D 90.3 > Ablation 2 79.2.") in text
+    assert bench.paper_table(bench.aggregate(records, ["densefusion"]), bench.aggregate(records, ["densefusion"]),
+                             ["densefusion"]) is None
 
 
 def _namespace(configs: list[str], **kw) -> argparse.Namespace:
