@@ -8,10 +8,14 @@
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
 
 from mpf6d.errors import Mpf6dError
 from mpf6d.geometry.icp import ICP_METRICS
 from mpf6d.geometry.multi_start_icp import START_SETS, describe_start_sets
+
+if TYPE_CHECKING:
+    from mpf6d.inference.estimator import Estimator
 
 
 def add_runtime_args(p: argparse.ArgumentParser) -> None:
@@ -27,7 +31,7 @@ def add_runtime_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's)")
 
 
-def estimator_from_args(args: argparse.Namespace):
+def estimator_from_args(args: argparse.Namespace) -> Estimator:
     """The Estimator of ``args.checkpoint`` with :func:`add_runtime_args`' and :func:`add_inference_args`'
     options applied (``--threads`` also sets torch's thread count before it loads)."""
     from mpf6d.inference import Estimator
