@@ -1160,12 +1160,10 @@ def main(argv: list[str] | None = None) -> int:
         except (StepFailed, Mpf6dError) as e:  # Mpf6dError: a config that does not load
             r.status = f"failed: {e}"
             print(f"linemod_synth: {e}", file=sys.stderr)
-            if not a.keep_going:
-                write_interim(a, out, records, sizes, command, kept_costs(a.configs, out, earlier_costs),
-                              (train_data, test_data))
-                return 2
         write_interim(a, out, records, sizes, command, kept_costs(a.configs, out, earlier_costs),
                       (train_data, test_data))
+        if r.status.startswith("failed") and not a.keep_going:
+            return 2
     costs: dict[str, dict] = {}
     for c in a.configs:
         if a.retime:  # after all training and evaluation, back to back on idle cores
