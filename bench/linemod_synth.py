@@ -43,7 +43,8 @@ Steps, every one an ``mpf6d`` subcommand run as a subprocess (printed as it goes
    ``--seeds-of CONFIG=N`` gives some configs more (or fewer) training seeds than ``--seeds``.
 6. The table (ADD(-S) < 0.1 d, %, rows: objects + average, columns: configs; cells mean (std) over seeds
    and a best-of-N column for `small`; then mean ADD(-S), wall times and inference time per frame; then
-   the same objects beside the paper's ablation table, :data:`PAPER_ABLATION`, with both orders by average),
+   the same objects beside the paper's ablation table, :data:`PAPER_ABLATION`, with both orders by average,
+   and with DenseFusion in the run, `small` and DenseFusion beside the paper's LineMOD table, :data:`PAPER_LINEMOD`),
    each config paired by instance against `small` of the same seed (mended / lost, exact sign test:
    :func:`paired_vs_small`), the validation curves on the way (table, and OUT/validation.png), budget, seeds,
    data sizes and command:
@@ -99,6 +100,16 @@ PAPER_ABLATION = {
     15: (90.2, 77.9, 82.2, 77.9),
 }
 PAPER_COLUMNS = CONFIGS[:4]  # the configs PAPER_ABLATION's columns stand for
+#: the paper's Table "Quantitative evaluation of 6D pose using the ADD metric on the LineMOD dataset" (its
+#: comparison with other methods; real LineMOD, each with its own refinement; ADD-S for eggbox and glue), %
+#: per obj_id: (MPF6D "Avg" over its three runs, DenseFusion); Average row 99.6 / 94.3. The only place the
+#: paper gives DenseFusion: it is not in the ablation table, whose MPF6D column (92.4) is lower than this one.
+PAPER_LINEMOD = {
+    1: (98.9, 92.3), 2: (99.7, 93.2), 4: (100.0, 94.4), 5: (98.9, 93.1), 6: (99.7, 96.5), 8: (99.8, 87.0),
+    9: (99.1, 92.3), 10: (100.0, 99.8), 11: (100.0, 100.0), 12: (99.8, 92.1), 13: (99.7, 97.0),
+    14: (99.6, 95.3), 15: (99.3, 92.8),
+}
+PAPER_LINEMOD_COLUMNS = ("small", "densefusion")  # the configs PAPER_LINEMOD's columns stand for
 TRAIN_MARKER = "bench_train.json"
 EVAL_MARKER = "bench_eval.json"
 INFER_MARKER = "bench_infer.json"
@@ -829,17 +840,19 @@ def accuracy_table(agg: dict, configs: list[str]) -> str:
     return "\n".join(lines)
 
 
-def paper_table(agg: dict, agg_net: dict, configs: list[str]) -> str | None:
-    """The table's objects and average beside the paper's ablation table (:data:`PAPER_ABLATION`): each cell
-    ours with the depth refinement / ours, the network alone (the paper's setting) / the paper's; then the
-    orders of the configs by average. None without a config of that table."""
-    cols = [c for c in PAPER_COLUMNS if c in configs]
+def paper_table(agg: dict, agg_net: dict, configs: list[str], figures: dict[int, tuple[float, ...]] = PAPER_ABLATION,
+                columns: tuple[str, ...] = PAPER_COLUMNS) -> str | None:
+    """The table's objects and average beside one of the paper's tables (``figures``: obj_id -> its % per
+    column, ``columns``: the configs those columns stand for; by default its ablation table,
+    :data:`PAPER_ABLATION`): each cell ours with the depth refinement / ours, the network alone (the paper's
+    setting) / the paper's; then the orders of the configs by average. None without a config of that table."""
+    cols = [c for c in columns if c in configs]
     if not cols:
         return None
-    objs = [oid for oid in sorted(agg["objects"], key=int) if int(oid) in PAPER_ABLATION]
+    objs = [oid for oid in sorted(agg["objects"], key=int) if int(oid) in figures]
 
     def paper(c: str, oid: str) -> float:
-        return PAPER_ABLATION[int(oid)][PAPER_COLUMNS.index(c)]
+        return figures[int(oid)][columns.index(c)]
 
     def ours(g: dict, c: str, oid: str | None) -> float | None:
         cfg = g["configs"][c]
@@ -859,7 +872,7 @@ def paper_table(agg: dict, agg_net: dict, configs: list[str]) -> str | None:
     if here:
         lines.append("| **Average** (these objects) | " + " | ".join(cell(c, None, here[c]) for c in cols) + " |")
     lines.append("| Average of the paper's 13 objects | " + " | ".join(
-        f"— / — / {statistics.mean(paper(c, str(o)) for o in PAPER_ABLATION):.1f}" for c in cols) + " |")
+        f"— / — / {statistics.mean(paper(c, str(o)) for o in figures):.1f}" for c in cols) + " |")
 
     def order(avg: dict) -> str:
         ranked = sorted((c for c in cols if avg.get(c) is not None), key=lambda c: -avg[c])
@@ -1017,6 +1030,12 @@ def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], siz
            "with the depth refinement (the first table) / ours, the network alone (the second; the paper's "
            "setting) / the paper's; ours are means over seeds:", "", pt, ""]
           if (pt := paper_table(agg, agg_net, configs)) else []),
+        *(["The baseline beside the paper's LineMOD table (its comparison with other methods: real LineMOD, "
+           "each method with its own refinement, ADD(-S) < 0.1 d; the only place the paper gives DenseFusion, "
+           "and its MPF6D there is the mean of three runs, higher than in the ablation table). Cells as above; "
+           "ours are means over seeds:", "", bt, ""]
+          if "densefusion" in configs and (bt := paper_table(agg, agg_net, configs, PAPER_LINEMOD,
+                                                            PAPER_LINEMOD_COLUMNS)) else []),
         *(["Validation on the way (the training seed's held-out frames, `metrics.csv` of each run; "
             "`validation.png` draws every validation):", "", vt, ""] if (vt := validation_table(records, configs))
           else []),

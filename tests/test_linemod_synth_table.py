@@ -129,6 +129,33 @@ def test_the_paper_table_sets_ours_beside_the_papers_figures_and_orders_both(ben
                              ["densefusion"]) is None
 
 
+def test_densefusion_stands_beside_the_papers_linemod_table_with_small(bench):
+    """The paper gives DenseFusion only in its LineMOD comparison table (MPF6D 99.6, DenseFusion 94.3 over the
+    13 objects): with DenseFusion in the run, `small` and it are set beside that table's columns; without it,
+    no such table."""
+    small = _record(bench, "small", 0, 0.50, 0.70, None)
+    small.metrics_network = _record(bench, "small", 0, 0.20, 0.40, None).metrics
+    records = [small, _record(bench, "ablation1_no_pyramid_resnet", 0, 0.9, 0.9, None),
+               _record(bench, "densefusion", 0, 0.10, 0.30, None)]
+    configs = ["small", "ablation1_no_pyramid_resnet", "densefusion"]
+    agg, agg_net = bench.aggregate(records, configs), bench.aggregate(records, configs, "metrics_network")
+    text = bench.paper_table(agg, agg_net, configs, bench.PAPER_LINEMOD, bench.PAPER_LINEMOD_COLUMNS)
+    rows = _rows(text)
+    assert rows["Objects"] == ["MPF6D (`small`)", "DenseFusion (`densefusion`)"]
+    assert rows["ape"] == ["50.0 / 20.0 / 98.9", "10.0 / n/a / 92.3"]
+    assert rows["can"] == ["70.0 / 40.0 / 98.9", "30.0 / n/a / 93.1"]
+    assert rows["**Average** (these objects)"] == ["60.0 / 30.0 / 98.9", "20.0 / n/a / 92.7"]  # (92.3 + 93.1) / 2
+    assert rows["Average of the paper's 13 objects"] == ["— / — / 99.6", "— / — / 94.3"]
+    assert "the paper's (these objects) MPF6D 98.9 > DenseFusion 92.7." in text
+
+    sizes = {"train": (1500, 6715), "val": (60, 269), "test": (200, 902)}
+    full = bench.render_table(_namespace(configs), agg, records, sizes, "CMD")
+    assert "beside the paper's LineMOD table" in full and "| 10.0 / n/a / 92.3 |" in full
+    without = bench.render_table(_namespace(configs[:2]), bench.aggregate(records[:2], configs[:2]), records[:2],
+                                 sizes, "CMD")
+    assert "beside the paper's LineMOD table" not in without and "Beside the paper's ablation table" in without
+
+
 def _namespace(configs: list[str], **kw) -> argparse.Namespace:
     base = dict(configs=configs, seeds=1, steps=6000, train_frames=1500, val_frames=60, test_frames=200,
                 eval_checkpoint="last", data_seed=1, test_seed=2, extra_set=["train.cache_frames=true"], device=None,
