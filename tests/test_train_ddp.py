@@ -7,7 +7,8 @@ seeded by (seed, step, global chunk index), and augmentation by (seed, epoch, fr
 draw the same numbers; (3) BatchNorm normalises each forward's frames: per rank under DDP, per chunk in
 the single process, i.e. the same frames; (4) DDP averages the ranks' gradients, accumulation averages
 the chunks'. Only dropout uses the global RNG (a per-rank stream), so it is off here, and BN running
-statistics (buffers, broadcast from rank 0 by DDP) are not compared — parameters are.
+statistics (buffers, broadcast from rank 0 by DDP) are not compared with the single process — parameters are;
+validation takes rank 0's on every rank (the second test).
 """
 from __future__ import annotations
 
@@ -49,6 +50,9 @@ def _run(data, out, overrides, result_path) -> None:
         torch.save({n: p.detach().clone() for n, p in trainer.module.named_parameters()}, result_path)
         torch.save({n: p.detach().clone() for n, p in trainer.eval_module.named_parameters()},
                    str(result_path) + ".ema")
+        trainer.validate()  # on every rank's shard: with one network's BatchNorm statistics
+        torch.save({n: b.detach().clone() for n, b in trainer.eval_module.named_buffers()},
+                   str(result_path) + ".buffers")
     finally:
         teardown_distributed(ctx)
 
@@ -65,12 +69,19 @@ def data(tmp_path_factory):
     return write_bop(tmp_path_factory.mktemp("ddp") / "ds", num_frames=8, split="train_synth")
 
 
-def test_two_gloo_ranks_match_one_process_with_the_doubled_batch(data, tmp_path):
+@pytest.fixture(scope="module")
+def ddp(data, tmp_path_factory):
+    """The folder of the two gloo ranks' results (rank<r>.pt, .ema, .buffers)."""
+    out = tmp_path_factory.mktemp("ranks")
+    mp.spawn(_rank, args=(2, _free_port(), str(data), str(out / "ddp"), str(out)), nprocs=2, join=True)
+    return out
+
+
+def test_two_gloo_ranks_match_one_process_with_the_doubled_batch(data, ddp, tmp_path):
     cfg = load_config("small", OVER)
     torch.manual_seed(cfg.train.seed)  # the trainer's initialisation
     init = {n: p.detach().clone() for n, p in build_model(cfg.model, 1).named_parameters()}
-    mp.spawn(_rank, args=(2, _free_port(), str(data), str(tmp_path / "ddp"), str(tmp_path)), nprocs=2, join=True)
-    r0, r1 = torch.load(tmp_path / "rank0.pt"), torch.load(tmp_path / "rank1.pt")
+    r0, r1 = torch.load(ddp / "rank0.pt"), torch.load(ddp / "rank1.pt")
     for n in r0:
         assert torch.equal(r0[n], r1[n]), f"ranks disagree on {n}"
     _run(data, tmp_path / "one", ["train.batch_size=4", "train.grad_accumulation=2"], tmp_path / "one.pt")
@@ -90,7 +101,16 @@ def test_two_gloo_ranks_match_one_process_with_the_doubled_batch(data, tmp_path)
     print(f"relative update difference: DDP vs doubled batch {same:.2e}, other batch {other:.2e}")
     assert same < 1e-3, f"DDP update differs from the doubled batch by {same:.2e} (relative)"
     assert other > 100 * same  # the check can tell batches apart
-    ema = {k: torch.load(str(tmp_path / f"{k}.pt") + ".ema") for k in ("rank0", "rank1", "one", "half")}
+    ema = {k: torch.load(str((ddp if k.startswith("rank") else tmp_path) / f"{k}.pt") + ".ema")
+           for k in ("rank0", "rank1", "one", "half")}
     assert all(torch.equal(ema["rank0"][n], ema["rank1"][n]) for n in ema["rank0"])
     assert rel_diff(ema["rank0"], ema["one"]) < 1e-3 < rel_diff(ema["half"], ema["one"])
     assert rel_diff(ema["one"], one) > 1e-3  # the average is not the trained weights
+
+
+def test_ranks_validate_with_rank_0s_batchnorm_statistics(ddp):
+    """Each rank's last forward (and its weights' average) updates its own running statistics; validation
+    scores one network on all shards: rank 0's statistics on every rank."""
+    b0, b1 = (torch.load(str(ddp / f"rank{r}.pt") + ".buffers") for r in (0, 1))
+    stats = [n for n in b0 if n.endswith("running_mean")]
+    assert stats and all(torch.equal(b0[n], b1[n]) for n in b0)

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import torch
 import torch.distributed as dist
+from torch import nn
 
 
 @dataclass
@@ -68,6 +69,18 @@ def all_reduce_sum(t: torch.Tensor, ctx: DistContext) -> torch.Tensor:
     if ctx.distributed:
         dist.all_reduce(t, op=dist.ReduceOp.SUM)
     return t
+
+
+def broadcast_buffers(module: nn.Module, ctx: DistContext) -> None:
+    """Rank 0's buffers (BatchNorm running statistics) on every rank, in place.
+
+    DDP broadcasts them at the start of each forward it wraps, but the forward's own update, the steps it
+    does not wrap (the extra segmentation steps) and each rank's weights' average leave every rank with
+    its own statistics; validation must score one network on all its shards (rank 0's, the one its
+    checkpoints keep)."""
+    if ctx.distributed:
+        for b in module.buffers():
+            dist.broadcast(b, src=0)
 
 
 def _reduced(value, dtype: torch.dtype, op, ctx: DistContext):

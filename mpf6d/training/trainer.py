@@ -48,6 +48,7 @@ from mpf6d.training.distributed import (
     all_reduce_sum,
     all_true,
     barrier,
+    broadcast_buffers,
     setup_distributed,
     teardown_distributed,
 )
@@ -939,6 +940,7 @@ class Trainer:
           ``val/acc/<obj>``, ``val/add/<obj>``, ``val/iou/<obj>``.
         """
         model = self.eval_module
+        broadcast_buffers(model, self.ctx)  # one network on every rank's shard: rank 0's statistics
         model.eval()
         C1 = len(self.obj_ids) + 1
         t = self.tcfg
