@@ -1,6 +1,8 @@
 # DenseFusion baseline at `small`'s scale: ResNet18-PSPNet colour embedding of the plain RGB crop,
 # DenseFusion's dense per-point fusion and heads; same segmentation, crops, points and refiner as
-# `small`, so that benchmark comparisons differ only in the pose branch.
+# `small`, so that benchmark comparisons differ only in the pose branch. Inherited from `small` with them:
+# the per-axis median of the points' translations (translation_vote: median; DenseFusion takes the most
+# confident point's: translation_vote: best), MPF6D's refiner (extra layers), ICP, the symmetric loss.
 name: densefusion
 base: small
 model:

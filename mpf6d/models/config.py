@@ -35,7 +35,8 @@ class ModelConfig:
         architecture: "mpf6d" (the paper's network) or "densefusion" (the baseline: ResNet18-PSPNet
             embedding + DenseFusion per-point fusion and heads, same segmentation head and refiner).
         image_size: nominal input (H, W) used by benchmarks and export; the network accepts any size.
-        norm: normalisation of the conv nets, "batch" (as the paper / DenseFusion) or "group"
+        norm: normalisation of the conv nets, "batch" (as the paper's ResNet34s; DenseFusion's own ResNet18
+            has none) or "group"
             (GroupNorm with ``norm_groups`` groups, for tiny batches).
         norm_groups: groups of GroupNorm when ``norm="group"`` (gcd with each layer's channels).
         rgb_mean, rgb_std: per-channel normalisation of RGB in [0, 1] (ImageNet, as DenseFusion).
