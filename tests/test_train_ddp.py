@@ -114,3 +114,35 @@ def test_ranks_validate_with_rank_0s_batchnorm_statistics(ddp):
     b0, b1 = (torch.load(str(ddp / f"rank{r}.pt") + ".buffers") for r in (0, 1))
     stats = [n for n in b0 if n.endswith("running_mean")]
     assert stats and all(torch.equal(b0[n], b1[n]) for n in b0)
+
+
+def _resume_rank(rank: int, world: int, port: int, data, out, result_path, steps: int, resume: bool) -> None:
+    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    ctx = setup_distributed("cpu")
+    try:
+        # dropout on: it draws from each rank's global stream, which a resume must give back to each rank
+        cfg = load_config("small", OVER + ["train.batch_size=2", "model.seg_dropout=0.5", f"train.max_steps={steps}"])
+        trainer = Trainer(plan_run(cfg, data, out, split="train_synth", resume=resume), ctx)
+        trainer.run()
+        if rank == 1:
+            torch.save({n: p.detach().clone() for n, p in trainer.module.named_parameters()}, result_path)
+    finally:
+        teardown_distributed(ctx)
+
+
+def test_a_resumed_ddp_run_takes_the_steps_of_the_uninterrupted_one_on_every_rank(data, tmp_path):
+    """With dropout on, rank 1's random stream is part of the state: 2 steps + a resume to 4 give the
+    weights of 4 uninterrupted steps (before, only rank 0's stream was saved and rank 1 drew anew)."""
+    def spawn(out, result, steps, resume):
+        mp.spawn(_resume_rank, args=(2, _free_port(), str(data), str(out), str(result), steps, resume), nprocs=2,
+                 join=True)
+
+    spawn(tmp_path / "full", tmp_path / "full.pt", STEPS + 1, False)
+    spawn(tmp_path / "part", tmp_path / "part.pt", 2, False)
+    ck = torch.load(tmp_path / "part" / "last.pt", weights_only=True)
+    assert len(ck["train_state"]["rng_ranks"]) == 2
+    spawn(tmp_path / "part", tmp_path / "resumed.pt", STEPS + 1, True)
+    full, resumed = torch.load(tmp_path / "full.pt"), torch.load(tmp_path / "resumed.pt")
+    assert all(torch.equal(full[n], resumed[n]) for n in full)

@@ -83,6 +83,16 @@ def broadcast_buffers(module: nn.Module, ctx: DistContext) -> None:
             dist.broadcast(b, src=0)
 
 
+def gather_to_main(obj: object, ctx: DistContext) -> list | None:
+    """Every rank's picklable ``obj``, in rank order, on rank 0; None on the other ranks; ``[obj]``
+    without DDP. A collective: every rank calls it at the same point."""
+    if not ctx.distributed:
+        return [obj]
+    out = [None] * ctx.world_size if ctx.rank == 0 else None
+    dist.gather_object(obj, out, dst=0)
+    return out
+
+
 def _reduced(value, dtype: torch.dtype, op, ctx: DistContext):
     t = torch.tensor([value], dtype=dtype, device=ctx.device)
     dist.all_reduce(t, op=op)

@@ -49,6 +49,7 @@ from mpf6d.training.distributed import (
     all_true,
     barrier,
     broadcast_buffers,
+    gather_to_main,
     setup_distributed,
     teardown_distributed,
 )
@@ -580,6 +581,10 @@ class Trainer:
             self.logger.info(f"note: resuming on {ctx.world_size} process(es) a run trained on {was}: the global "
                              "batch, the frames' order within the epoch and the random streams change from here "
                              "(a continuation, not the same run as on one world size throughout)")
+        elif was is not None and was > 1 and "rng_ranks" not in plan.resume.train_state:
+            self.logger.info("note: this checkpoint holds rank 0's random streams only (written before every "
+                             "rank's were kept): the other ranks draw fresh ones from here (dropout differs from "
+                             "the uninterrupted run)")
         if self.channels_last_refused:
             self.logger.info(f"note: train.channels_last is ignored on this CPU ({CHANNELS_LAST_CRASH}): the weights "
                              "stay contiguous (the same training within rounding)")
@@ -639,9 +644,12 @@ class Trainer:
         self.metrics = dict(ckpt.metrics)
         if (self.plan.run_dir / BEST).is_file():
             self.best_path = self.plan.run_dir / BEST
-        if self.ctx.is_main and int(s.get("world_size", 1)) == self.ctx.world_size:
+        same_world = int(s.get("world_size", 1)) == self.ctx.world_size
+        if same_world and "rng_ranks" in s:  # each rank's own streams (dropout draws from them)
+            _set_rng_state(s["rng_ranks"][self.ctx.rank])
+        elif same_world and self.ctx.is_main:
             _set_rng_state(s["rng"])
-        else:  # another rank (or another world size): a fresh deterministic stream for this step
+        else:  # another world size (or a checkpoint of rank 0's streams only): a fresh deterministic stream
             torch.manual_seed(_step_seed(self.tcfg.seed, self.step, 10_000 + self.ctx.rank))
 
     def load_weights(self, state: dict[str, torch.Tensor]) -> None:
@@ -1043,12 +1051,15 @@ class Trainer:
         return m
 
     # -- checkpoints
-    def _train_state(self) -> dict:
+    def _train_state(self, rng_ranks: list[dict] | None = None) -> dict:
+        """What a resume needs; ``rng_ranks``: every rank's random streams (:func:`gather_to_main`), under DDP."""
+        rng = {"rng": rng_ranks[0], "rng_ranks": rng_ranks} if rng_ranks and len(rng_ranks) > 1 else {
+            "rng": _rng_state()}
         return {"optimizer": self.optimizer.state_dict(), "epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch,
                 "step": self.step, "lr": self.lr, "w": self.w, "decayed": self.decayed, "refining": self.refining,
                 "refiner_steps": self.refiner_steps, "warmup": self.warmup.state_dict(),
                 "best_score": list(self.best_score), "best_any": self.best_any,
-                "history": self.history, "rng": _rng_state(), "world_size": self.ctx.world_size,
+                "history": self.history, **rng, "world_size": self.ctx.world_size,
                 "elapsed_s": self.elapsed_s(), "data": self.plan.sources,
                 **({"ema": self.ema.state_dict(), "train_model": self.module.state_dict()} if self.ema is not None
                    else {})}
@@ -1056,13 +1067,15 @@ class Trainer:
     def _save(self, name: str, with_state: bool) -> Path | None:
         if name == LAST:
             self._saved_step = self.step
+        # every rank's streams, so that each resumes its own (a collective: before rank 0 alone goes on)
+        rng_ranks = gather_to_main(_rng_state(), self.ctx) if with_state and self.ctx.distributed else None
         if not self.ctx.is_main:
             return None
         epochs_done = self.epoch
         return save_checkpoint(self.plan.run_dir / name, model_state=self.eval_module.state_dict(),
                                config=config_to_dict(self.cfg), obj_ids=self.obj_ids, objects=self.object_infos,
                                epoch=epochs_done, step=self.step, metrics=self.metrics,
-                               train_state=self._train_state() if with_state else None)
+                               train_state=self._train_state(rng_ranks) if with_state else None)
 
     def _diverged(self, losses: dict[str, torch.Tensor], grad_norm: float) -> TrainingDivergedError:
         parts = ", ".join(f"{k} {float(v):.4g}" for k, v in losses.items())
