@@ -134,7 +134,8 @@ def _resume_rank(rank: int, world: int, port: int, data, out, result_path, steps
 
 def test_a_resumed_ddp_run_takes_the_steps_of_the_uninterrupted_one_on_every_rank(data, tmp_path):
     """With dropout on, rank 1's random stream is part of the state: 2 steps + a resume to 4 give the
-    weights of 4 uninterrupted steps (before, only rank 0's stream was saved and rank 1 drew anew)."""
+    weights of 4 uninterrupted steps (before, only rank 0's stream was saved and rank 1 drew anew); and
+    the ranks' streams differ."""
     def spawn(out, result, steps, resume):
         mp.spawn(_resume_rank, args=(2, _free_port(), str(data), str(out), str(result), steps, resume), nprocs=2,
                  join=True)
@@ -143,6 +144,8 @@ def test_a_resumed_ddp_run_takes_the_steps_of_the_uninterrupted_one_on_every_ran
     spawn(tmp_path / "part", tmp_path / "part.pt", 2, False)
     ck = torch.load(tmp_path / "part" / "last.pt", weights_only=True)
     assert len(ck["train_state"]["rng_ranks"]) == 2
+    # each rank draws its own dropout masks (not rank 0's on every rank's frames)
+    assert not torch.equal(ck["train_state"]["rng_ranks"][0]["torch"], ck["train_state"]["rng_ranks"][1]["torch"])
     spawn(tmp_path / "part", tmp_path / "resumed.pt", STEPS + 1, True)
     full, resumed = torch.load(tmp_path / "full.pt"), torch.load(tmp_path / "resumed.pt")
     assert all(torch.equal(full[n], resumed[n]) for n in full)
