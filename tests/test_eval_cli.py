@@ -69,6 +69,10 @@ def test_eval_ycbv_protocol_on_a_subset_and_bad_input(tmp_path, capsys):
             metrics["estimator"]["icp_start_margin"], metrics["estimator"]["mask_components"]) == (
         False, "none", 0.1, 1)  # the checkpoint's
     assert main(["eval", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--protocol", "ycbv",
+                 "--out", str(tmp_path / "points"), "--model-points", "0"]) == 2
+    assert "--model-points must be a positive number" in capsys.readouterr().err
+    assert not (tmp_path / "points").exists()  # refused before any frame ran
+    assert main(["eval", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--protocol", "ycbv",
                  "--out", str(tmp_path / "icp"), "--icp-iters", "-1"]) == 2
     assert "--icp-iters must be ≥ 0" in capsys.readouterr().err
     assert main(["eval", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--protocol", "ycbv",

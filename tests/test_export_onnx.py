@@ -55,6 +55,11 @@ def test_export_matches_pytorch_and_onnxruntime_predicts_the_same_poses(tmp_path
     ref = torch_est.predict(f.rgb, f.depth, f.K)
     assert [p["obj_id"] for p in poses] == [p.obj_id for p in ref]
 
+    # a graph check that fails leaves no manifest (nothing loads the failed graphs), nor an earlier one beside them
+    (tmp_path / "strict.json").write_text("{}")
+    assert main(["export", "--checkpoint", str(ckpt), "--out", str(tmp_path / "strict.onnx"), "--tolerance", "-1"]) == 2
+    assert "no manifest written" in capsys.readouterr().err and not (tmp_path / "strict.json").exists()
+
     # a bundle from another checkpoint is refused
     doc = json.loads((tmp_path / "model.json").read_text())
     doc["obj_ids"] = doc["obj_ids"][::-1]
@@ -129,3 +134,16 @@ def test_the_segmentations_test_time_flip_is_exported_and_switched_at_run_time(t
         assert torch.equal(est._backend.segment(rgb), model.labels(0.5 * (a + mirrored)))
         est.seg_test_flip = False
         assert torch.equal(est._backend.segment(rgb), model.labels(a))
+
+
+def test_a_bundle_names_own_dots_stay_in_its_manifest_name():
+    """`--out lm.v1.onnx` and `--out lm.v2.onnx` are two bundles: lm.v1.json / lm.v2.json (both were lm.json)."""
+    from pathlib import Path
+
+    from mpf6d.inference.export import NETWORK_STAGES, bundle_paths
+
+    for out in ("d/lm.v1.onnx", "d/lm.v1.json", "d/lm.v1"):
+        manifest, files = bundle_paths(out)
+        assert manifest == Path("d/lm.v1.json")
+        assert files == {s: Path(f"d/lm.v1.{s}.onnx") for s in NETWORK_STAGES}
+    assert bundle_paths("model.onnx")[0] == Path("model.json") == bundle_paths("model")[0]

@@ -119,8 +119,20 @@ def test_frame_folders(tmp_path):
     assert units.depth_scale == pytest.approx(1e-3)
     for fr in (metres, units):
         assert prepare_depth(fr.depth, fr.depth_scale, (48, 64))[0, 0] == pytest.approx(0.75)
-    from mpf6d.inference.predict import resolve_source
+    from mpf6d.inference.predict import predict_to_folder, resolve_source
 
+    class _Spy:  # the scale each frame reaches the estimator with
+        scales: list = []
+
+        def predict_prepared(self, rgb, depth, K, depth_scale=None):
+            self.scales.append(depth_scale)
+            raise Mpf6dError("spy")  # skipped (skip_bad): the next frame goes on
+
+    spy = _Spy()
+    with pytest.raises(Mpf6dError, match="no frames to predict on"):  # every frame "skipped" by the spy
+        predict_to_folder(spy, frames_from_folder(tmp_path / "tiff", cam), tmp_path / "spy", camera=cam,
+                          overlays=False, skip_bad=True)
+    assert spy.scales[0] is None and spy.scales[1] == pytest.approx(1e-3)  # the TIFF stays metres
     for stem, scale in (("000001.tif", None), ("000002.png", 1e-3)):  # `mpf6d predict --rgb --depth --camera`
         source, _, _ = resolve_source(rgb=str(tmp_path / "tiff" / "rgb" / "000001.png"),
                                       depth=str(tmp_path / "tiff" / "depth" / stem), frames=None, data=None,
@@ -188,3 +200,20 @@ def _camera_file(folder, depth_scale: float):
     path = folder / "camera.json"
     path.write_text(json.dumps({"fx": 500.0, "fy": 500.0, "cx": 32.0, "cy": 24.0, "depth_scale": depth_scale}))
     return path
+
+
+def test_a_datasets_unreadable_frame_is_skipped_on_request(tmp_path):
+    """`mpf6d predict --data D --skip-bad-frames`: a frame whose image does not decode comes as a BadFrame named
+    by its scene and image ids; without the flag it stops the source with the reader's error."""
+    from mpf6d.data import open_dataset
+    from mpf6d.inference.frames import BadFrame, frames_from_dataset
+    from train_data import write_bop
+
+    root = write_bop(tmp_path / "ds", num_frames=3, split="test")
+    (root / "test" / "000000" / "rgb" / "000001.png").write_bytes(b"\x89PNG\r\n\x1a\nbroken")
+    ds = open_dataset(root, "test")
+    frames = list(frames_from_dataset(ds, skip_bad=True))
+    assert [type(f).__name__ for f in frames] == ["InputFrame", "BadFrame", "InputFrame"]
+    assert isinstance(frames[1], BadFrame) and frames[1].name == "000000_000001"
+    with pytest.raises(Mpf6dError, match="RGB image"):
+        list(frames_from_dataset(ds))

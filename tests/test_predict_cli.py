@@ -151,6 +151,10 @@ def test_predict_on_image_files_and_folders(tmp_path, capsys):
         (["--rgb", str(rgb), "--depth", str(depth), "--K", "nan,200,80,60", "--depth-scale", "1e-4"], "non-finite"),
         (["--rgb", str(rgb), "--depth", str(depth)], "needs the intrinsics"),
         (["--frames", str(folder), "--K", K], "depth_scale"),
+        (["--rgb", str(rgb), "--depth", str(depth), "--camera", str(data / "camera.json"), "--backend", "torch",
+          "--onnx", str(tmp_path / "b.json")], "runs on the onnxruntime backend, not torch"),
+        (["--rgb", str(rgb), "--depth", str(depth), "--camera", str(data / "camera.json"), "--threads", "0"],
+         "--threads must be >= 1"),
     ]:
         assert main(["predict", "--checkpoint", str(ckpt), *argv, "--out", str(tmp_path / "bad")]) == 2
         err = capsys.readouterr().err

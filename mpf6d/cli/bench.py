@@ -22,8 +22,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", type=int, default=20, help="timed frames (default 20)")
     p.add_argument("--warmup", type=int, default=3, help="warm-up frames, not timed (default 3)")
     p.add_argument("--objects", type=int, default=1, help="objects per frame (default 1)")
-    p.add_argument("--backend", default="torch", choices=("torch", "onnxruntime"), help="execution backend")
-    p.add_argument("--onnx", default=None, help="exported bundle (model.json) for --backend onnxruntime --checkpoint")
+    p.add_argument("--backend", default=None, choices=("torch", "onnxruntime"),
+                   help="execution backend (default: onnxruntime with --onnx, else torch)")
+    p.add_argument("--onnx", default=None, help="exported bundle (model.json) of --checkpoint: runs on onnxruntime")
     p.add_argument("--threads", type=int, default=None, help="CPU threads (torch.set_num_threads and onnxruntime)")
     p.add_argument("--device", default=None, help="torch device (default: cuda when available)")
     p.add_argument("--refine-iters", type=int, default=None, help="refiner iterations (default: the config's)")
@@ -57,7 +58,9 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     cl = {"auto": None, "channels_last": True, "contiguous": False}[args.memory_format]
     if args.config:
-        est, name = random_weight_estimator(args.config, args.set, backend=args.backend, device=args.device,
+        if args.onnx:
+            raise Mpf6dError("--onnx goes with --checkpoint (the bundle's weights are a checkpoint's), not --config")
+        est, name = random_weight_estimator(args.config, args.set, backend=args.backend or "torch", device=args.device,
                                             refine_iters=args.refine_iters, objects=args.objects,
                                             threads=args.threads, channels_last=cl)
         weights = "random weights"

@@ -22,9 +22,10 @@ def add_runtime_args(p: argparse.ArgumentParser) -> None:
     """``--device``, ``--backend``, ``--onnx``, ``--refine-iters``, ``--threads``: what
     :func:`estimator_from_args` builds the Estimator with."""
     p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
-    p.add_argument("--backend", default="torch", choices=("torch", "onnxruntime"), help="execution backend")
-    p.add_argument("--onnx", default=None, help="exported bundle (model.json from `mpf6d export`) for "
-                                                "--backend onnxruntime")
+    p.add_argument("--backend", default=None, choices=("torch", "onnxruntime"),
+                   help="execution backend (default: onnxruntime with --onnx, else torch)")
+    p.add_argument("--onnx", default=None, help="exported bundle (model.json from `mpf6d export`): runs on "
+                                                "onnxruntime")
     p.add_argument("--refine-iters", type=int, default=None,
                    help="refiner iterations (default: the checkpoint's model.refine_iters_eval; 0 when its refiner was "
                         "never trained; DenseFusion's paper used 4 on LineMOD, 2 on YCB-Video)")
@@ -36,9 +37,13 @@ def estimator_from_args(args: argparse.Namespace) -> Estimator:
     options applied (``--threads`` also sets torch's thread count before it loads)."""
     from mpf6d.inference import Estimator
 
+    from mpf6d.errors import Mpf6dError
+
     if args.threads is not None:
         import torch
 
+        if args.threads < 1:
+            raise Mpf6dError(f"--threads must be >= 1, got {args.threads}")
         torch.set_num_threads(args.threads)
     est = Estimator.from_checkpoint(args.checkpoint, device=args.device, backend=args.backend,
                                     refine_iters=args.refine_iters, onnx=args.onnx, threads=args.threads)

@@ -257,7 +257,7 @@ class Estimator:
                    source="model in memory")
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, *, device: str | torch.device | None = None, backend: str = "torch",
+    def from_checkpoint(cls, path: str | Path, *, device: str | torch.device | None = None, backend: str | None = None,
                         refine_iters: int | None = None, onnx: str | Path | None = None, threads: int | None = None,
                         expect_config: dict | None = None, channels_last: bool | None = None) -> "Estimator":
         """Load a trained checkpoint (``mpf6d train``'s ``best.pt`` / ``last.pt``).
@@ -266,7 +266,8 @@ class Estimator:
             path: the checkpoint file.
             device: "cpu", "cuda", "cuda:1" … (default: cuda when available).
             backend: "torch", or "onnxruntime" (the bundle ``onnx`` from ``mpf6d export``; without one the
-                checkpoint is exported to a temporary folder first, which takes a while).
+                checkpoint is exported to a temporary folder first, which takes a while); default: "onnxruntime"
+                with ``onnx``, else "torch". ``onnx`` with "torch" is refused (it would be ignored).
             refine_iters: refiner iterations (default: the config's ``refine_iters_eval``).
             threads: onnxruntime intra-op threads (PyTorch's are the process's: ``torch.set_num_threads``).
             expect_config: a resolved config dict the checkpoint must match (differences are named).
@@ -277,8 +278,12 @@ class Estimator:
             Mpf6dError / ConfigError: missing or foreign file, a newer format, a model config or weights
                 that do not fit this version of mpf6d (the message names what differs), a bad backend.
         """
+        backend = backend or ("onnxruntime" if onnx is not None else "torch")
         if backend not in BACKENDS:
             raise Mpf6dError(f"unknown backend '{backend}' (known: {', '.join(BACKENDS)})")
+        if onnx is not None and backend == "torch":
+            raise Mpf6dError(f"the ONNX bundle {onnx} runs on the onnxruntime backend, not torch: drop the bundle "
+                             "or the torch backend (--onnx / --backend)")
         model, ckpt = load_network(path, expect_config)
         mcfg = model.cfg
         refine_iters = _refine_iters(refine_iters, refiner_trained(ckpt), ckpt.path)

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from mpf6d.errors import DataError, Mpf6dError
+from mpf6d.errors import ConfigError, DataError, Mpf6dError
 from mpf6d.inference.predict import bop_csv_name
 
 
@@ -58,6 +58,8 @@ def evaluate(est: Any, dataset: Any, protocol: str, out: str | Path, *, max_fram
     from mpf6d.evaluation.bop_csv import PoseEstimate, write_bop_results
     from mpf6d.inference.visualize import write_png
 
+    if model_points is not None and model_points < 1:  # before the frames run, not after them
+        raise ConfigError(f"--model-points must be a positive number of points, got {model_points}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     indices = pick_frames(len(dataset), max_frames)

@@ -73,10 +73,11 @@ class ExportResult:
 
 
 def bundle_paths(out: str | Path) -> tuple[Path, dict[str, Path]]:
-    """Manifest and stage files of a bundle named ``out`` (``model.onnx``, ``model.json`` or ``model``)."""
+    """Manifest and stage files of a bundle named ``out`` (``model.onnx``, ``model.json`` or ``model``; a
+    name's own dots stay: ``lm.v1.onnx`` → ``lm.v1.json``, ``lm.v1.<stage>.onnx``)."""
     out = Path(out)
     stem = out.with_suffix("") if out.suffix in (".onnx", ".json") else out
-    return stem.with_suffix(".json"), {s: stem.parent / f"{stem.name}.{s}.onnx" for s in NETWORK_STAGES}
+    return stem.parent / f"{stem.name}.json", {s: stem.parent / f"{stem.name}.{s}.onnx" for s in NETWORK_STAGES}
 
 
 def sample_inputs(cfg: ModelConfig, num_classes: int, frames: int, instances: int, image_size: tuple[int, int],
@@ -214,12 +215,15 @@ def export_onnx(model: nn.Module, out: str | Path, *, config: dict, obj_ids: lis
         "max_abs_diff": diffs,
         "output_scale": scales,
     }
-    manifest.write_text(json.dumps(doc, indent=1) + "\n")
     result = ExportResult(manifest, files, diffs, scales)
     if result.worst_relative > tolerance:
+        # no manifest for graphs that failed the check (nor an earlier bundle's beside them): nothing loads them
+        manifest.unlink(missing_ok=True)
         raise Mpf6dError(f"exported graphs differ from PyTorch by up to {result.worst_relative:.3g} relative to "
                          f"their outputs (> {tolerance:g}): "
-                         + ", ".join(f"{k} {v:.3g} of {scales[k]:.3g}" for k, v in diffs.items()), manifest)
+                         + ", ".join(f"{k} {v:.3g} of {scales[k]:.3g}" for k, v in diffs.items())
+                         + "; no manifest written, so the bundle does not load", manifest)
+    manifest.write_text(json.dumps(doc, indent=1) + "\n")
     return result
 
 

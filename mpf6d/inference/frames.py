@@ -231,10 +231,19 @@ def frames_from_folder(folder: str | Path, camera: Camera | None = None,
         )
 
 
-def frames_from_dataset(dataset: Any, indices: Iterable[int] | None = None) -> Iterator[InputFrame]:
-    """The frames of an :func:`mpf6d.data.open_dataset` split (depth already in metres, per-frame K)."""
+def frames_from_dataset(dataset: Any, indices: Iterable[int] | None = None,
+                        skip_bad: bool = False) -> Iterator[InputFrame | BadFrame]:
+    """The frames of an :func:`mpf6d.data.open_dataset` split (depth already in metres, per-frame K); with
+    ``skip_bad`` a frame whose images do not read comes as a :class:`BadFrame` instead of stopping."""
     for i in range(len(dataset)) if indices is None else indices:
-        f = dataset[i]
+        try:
+            f = dataset[i]
+        except Mpf6dError as e:
+            if not skip_bad:
+                raise
+            scene_id, im_id = dataset.frame_id(i)
+            yield BadFrame(f"{scene_id:06d}_{im_id:06d}", e)
+            continue
         yield InputFrame(rgb=f.rgb, depth=f.depth, K=f.K, name=f"{f.scene_id:06d}_{f.im_id:06d}",
                          scene_id=f.scene_id, im_id=f.im_id)
 

@@ -69,7 +69,7 @@ def resolve_source(
         from mpf6d.data import open_dataset
 
         ds = open_dataset(data, split)
-        return frames_from_dataset(ds), None, ds
+        return frames_from_dataset(ds, skip_bad=skip_bad), None, ds
     if split:
         raise Mpf6dError("--split applies only to --data")
     if camera and K:
@@ -212,7 +212,8 @@ def predict_to_folder(
             K = frame.K if frame.K is not None else (camera.K if camera is not None else None)
             if K is None:
                 raise Mpf6dError(f"frame '{frame.name}' has no camera intrinsics (give --camera or --K)")
-            scale = frame.depth_scale if frame.depth_scale is not None else (camera.depth_scale if camera else None)
+            # the camera's scale counts integer units: a float depth image (metres) is read without it
+            scale = frame.depth_scale if frame.depth_scale is not None else file_depth_scale(frame.depth, camera)
             t0 = time.perf_counter()
             try:
                 poses, prepared = est.predict_prepared(frame.rgb, frame.depth, K, depth_scale=scale)
