@@ -72,6 +72,10 @@ def test_K_checks_and_all_zero_depth_warns():
     with pytest.warns(InputWarning, match="no valid pixel"):
         f = prepare_frame(np.zeros((48, 64, 3), np.uint8), np.zeros((48, 64), np.float32), K)
     assert not f.has_depth
+    big = K.copy()
+    big[:2, 2] = 2 * K[:2, 2] + 10  # a K of a frame twice this size
+    with pytest.warns(InputWarning, match=r"principal point \(74, 58\) lies outside the 64x48 image"):
+        prepare_frame(np.zeros((48, 64, 3), np.uint8), np.full((48, 64), 0.5, np.float32), big)
 
 
 def test_camera_json_and_K_string(tmp_path):
@@ -217,3 +221,7 @@ def test_a_datasets_unreadable_frame_is_skipped_on_request(tmp_path):
     assert isinstance(frames[1], BadFrame) and frames[1].name == "000000_000001"
     with pytest.raises(Mpf6dError, match="RGB image"):
         list(frames_from_dataset(ds))
+    from mpf6d.inference.frames import iter_frames
+
+    with pytest.raises(Mpf6dError, match="RGB image"):  # Estimator.stream on such a source: the frame's own error
+        list(iter_frames(frames_from_dataset(ds, skip_bad=True)))

@@ -271,6 +271,9 @@ def as_input_frame(item: Any, index: int = 0) -> InputFrame:
 
 
 def iter_frames(source: Iterable[Any]) -> Iterator[InputFrame]:
-    """Normalise any frame source (an iterable of the items :func:`as_input_frame` accepts)."""
+    """Normalise any frame source (an iterable of the items :func:`as_input_frame` accepts); a
+    :class:`BadFrame` (a source asked to go on past bad frames) raises its own error here."""
     for i, item in enumerate(source):
+        if isinstance(item, BadFrame):
+            raise item.error
         yield as_input_frame(item, i)

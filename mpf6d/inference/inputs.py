@@ -174,10 +174,16 @@ def prepare_K(K: Any) -> np.ndarray:
 
 
 def prepare_frame(rgb: Any, depth: Any, K: Any, depth_scale: float | None = None) -> PreparedFrame:
-    """Check and convert one frame; warns (:class:`InputWarning`) when the depth has no valid pixel."""
+    """Check and convert one frame; warns (:class:`InputWarning`) when the depth has no valid pixel, and
+    when K's principal point lies outside the image (K of another resolution: every crop would be off)."""
     rgb_u8 = prepare_rgb(rgb)
     d = prepare_depth(depth, depth_scale, rgb_u8.shape[:2])
     frame = PreparedFrame(rgb=rgb_u8, depth=d, K=prepare_K(K))
+    H, W = rgb_u8.shape[:2]
+    cx, cy = frame.K[0, 2], frame.K[1, 2]
+    if not (0.0 <= cx <= W and 0.0 <= cy <= H):
+        warnings.warn(f"K's principal point ({cx:g}, {cy:g}) lies outside the {W}x{H} image: K of another "
+                      "resolution? (scale fx, fy, cx, cy with the image)", InputWarning, stacklevel=3)
     if not frame.has_depth:
         warnings.warn("depth has no valid pixel (all zero or missing): no object can be posed in this frame",
                       InputWarning, stacklevel=3)
