@@ -38,12 +38,16 @@ def test_export_matches_pytorch_and_onnxruntime_predicts_the_same_poses(tmp_path
     n = 0
     for i in range(len(ds)):
         f = ds[i]
-        a, b = torch_est.predict(f.rgb, f.depth, f.K), ort_est.predict(f.rgb, f.depth, f.K)
-        assert [p.obj_id for p in a] == [p.obj_id for p in b]
-        for p, q in zip(a, b):
-            assert np.abs(p.R - q.R).max() < 1e-4 and np.abs(p.t - q.t).max() < 1e-4
-            assert abs(p.confidence - q.confidence) < 1e-4 and np.array_equal(p.mask, q.mask)
-            n += 1
+        H, W = f.depth.shape
+        # the dataset's size, and one whose sides are no multiple of the network's strides (dynamic axes)
+        for h, w in ((H, W), (H - 3, W - 5)):
+            rgb, depth = f.rgb[:h, :w], f.depth[:h, :w]
+            a, b = torch_est.predict(rgb, depth, f.K), ort_est.predict(rgb, depth, f.K)
+            assert [p.obj_id for p in a] == [p.obj_id for p in b]
+            for p, q in zip(a, b):
+                assert np.abs(p.R - q.R).max() < 1e-4 and np.abs(p.t - q.t).max() < 1e-4
+                assert abs(p.confidence - q.confidence) < 1e-4 and np.array_equal(p.mask, q.mask)
+                n += 1
     assert n > 0
 
     # the CLI on the onnxruntime backend
