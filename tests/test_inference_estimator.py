@@ -77,6 +77,10 @@ def test_batch_threads_and_stream():
     assert seen == [((96, 128, 3), len(single[0]))] * 2
     overlay = est.draw(next(est.stream([(rgb, depth, K)]))[0], single[0])
     assert overlay.shape == rgb.shape
+    from mpf6d.inference.frames import InputFrame
+
+    with pytest.raises(Mpf6dError, match="'cam0' has no K to draw with"):  # not numpy's TypeError
+        est.draw(InputFrame(rgb=rgb, depth=depth, name="cam0"), single[0])
 
 
 def test_bad_inputs_are_clear_errors():

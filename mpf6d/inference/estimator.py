@@ -400,6 +400,9 @@ class Estimator:
         from mpf6d.inference.inputs import prepare_K, prepare_rgb
         from mpf6d.inference.visualize import draw_poses
 
+        if frame.K is None:
+            raise Mpf6dError(f"frame '{getattr(frame, 'name', '?')}' has no K to draw with: draw the PreparedFrame "
+                             "that predict_prepared() / stream() return, or give the InputFrame its K")
         return draw_poses(prepare_rgb(frame.rgb), poses, prepare_K(frame.K), self.objects, **kwargs)
 
     # ------------------------------------------------------------------------------------ the pipeline
