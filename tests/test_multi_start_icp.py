@@ -65,7 +65,7 @@ def scene():
     rng = np.random.default_rng(0)
     dense = l_shape(rng)
     model = dense[rng.choice(len(dense), 600, replace=False)]
-    R = (axis_rotation(0, 35.0) @ axis_rotation(1, -20.0)).double().numpy()
+    R = (axis_rotation(0, 35.0) @ axis_rotation(1, 20.0)).double().numpy()
     t = np.array([0.01, -0.02, 0.6])
     depth = render_depth(dense, R, t, background_m=1.0)
     object_only = render_depth(dense, R, t, background_m=None)
@@ -73,6 +73,15 @@ def scene():
     cloud = visible_cloud(depth, object_only)
     cloud = cloud[rng.choice(len(cloud), 512, replace=False)]
     return {"model": model, "R": R, "t": t, "depth": depth, "cloud": cloud}
+
+
+def test_axis_rotations_turn_right_handed_about_each_axis():
+    """+90° about x takes y to z, about y takes z to x, about z takes x to y (about y it turned the other way)."""
+    e = torch.eye(3)
+    for axis, (src, dst) in enumerate(((1, 2), (2, 0), (0, 1))):
+        assert torch.allclose(axis_rotation(axis, 90.0) @ e[src], e[dst], atol=1e-6)
+        assert torch.allclose(axis_rotation(axis, -90.0) @ e[dst], e[src], atol=1e-6)
+        assert torch.allclose(axis_rotation(axis, 30.0) @ e[axis], e[axis])
 
 
 def test_start_sets_are_proper_rotations_identity_first():
@@ -140,7 +149,7 @@ def _turned_start(scene: dict) -> tuple[Tensor, ...]:
     cloud = torch.from_numpy(scene["cloud"]).float()[None]
     R_true = torch.from_numpy(scene["R"]).float()[None]
     t_true = torch.from_numpy(scene["t"]).float()[None]
-    R0 = R_true @ axis_rotation(1, 90.0)[None]
+    R0 = R_true @ axis_rotation(1, -90.0)[None]
     t0 = t_true + torch.tensor([[0.005, -0.004, 0.008]])
     return depth, model, cloud, R_true, t_true, R0, t0
 
@@ -195,7 +204,7 @@ def test_multi_start_icp_keeps_the_networks_start_when_right_or_left_out(scene):
     R_true = torch.from_numpy(scene["R"]).float()[None].repeat(2, 1, 1)
     t_true = torch.from_numpy(scene["t"]).float()[None].repeat(2, 1, 1)[:, 0]
     R0 = R_true.clone()
-    R0[1] = R_true[1] @ axis_rotation(1, 90.0)
+    R0[1] = R_true[1] @ axis_rotation(1, -90.0)
     frame = torch.zeros(2, dtype=torch.long)
     active = torch.tensor([True, False])
     common = dict(depth=depth, K=K.float()[None], frame=frame, tolerance=0.01, margin=0.1)

@@ -41,10 +41,10 @@ START_SETS = tuple(START_SET_DESCRIPTIONS)
 
 
 def axis_rotation(axis: int, degrees: float) -> Tensor:
-    """``(3, 3)`` float32 rotation by ``degrees`` about object axis 0 / 1 / 2 (x / y / z)."""
+    """``(3, 3)`` float32 rotation by ``degrees`` about object axis 0 / 1 / 2 (x / y / z), right-handed."""
     a = math.radians(degrees)
     c, s = math.cos(a), math.sin(a)
-    i, j = [k for k in range(3) if k != axis]
+    i, j = (axis + 1) % 3, (axis + 2) % 3  # cyclic: (y, z), (z, x), (x, y); about y, (x, z) turned the other way
     R = torch.eye(3)
     R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
     return R
@@ -78,8 +78,10 @@ def _start_rotations(name: str) -> Tensor:
     if name == "flips":
         return torch.cat([eye, torch.stack([axis_rotation(a, 180.0) for a in range(3)])])
     if name == "turns":
+        # about y -45° before +45° (and -90° before +90°): the order the shipped models were measured with
+        # (axis_rotation turned y the other way until 2026-12-22; a tie between starts keeps the earlier)
         return torch.cat([eye, torch.stack([axis_rotation(a, s * d) for a in range(3) for d in (45.0, 90.0)
-                                            for s in (1, -1)])])
+                                            for s in ((-1, 1) if a == 1 else (1, -1))])])
     if name == "turns_flips":  # the turns first: a tie between two starts keeps the earlier, as under "turns"
         return torch.cat([_start_rotations("turns"), _start_rotations("flips")[1:]])
     if name == "cube":
