@@ -140,8 +140,9 @@ def test_the_segmentations_test_time_flip_is_exported_and_switched_at_run_time(t
         assert torch.equal(est._backend.segment(rgb), model.labels(a))
 
 
-def test_a_bundle_names_own_dots_stay_in_its_manifest_name():
-    """`--out lm.v1.onnx` and `--out lm.v2.onnx` are two bundles: lm.v1.json / lm.v2.json (both were lm.json)."""
+def test_a_bundle_names_own_dots_stay_in_its_manifest_name(tmp_path):
+    """`--out lm.v1.onnx` and `--out lm.v2.onnx` are two bundles: lm.v1.json / lm.v2.json (both were lm.json);
+    a bundle exported so before still opens by its name when the old manifest names its stage files."""
     from pathlib import Path
 
     from mpf6d.inference.export import NETWORK_STAGES, bundle_paths
@@ -151,3 +152,11 @@ def test_a_bundle_names_own_dots_stay_in_its_manifest_name():
         assert manifest == Path("d/lm.v1.json")
         assert files == {s: Path(f"d/lm.v1.{s}.onnx") for s in NETWORK_STAGES}
     assert bundle_paths("model.onnx")[0] == Path("model.json") == bundle_paths("model")[0]
+
+    from mpf6d.inference.export import _dotted_legacy_manifest
+
+    files = bundle_paths(tmp_path / "lm.v1.onnx")[1]
+    (tmp_path / "lm.json").write_text(json.dumps({"stages": {s: p.name for s, p in files.items()}}))
+    assert _dotted_legacy_manifest(tmp_path / "lm.v1.onnx", files) == tmp_path / "lm.json"
+    other = bundle_paths(tmp_path / "lm.v2.onnx")[1]  # lm.json is v1's: not v2's manifest
+    assert _dotted_legacy_manifest(tmp_path / "lm.v2.onnx", other) is None

@@ -153,6 +153,11 @@ def test_rigid_fit_recovers_a_known_transform_and_ignores_zero_weights():
     torch.testing.assert_close(R2, R, atol=1e-5, rtol=0)
     torch.testing.assert_close(t2, t, atol=1e-6, rtol=0)
     assert torch.allclose(torch.linalg.det(R2), torch.ones(2))  # proper rotations, never reflections
+    # a mirrored cloud, whose best orthogonal fit is the mirror (det -1): the fit stays a rotation
+    mirrored = src[:1] * torch.tensor([-1.0, 1.0, 1.0])
+    R3, _, _ = rigid_fit(src[:1], mirrored, torch.ones(1, 50))
+    assert torch.allclose(torch.linalg.det(R3), torch.ones(1), atol=1e-5)
+    assert torch.allclose(R3 @ R3.transpose(1, 2), torch.eye(3)[None], atol=1e-5)
 
 
 def test_icp_pulls_a_perturbed_pose_back_through_outliers_and_leaves_inactive_ones():

@@ -137,6 +137,11 @@ def test_frame_folders(tmp_path):
         predict_to_folder(spy, frames_from_folder(tmp_path / "tiff", cam), tmp_path / "spy", camera=cam,
                           overlays=False, skip_bad=True)
     assert spy.scales[0] is None and spy.scales[1] == pytest.approx(1e-3)  # the TIFF stays metres
+    from mpf6d.inference.frames import file_depth_scale
+
+    # the API's torch depth: float metres stay metres, integer units take the camera's scale
+    assert file_depth_scale(torch.full((4, 4), 0.75), cam) is None
+    assert file_depth_scale(torch.full((4, 4), 750, dtype=torch.int32), cam) == pytest.approx(1e-3)
     for stem, scale in (("000001.tif", None), ("000002.png", 1e-3)):  # `mpf6d predict --rgb --depth --camera`
         source, _, _ = resolve_source(rgb=str(tmp_path / "tiff" / "rgb" / "000001.png"),
                                       depth=str(tmp_path / "tiff" / "depth" / stem), frames=None, data=None,

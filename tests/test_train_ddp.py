@@ -144,7 +144,7 @@ def test_a_resumed_ddp_run_takes_the_steps_of_the_uninterrupted_one_on_every_ran
     spawn(tmp_path / "part", tmp_path / "part.pt", 2, False)
     ck = torch.load(tmp_path / "part" / "last.pt", weights_only=True)
     assert len(ck["train_state"]["rng_ranks"]) == 2
-    # each rank draws its own dropout masks (not rank 0's on every rank's frames)
+    # each rank draws its own dropout masks (the per-rank reseed after the shared initial weights)
     assert not torch.equal(ck["train_state"]["rng_ranks"][0]["torch"], ck["train_state"]["rng_ranks"][1]["torch"])
     spawn(tmp_path / "part", tmp_path / "resumed.pt", STEPS + 1, True)
     full, resumed = torch.load(tmp_path / "full.pt"), torch.load(tmp_path / "resumed.pt")

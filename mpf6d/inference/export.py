@@ -263,9 +263,26 @@ def check_against_torch(model: nn.Module, files: dict[str, Path], image_size: tu
     return ({s: _max_diff(a, b) for s, (a, b) in pairs.items()}, {s: _max_abs(a) for s, (a, _) in pairs.items()})
 
 
+def _dotted_legacy_manifest(path: str | Path, files: dict[str, Path]) -> Path | None:
+    """The manifest a bundle with dots in its name got before 2026-12-22 (``lm.v1.onnx`` → ``lm.json``), when
+    it names exactly this bundle's stage files; else None."""
+    out = Path(path)
+    stem = out.with_suffix("") if out.suffix in (".onnx", ".json") else out
+    legacy = stem.with_suffix(".json")
+    if not legacy.is_file():
+        return None
+    try:
+        stages = json.loads(legacy.read_text()).get("stages")
+    except (json.JSONDecodeError, AttributeError):
+        return None
+    return legacy if stages == {s: p.name for s, p in files.items()} else None
+
+
 def read_manifest(path: str | Path) -> dict:
     """A bundle's manifest (``model.json``, or ``model.onnx`` naming the bundle), checked."""
     manifest, files = bundle_paths(path)
+    if not manifest.is_file():
+        manifest = _dotted_legacy_manifest(path, files) or manifest
     if not manifest.is_file():
         raise Mpf6dError("ONNX manifest not found (export with `mpf6d export --checkpoint C --out model.onnx`)",
                          manifest)

@@ -192,7 +192,11 @@ def file_depth_scale(depth: np.ndarray, camera: Camera | None) -> float | None:
     metres it would shrink the scene a thousandfold."""
     if camera is None:
         return None
-    if camera.depth_scale_given or not np.issubdtype(depth.dtype, np.floating):
+    if hasattr(depth, "is_floating_point"):  # a torch tensor (the API takes them too)
+        floating = bool(depth.is_floating_point())
+    else:
+        floating = np.issubdtype(np.asarray(depth).dtype, np.floating)
+    if camera.depth_scale_given or not floating:
         return camera.depth_scale
     return None
 

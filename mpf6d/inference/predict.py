@@ -167,7 +167,8 @@ def predict_to_folder(
         est: the estimator.
         source: frames (:mod:`mpf6d.inference.frames`).
         out: output folder (created).
-        camera: default camera for frames without their own K / depth scale.
+        camera: default camera for frames without their own K / depth scale (its depth scale applies to
+            integer depth images, and to float ones only when given for them: ``Camera.depth_scale_given``).
         dataset: the opened dataset when ``source`` comes from one (enables the BOP CSV).
         max_frames: stop after this many frames.
         overlays: write overlay PNGs; ``overlay_frames`` limits them to the first N frames.

@@ -537,8 +537,6 @@ class Trainer:
 
         torch.manual_seed(t.seed)  # same initial weights on every rank (DDP also broadcasts them)
         self.module: nn.Module = build_model(self.cfg.model, num_classes=len(self.obj_ids)).to(self.device)
-        if ctx.rank > 0:  # then a stream of its own (dropout): not the same masks on every rank's frames
-            torch.manual_seed(_step_seed(t.seed, 0, 10_000 + ctx.rank))
         self.init_report = (load_init_weights(self.module, plan.init, self.obj_ids,
                                               {i.obj_id: i.name for i in self.object_infos})
                             if plan.init is not None and plan.resume is None else None)
