@@ -133,6 +133,15 @@ def test_continuous_symmetry_discretisation_is_bop19():
     t = np.array([0, 0, 0.9])
     e = M.mssd(_rot_z(0.123), t, np.eye(3), t, pts, syms)
     assert e <= 2 * r * np.sin(np.pi / 315 / 2) + 1e-12
+    # an axis through an offset point (BOP: T = [R, o − R o]): the axis's points stay where they are, and
+    # the cylinder centred there is symmetric about it
+    o = np.array([0.02, -0.01, 0.0])
+    off = M.symmetry_transformations(None, [{"axis": [0, 0, 1], "offset": o.tolist()}])
+    on_axis = o + np.array([[0.0, 0.0, z] for z in (-0.05, 0.0, 0.05)])
+    for T in off[::40]:
+        np.testing.assert_allclose(on_axis @ T[:3, :3].T + T[:3, 3], on_axis, atol=1e-12)
+    e = M.mssd(_rot_z(0.123), t - _rot_z(0.123) @ o + o, np.eye(3), t, pts + o, off)
+    assert e <= 2 * r * np.sin(np.pi / 315 / 2) + 1e-12
 
 
 def test_batched_mssd_mspd_match_single():
