@@ -196,6 +196,26 @@ def test_best_checkpoint_follows_the_chosen_metric(tmp_path, metric, best_at):
                          val_split="heldout"), DistContext())
 
 
+def test_best_breaks_a_tie_of_all_lost_validations_by_accuracy(tmp_path):
+    """Every validation instance lost in some frames (mean distance inf over the found ones: none): `best`
+    by distance then keeps the higher accuracy, not the first of the ties."""
+    import math
+
+    from mpf6d.training.distributed import DistContext
+    from mpf6d.training.trainer import Trainer, plan_run
+    data = write_bop(tmp_path / "ds", num_frames=3)
+    trainer = Trainer(plan_run(load_config("small", FAST), data, tmp_path / "run", val_split="heldout"), DistContext())
+    (tmp_path / "run").mkdir(exist_ok=True)
+    marks = []
+    for acc in (0.1, 0.3, 0.2, 0.3):
+        trainer.validate = lambda acc=acc: {
+            "val/add_mean": math.inf, "val/acc": acc, "val/lost": 1.0, "val/miou": 0.5, "val/seg_loss": 0.1,
+            "val/acc_gt": acc, "val/acc_pred": acc, "val/found": 1.0}
+        trainer._end_of_epoch_validation(epoch_end=False)
+        marks.append("[best]" in (tmp_path / "run" / "train.log").read_text().splitlines()[-1])
+    assert marks == [True, True, False, False]
+
+
 def test_a_refiner_trained_on_a_frozen_estimator_leaves_every_other_tensor_alone(tmp_path):
     """``train.freeze_estimator_when_refining`` (DenseFusion's second phase): only the refiner learns; the
     estimator runs in eval mode (its BatchNorm statistics do not move either); validation reports the
