@@ -35,6 +35,7 @@ def test_export_matches_pytorch_and_onnxruntime_predicts_the_same_poses(tmp_path
     torch_est = Estimator.from_checkpoint(ckpt, device="cpu")
     ort_est = Estimator.from_checkpoint(ckpt, backend="onnxruntime", onnx=tmp_path / "model.json", threads=1)
     assert ort_est.backend == "onnxruntime" and ort_est.objects.keys() == torch_est.objects.keys()
+    assert ort_est.network_device == "cpu" == torch_est.network_device  # the provider's / the torch device
     n = 0
     for i in range(len(ds)):
         f = ds[i]

@@ -99,7 +99,8 @@ class OnnxBackend:
                 raise Mpf6dError(f"onnxruntime cannot load it ({str(e).splitlines()[0][:200]})", path) from None
         self.inputs = {k: [i.name for i in s.get_inputs()] for k, s in self.sessions.items()}
         self.outputs = {k: {o.name for o in s.get_outputs()} for k, s in self.sessions.items()}
-        self.device = torch.device("cpu")
+        # where the graphs run (the provider); their outputs come back to the CPU, where the glue runs
+        self.device = torch.device("cuda" if providers[0] == "CUDAExecutionProvider" else "cpu")
 
     def _run(self, stage: str, named: dict[str, Tensor], outputs: list[str] | None = None) -> list[Tensor]:
         # Feed by name: an exporter may drop an input the graph does not use (DenseFusion's mask crop).

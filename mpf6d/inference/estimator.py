@@ -236,6 +236,12 @@ class Estimator:
     def backend(self) -> str:
         return self._backend.name
 
+    @property
+    def network_device(self) -> str:
+        """Where the network's stages run: the torch device, or the onnxruntime provider's ("cpu" / "cuda";
+        the glue between the stages then runs on :attr:`device`, the CPU)."""
+        return str(getattr(self._backend, "device", self.device))
+
     @classmethod
     def from_model(cls, model: nn.Module, obj_ids: list[int] | None = None,
                    objects: Mapping[int, Any] | None = None, *, device: str | torch.device | None = None,

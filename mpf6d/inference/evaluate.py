@@ -112,7 +112,7 @@ def evaluate(est: Any, dataset: Any, protocol: str, out: str | Path, *, max_fram
     metrics["dataset"] = {"path": str(dataset.path), "format": dataset.format, "split": dataset.split,
                           "frames": len(indices), "frames_in_split": len(dataset), "models": models_folder(models)}
     metrics["results"] = str(csv_path)
-    metrics["estimator"] = {"checkpoint": checkpoint, "backend": est.backend, "device": str(est.device),
+    metrics["estimator"] = {"checkpoint": checkpoint, "backend": est.backend, "device": est.network_device,
                             "refine_iters": est.refine_iters, "icp_iters": est.icp_iters,
                             "icp_num_points": est.icp_num_points, "icp_starts": est.icp_starts,
                             "icp_start_margin": est.icp_start_margin, "icp_metric": est.icp_metric,
@@ -126,7 +126,7 @@ def evaluate(est: Any, dataset: Any, protocol: str, out: str | Path, *, max_fram
                  if est.icp_iters and est.icp_starts != "none" else "")
     timing_md = (f"{len(times)} frames, {metrics['timing']['seconds_per_frame_mean'] * 1000:.1f} ms per frame "
                  f"(median {metrics['timing']['seconds_per_frame_median'] * 1000:.1f} ms), "
-                 f"{len(times) / total:.2f} frames/s; backend {est.backend} on {est.device}, "
+                 f"{len(times) / total:.2f} frames/s; backend {est.backend} on {est.network_device}, "
                  f"{est.refine_iters} refiner iterations, {est.icp_iters} ICP iterations"
                  f"{' (point to plane)' if est.icp_iters and est.icp_metric == 'plane' else ''}"
                  f"{starts_md}"
