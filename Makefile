@@ -13,7 +13,8 @@ export OMP_WAIT_POLICY ?= PASSIVE
 .PHONY: setup system-deps demo test test-slow clean
 
 system-deps:
-	@missing=""; for p in $(APT_PKGS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	@missing=""; for p in $(APT_PKGS); do \
+	  dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q 'install ok installed' || missing="$$missing $$p"; done; \
 	if [ -n "$$missing" ]; then \
 	  if [ "$$(id -u)" != "0" ]; then \
 	    echo "mpf6d setup: missing system packages:$$missing — run as root, or: sudo apt-get install -y$$missing"; exit 1; \
@@ -22,10 +23,13 @@ system-deps:
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing; \
 	fi
 
+# A venv whose pip does not run (a `venv` that failed half-way: Debian without python3.11-venv) is made again.
 $(STAMP): pyproject.toml
-	@command -v $(PY) >/dev/null || { echo "mpf6d setup: $(PY) not found (Python 3.11 is required)"; exit 1; }
-	@[ -x $(VPY) ] || $(PY) -m venv $(VENV)
-	$(VPY) -m pip install -q --upgrade pip
+	@command -v $(PY) >/dev/null || { echo "mpf6d setup: $(PY) not found (Python 3.11 is required;" \
+	  "Debian: apt-get install python3.11 python3.11-venv)"; exit 1; }
+	@$(VPY) -m pip --version >/dev/null 2>&1 || { rm -rf $(VENV); $(PY) -m venv $(VENV) || { rm -rf $(VENV); \
+	  echo "mpf6d setup: '$(PY) -m venv' failed (Debian: apt-get install python3.11-venv)"; exit 1; }; }
+	$(VPY) -m pip install -q --upgrade 'pip>=24,<27'
 	$(VPY) -m pip install -q -e '.[dev]'
 	@touch $(STAMP)
 
