@@ -177,6 +177,20 @@ def test_make_loader_with_workers_matches_in_process(bop):
     assert torch.equal(got.inst_mask, ref.inst_mask) and got.index.tolist() == [0, 1]
 
 
+def test_make_loader_draws_each_epochs_augmentation_in_persistent_workers(bop):
+    """With augmentation and persistent workers, epoch e's frames are those of (seed, e, index) — as loaded
+    in the calling process — and differ from epoch e + 1's (the workers used to keep their first epoch)."""
+    ds, _ = bop
+    tds = TrainingDataset(ds, [1, 2], augment=True, seed=3)
+    in_process = make_loader(tds, 4, False, 0, seed=0)
+    workers = make_loader(tds, 4, False, 2, seed=0, pin_memory=False)
+    ref = [next(iter(in_process)).rgb for _ in range(2)]
+    got = [next(iter(workers)).rgb for _ in range(2)]
+    for a, b in zip(ref, got):
+        torch.testing.assert_close(b, a)
+    assert not torch.equal(got[0], got[1])  # another epoch, another augmentation
+
+
 def test_sensor_noise_has_the_documented_strength_and_keeps_missing_depth_missing():
     from mpf6d.data.augment import SensorNoise
 

@@ -13,18 +13,39 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler
 from mpf6d.data.batch import collate_frames
 
 
+class EpochIndexed(Dataset):
+    """A dataset addressed by ``(epoch, index)``: tells the wrapped dataset the epoch (``set_epoch``,
+    e.g. :meth:`mpf6d.data.TrainingDataset.set_epoch`) before loading ``index``, inside the worker. So
+    DataLoader workers can persist across epochs and still draw each epoch's augmentation."""
+
+    def __init__(self, dataset: Dataset) -> None:
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, key: tuple[int, int]):
+        epoch, index = key
+        if hasattr(self.dataset, "set_epoch"):
+            self.dataset.set_epoch(epoch)
+        return self.dataset[index]
+
+
 class ShardSampler(DistributedSampler):
-    """``DistributedSampler`` whose epoch advances by itself at every new pass.
+    """``DistributedSampler`` whose epoch advances by itself at every new pass, yielding ``(epoch, index)``
+    keys of an :class:`EpochIndexed` dataset.
 
     Each rank gets a disjoint ``1 / world_size`` share of the (shuffled) indices; the order changes
     every epoch without the caller having to remember ``set_epoch`` (calling it still works, e.g. to
     resume at a given epoch). All ranks advance together since they iterate the same number of times.
+    The epoch travels with each index, so that persistent workers draw each epoch's augmentation.
     """
 
     def __iter__(self):
-        indices = super().__iter__()
+        epoch = self.epoch
+        indices = list(super().__iter__())
         self.epoch += 1
-        return indices
+        return iter([(epoch, i) for i in indices])
 
 
 # Modules the fork server imports once, so that each worker starts in a fraction of a second.
@@ -98,7 +119,9 @@ def make_loader(
         batch_size: frames per batch (per rank).
         shuffle: reshuffle every epoch (the order depends only on ``seed`` and the epoch).
         workers: DataLoader worker processes (0 = load in the calling process).
-        seed: seeds the shuffling and, through the loader's generator, every worker's augmentation stream.
+        seed: seeds the shuffling and, through the loader's generator, every worker's augmentation stream
+            (a :class:`~mpf6d.data.TrainingDataset`'s own: each frame's from (its seed, the epoch, the index),
+            the epoch the sampler's, passed to the workers with each index).
         rank, world_size: this process's shard (DDP); each rank reads a disjoint share of the frames.
         drop_last: drop the last incomplete batch and, across ranks, the uneven tail of the frames;
             without it the shards are padded by repeating a few frames so every rank has the same count
@@ -119,7 +142,7 @@ def make_loader(
         kwargs = {"prefetch_factor": prefetch_factor, "persistent_workers": persistent_workers,
                   "multiprocessing_context": _context(start_method)}
     return DataLoader(
-        dataset,
+        EpochIndexed(dataset),  # the sampler's epoch reaches the workers with each index
         batch_size=batch_size,
         sampler=sampler,
         num_workers=workers,

@@ -15,6 +15,8 @@ from collections.abc import Iterator, Sequence
 import torch
 from torch.utils.data import Dataset, Sampler
 
+from mpf6d.data.loader import EpochIndexed  # noqa: F401 (the trainer's; it lives with the loader)
+
 
 def epoch_seed(seed: int, epoch: int) -> int:
     """A per-epoch seed, distinct for distinct (seed, epoch)."""
@@ -78,24 +80,6 @@ class ShardedBatchSampler(Sampler[list[tuple[int, int]]]):
             batch = [(self.epoch, self.indices[i]) for i in order[lo: lo + self.batch_size]]
             if batch:  # unpadded, a rank's share of the last step may be empty
                 yield batch
-
-
-class EpochIndexed(Dataset):
-    """A dataset addressed by ``(epoch, index)``: tells the wrapped dataset the epoch (``set_epoch``,
-    e.g. :meth:`mpf6d.data.TrainingDataset.set_epoch`) before loading ``index``, inside the worker. So
-    DataLoader workers can persist across epochs and still draw each epoch's augmentation."""
-
-    def __init__(self, dataset: Dataset) -> None:
-        self.dataset = dataset
-
-    def __len__(self) -> int:
-        return len(self.dataset)
-
-    def __getitem__(self, key: tuple[int, int]):
-        epoch, index = key
-        if hasattr(self.dataset, "set_epoch"):
-            self.dataset.set_epoch(epoch)
-        return self.dataset[index]
 
 
 def shard_evenly(indices: Sequence[int], rank: int, world_size: int) -> list[int]:
