@@ -89,6 +89,14 @@ def test_zero_counts_are_refused_before_any_step(data, tmp_path, capsys, setting
     assert not (tmp_path / "run" / "config.yaml").exists()  # refused before the run folder holds a run
 
 
+def test_a_negative_seed_is_refused_before_any_step(data, tmp_path, capsys):
+    """(numpy's augmentation streams would raise in a DataLoader worker, after the set-up)"""
+    rc = main(["train", "--config", "small", "--data", str(data), "--out", str(tmp_path / "run"), "--seed", "-1",
+               "--set", *FAST])
+    err = capsys.readouterr().err
+    assert rc == 2 and "train.seed must be ≥ 0, got -1" in err and "Traceback" not in err
+
+
 def test_resume_may_bring_the_refiners_start_forward_and_says_so(data, tmp_path):
     """A schedule event (``train.refine_start_epoch``) may be set when resuming: the log names the
     change, the refiner trains from that epoch on, and config.yaml records it (only it: run length and

@@ -59,9 +59,12 @@ class TrainingDataset(Dataset):
         min_visible_pixels: instances with fewer visible mask pixels are left out of the instance list
             (they still label their pixels in ``label``).
         validate: check every frame's obj_ids against ``obj_ids`` up front (reads annotations only).
-        cache_frames: keep every decoded frame in this process's memory (each DataLoader worker has its
-            own cache, filled during the first epoch): later epochs skip the PNG decoding, about half of
-            a frame's loading time. Costs ~3 MB per 640×480 frame with 3 objects, per worker.
+        cache_frames: keep every decoded frame in this process's memory: later epochs skip the PNG
+            decoding, about half of a frame's loading time. Costs ~3 MB per 640×480 frame with 3 objects.
+            With W > 1 DataLoader workers each has its own cache and, batches going to the workers in turn
+            in a fresh order every epoch, a worker finds only about 1/W of its frames cached in the second
+            epoch, while every cache grows towards the whole dataset (W times its memory): worth it with
+            one worker (``small``'s setting), hardly with several.
 
     Raises:
         DataError: a frame has an instance whose obj_id is not in ``obj_ids``, an obj_id has no model,

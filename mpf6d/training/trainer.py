@@ -510,6 +510,8 @@ class Trainer:
         if not 0.0 <= t.pose_min_mask_iou <= 1.0:
             raise ConfigError(f"train.pose_min_mask_iou must be in [0, 1] (0: every found instance), "
                               f"got {t.pose_min_mask_iou}")
+        if int(t.seed) < 0:  # numpy's per-frame augmentation streams take non-negative seeds only
+            raise ConfigError(f"train.seed must be ≥ 0, got {t.seed}")
         for key in ("batch_size", "log_every", "ckpt_every", "val_every"):
             if int(getattr(t, key)) < 1:
                 raise ConfigError(f"train.{key} must be ≥ 1, got {getattr(t, key)}")
