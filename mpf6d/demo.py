@@ -66,6 +66,11 @@ def _run(cmd: list[str], what: str, log: Path) -> float:
     return time.perf_counter() - t0
 
 
+def _mm(metres: float | None) -> str:
+    """A mean distance of metrics.json (metres; null when nothing was found) in mm."""
+    return "n/a (nothing found)" if metres is None else f"{metres * 1000:.1f} mm"
+
+
 def _overall(metrics_path: Path) -> dict:
     m = json.loads(metrics_path.read_text())
     return m.get("all", {})
@@ -191,14 +196,14 @@ def run_demo(s: DemoSettings) -> int:
     fresh = _overall(out / "metrics.json")
     print(f"\nmpf6d demo: report in {report}")
     print(f"  fresh '{s.config}' ({s.train_steps} steps, {timings['train'] / 60:.1f} min): "
-          f"ADD(-S) < 0.1d {fresh.get('accuracy_add_s_0.1d', 0) * 100:.1f}% "
-          f"(mean ADD(-S) {fresh.get('add_s', float('nan')) * 1000:.1f} mm) on {fresh.get('n', 0)} test instances, "
+          f"ADD(-S) < 0.1d {fresh.get('accuracy_add_s_0.1d', 0) * 100:.1f}% of all instances "
+          f"(mean ADD(-S) {_mm(fresh.get('add_s'))}) on {fresh.get('n', 0)} test instances, "
           f"{fresh.get('not_found', 0)} not found" + _last_validation(run_dir))
     if shipped_ok:
         sh = _overall(out / "shipped" / "metrics.json")
         est = json.loads((out / "shipped" / "metrics.json").read_text()).get("estimator", {})
-        print(f"  shipped {SHIPPED.name}: ADD(-S) < 0.1d {sh.get('accuracy_add_s_0.1d', 0) * 100:.1f}% "
-              f"(mean ADD(-S) {sh.get('add_s', float('nan')) * 1000:.1f} mm), {sh.get('not_found', 0)} of "
+        print(f"  shipped {SHIPPED.name}: ADD(-S) < 0.1d {sh.get('accuracy_add_s_0.1d', 0) * 100:.1f}% of all "
+              f"instances (mean ADD(-S) {_mm(sh.get('add_s'))}), {sh.get('not_found', 0)} of "
               f"{sh.get('n', 0)} not found{_refinement(est)}")
     else:
         print("  shipped checkpoint: not present")

@@ -45,6 +45,27 @@ def test_depth_scaled_by_1000_is_flagged(tmp_path, capfd):
     assert len(r["problems"]) == 1 and "measured depth is 1001 x the ground-truth" in r["problems"][0]
 
 
+def test_nothing_measured_is_a_problem_not_a_pass(tmp_path, capfd):
+    """Empty masks everywhere (label values off by one), all-zero depth, or no frame sampled: before, each
+    printed "n/a" figures and "OK: no problems found"."""
+    import cv2
+
+    write_bop(tmp_path / "masks")
+    for f in (tmp_path / "masks" / "test" / "000001" / "mask_visib").glob("*.png"):
+        cv2.imwrite(str(f), np.zeros((120, 160), np.uint8))
+    rc, r, _ = check_json(tmp_path / "masks", capfd)
+    assert rc == 1 and r["empty_masks"] == 6 and r["mask_hit_fraction"] is None
+    assert r["problems"] == ["6 of 6 sampled instances have an empty mask (masks of another object or frame, or "
+                             "label values / class indices off by one?)"]
+    write_bop(tmp_path / "depth")
+    for f in (tmp_path / "depth" / "test" / "000001" / "depth").glob("*.png"):
+        cv2.imwrite(str(f), np.zeros((120, 160), np.uint16))
+    rc, r, _ = check_json(tmp_path / "depth", capfd)
+    assert rc == 1 and any("no valid depth in any of the 3 sampled frames" in p for p in r["problems"])
+    assert main(["data", "check", str(tmp_path / "depth"), "--frames", "0"]) == 2
+    assert "--frames must be >= 1" in capfd.readouterr().err
+
+
 def test_transposed_rotations_are_flagged(tmp_path, capfd):
     write_bop(tmp_path, transpose_R=True)
     rc, r, _ = check_json(tmp_path, capfd)

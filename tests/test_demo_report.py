@@ -2,7 +2,7 @@
 model's depth refinement in its line."""
 from pathlib import Path
 
-from mpf6d.demo import _last_validation, _learning_curve, _refinement
+from mpf6d.demo import _last_validation, _learning_curve, _mm, _refinement
 
 
 def _metrics(run: Path, rows: list[tuple[int, str, float]]) -> None:
@@ -57,3 +57,8 @@ def test_the_shipped_line_names_the_depth_refinement_as_evaluated():
         "; with its depth refinement (40 point to plane ICP iterations)")
     assert _refinement({"icp_iters": 40, "icp_starts": "none", "icp_metric": "point"}) == lead + ")"
     assert _refinement({"icp_iters": 0}) == "" and _refinement({}) == ""
+
+
+def test_the_summarys_mean_distance_survives_a_model_that_finds_nothing():
+    """metrics.json's mean ADD(-S) is null when nothing was found: the summary says so (it raised TypeError)."""
+    assert _mm(None) == "n/a (nothing found)" and _mm(0.0123) == "12.3 mm"

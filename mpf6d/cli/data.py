@@ -54,6 +54,7 @@ def _print_text(r: dict) -> None:
         f"ground truth vs images ({r['sampled_frames']} frames, {r['checked_instances']} instances): "
         f"mask_hit_fraction {_fmt(r['mask_hit_fraction'], '.3f')}, "
         f"median_depth_residual_m {_fmt(r['median_depth_residual_m'], '.4f')}"
+        + (f", {r['empty_masks']} empty masks" if r.get("empty_masks") else "")
     )
     for split, s in r.get("per_split", {}).items():
         print(

@@ -34,6 +34,7 @@ from mpf6d.data.dataset import PoseDataset
 from mpf6d.data.open import list_splits, open_dataset
 from mpf6d.data.types import Frame, Instance, ObjectModel
 from mpf6d.data.units import PLAUSIBLE_DEPTH_M
+from mpf6d.errors import Mpf6dError
 
 HIT_POINTS = 500  # model points per instance for mask_hit_fraction
 ZBUFFER_POINTS = 5000  # model points per instance splatted into the z-buffer
@@ -58,6 +59,7 @@ class _Accumulator:
     depth_medians: list[float] = field(default_factory=list)
     frames: int = 0
     empty_masks: int = 0
+    instances: int = 0  # sampled instances visited (those with an empty mask included)
 
     def extend(self, other: "_Accumulator") -> None:
         self.hits += other.hits
@@ -73,6 +75,7 @@ class _Accumulator:
         self.depth_medians += other.depth_medians
         self.frames += other.frames
         self.empty_masks += other.empty_masks
+        self.instances += other.instances
 
 
 def _subsample(points: np.ndarray, n: int, seed: int) -> np.ndarray:
@@ -155,6 +158,7 @@ def _check_frames(ds: PoseDataset, indices: np.ndarray, points: int, seed: int) 
 def _check_instance(acc: _Accumulator, inst: Instance, frame: Frame, model: ObjectModel,
                     hit_points: np.ndarray, dense_points: np.ndarray) -> None:
     obj = acc.per_object.setdefault(inst.obj_id, {"hits": [], "residuals": []})
+    acc.instances += 1
     if inst.mask is not None:
         if not inst.mask.any():
             acc.empty_masks += 1
@@ -215,6 +219,15 @@ def _summary(acc: _Accumulator, label: str) -> tuple[dict, list[str]]:
         med = float(np.median(acc.depth_medians))
         if not PLAUSIBLE_DEPTH_M[0] <= med <= PLAUSIBLE_DEPTH_M[1]:
             problems.append(f"{p}median depth is {med:.4g} m, implausible in metres (wrong depth scale?)")
+    # nothing measured is not "no problem": masks that are all empty, or no depth where the objects are
+    if acc.instances and 2 * acc.empty_masks >= acc.instances:
+        problems.append(f"{p}{acc.empty_masks} of {acc.instances} sampled instances have an empty mask (masks of "
+                        "another object or frame, or label values / class indices off by one?)")
+    elif acc.frames and acc.depth_max <= 0:
+        problems.append(f"{p}no valid depth in any of the {acc.frames} sampled frames (all zero or missing)")
+    elif acc.instances > acc.empty_masks and residual is None:
+        problems.append(f"{p}no valid depth under any of the {acc.instances - acc.empty_masks} sampled instances "
+                        "(depth and masks of other frames, or depth missing where the objects are?)")
     if hit is not None and not any("transposed" in s or "projected" in s for s in problems):
         for k, v in sorted(acc.per_object.items()):
             if v["hits"] and np.mean(v["hits"]) < MIN_MASK_HIT:
@@ -267,6 +280,8 @@ def check_dataset(
     (obj_id → instance count), ``models``, ``intrinsics``, ``depth_range_m``, ``mask_hit_fraction``,
     ``median_depth_residual_m``, ``per_object``, ``per_split`` and ``problems`` (a list of strings).
     """
+    if frames < 1:
+        raise Mpf6dError(f"--frames must be >= 1 (frames sampled per split), got {frames}")
     names = [split] if split is not None else list_splits(path, format)
     datasets = [open_dataset(path, split=s, format=format) for s in names]
     total = _Accumulator()

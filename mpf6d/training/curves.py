@@ -11,9 +11,9 @@ from pathlib import Path
 
 from mpf6d.training.run_log import read_metrics
 
-#: (key in a validation point, legend) of the curves drawn
-CURVES = (("miou", "val mIoU"), ("found", "found (mask IoU ≥ 0.5)"), ("acc_gt", "ADD(-S) < 0.1d, GT masks"),
-          ("acc_pred", "ADD(-S) < 0.1d, predicted masks"), ("acc_pred_icp", "ADD(-S) < 0.1d, predicted masks + ICP"))
+#: (key in a validation point, legend) of the curves drawn; ``{d}``: the run's ``train.accuracy_threshold``
+CURVES = (("miou", "val mIoU"), ("found", "found (mask IoU ≥ 0.5)"), ("acc_gt", "ADD(-S) < {d}d, GT masks"),
+          ("acc_pred", "ADD(-S) < {d}d, predicted masks"), ("acc_pred_icp", "ADD(-S) < {d}d, predicted masks + ICP"))
 
 
 def validation_points(run_dir: str | Path) -> list[dict]:
@@ -25,8 +25,9 @@ def validation_points(run_dir: str | Path) -> list[dict]:
     return [by_step[k] for k in sorted(by_step)]
 
 
-def plot_learning_curve(points: list[dict], path: str | Path, title: str = "") -> Path:
-    """PNG of the :data:`CURVES` against training minutes (``elapsed_s``; steps when it is missing)."""
+def plot_learning_curve(points: list[dict], path: str | Path, title: str = "", threshold: float = 0.1) -> Path:
+    """PNG of the :data:`CURVES` against training minutes (``elapsed_s``; steps when it is missing);
+    ``threshold``: the run's ``train.accuracy_threshold`` (× diameter), for the legend."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -37,7 +38,8 @@ def plot_learning_curve(points: list[dict], path: str | Path, title: str = "") -
     fig, ax = plt.subplots(figsize=(6.4, 3.6), dpi=110)
     for key, label in CURVES:
         if any(key in p for p in points):
-            ax.plot(x, [p.get(key, float("nan")) for p in points], marker="o", ms=3, label=label)
+            ax.plot(x, [p.get(key, float("nan")) for p in points], marker="o", ms=3,
+                    label=label.format(d=f"{threshold:g}"))
     ax.set_xlabel("training minutes (validations left out)" if timed else "optimiser steps")
     ax.set_ylim(0, 1)
     ax.grid(alpha=0.3)

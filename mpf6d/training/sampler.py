@@ -13,7 +13,7 @@ import math
 from collections.abc import Iterator, Sequence
 
 import torch
-from torch.utils.data import Dataset, Sampler
+from torch.utils.data import Sampler
 
 from mpf6d.data.loader import EpochIndexed  # noqa: F401 (the trainer's; it lives with the loader)
 
