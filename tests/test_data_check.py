@@ -66,6 +66,17 @@ def test_nothing_measured_is_a_problem_not_a_pass(tmp_path, capfd):
     assert "--frames must be >= 1" in capfd.readouterr().err
 
 
+def test_a_transposed_K_is_named(tmp_path, capfd):
+    write_bop(tmp_path)
+    cams = tmp_path / "test" / "000001" / "scene_camera.json"
+    doc = json.loads(cams.read_text())
+    for c in doc.values():
+        c["cam_K"] = np.array(c["cam_K"]).reshape(3, 3).T.reshape(-1).tolist()
+    cams.write_text(json.dumps(doc))
+    rc, r, _ = check_json(tmp_path, capfd)
+    assert rc == 1 and "K of frame 1/0 looks transposed (cx, cy in its last row: stored column-major?)" in r["problems"]
+
+
 def test_transposed_rotations_are_flagged(tmp_path, capfd):
     write_bop(tmp_path, transpose_R=True)
     rc, r, _ = check_json(tmp_path, capfd)

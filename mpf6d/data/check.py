@@ -236,13 +236,25 @@ def _summary(acc: _Accumulator, label: str) -> tuple[dict, list[str]]:
     return out, problems
 
 
+def _intrinsics_problem(K: np.ndarray, where: str) -> str | None:
+    """What is wrong with a K's layout (the mask figures then only say that nothing fits), or None."""
+    if np.allclose(K[2], [0.0, 0.0, 1.0]):
+        return None
+    how = ("looks transposed (cx, cy in its last row: stored column-major?)" if np.allclose(K[:, 2], [0.0, 0.0, 1.0])
+           else f"has the last row {K[2].tolist()}, not [0, 0, 1]")
+    return f"K of {where} {how}"
+
+
 def _count(ds: PoseDataset) -> dict:
     objects: Counter = Counter()
     Ks: Counter = Counter()
+    bad_K = None
     for i in range(len(ds)):
         a = ds.annotations(i)
         objects.update(inst.obj_id for inst in a.instances)
         Ks[tuple(np.round(a.K.reshape(-1), 4))] += 1
+        if bad_K is None:
+            bad_K = _intrinsics_problem(a.K, f"frame {a.scene_id}/{a.im_id}")
     K = np.array(Ks.most_common(1)[0][0]).reshape(3, 3) if Ks else None
     return {
         "frames": len(ds),
@@ -251,6 +263,7 @@ def _count(ds: PoseDataset) -> dict:
         "intrinsics": None if K is None else {
             "fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2], "distinct": len(Ks),
         },
+        "bad_K": bad_K,
     }
 
 
@@ -291,6 +304,8 @@ def check_dataset(
     for ds in datasets:
         counts, acc = check_split(ds, frames, points, seed)
         figures, split_problems = _summary(acc, ds.split if len(datasets) > 1 else "")
+        if counts["bad_K"]:  # the first frame whose K's layout is wrong
+            split_problems.insert(0, (f"{ds.split}: " if len(datasets) > 1 else "") + counts["bad_K"])
         per_split[ds.split] = {**counts, **figures}
         problems += split_problems
         objects.update({k: v for k, v in counts["objects"].items()})
