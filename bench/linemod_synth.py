@@ -159,6 +159,9 @@ class RunRecord:
     metrics_network: dict | None = None  # the network's own poses, no depth refinement (NETWORK_ONLY)
     inference: dict | None = None  # objects per frame (str) -> `mpf6d bench --json` figures
     source: str | None = None  # the results.json it was imported from (--results-from); None: this sitting's
+    #: an imported run's per-instance outcomes (:func:`decode_outcomes`): "with_icp" / "network_only" ->
+    #: {instance: correct}, so that it pairs with `small` like a run of this sitting
+    outcomes: dict | None = None
     validation: list[dict] = field(default_factory=list)  # the run's validations (training.curves.validation_points)
     notes: list[str] = field(default_factory=list)
 
@@ -553,7 +556,9 @@ def load_earlier(paths: list[Path], a: argparse.Namespace, sizes: dict) -> tuple
         for run in doc["runs"]:
             if run.get("status") == "evaluated" and run.get("metrics"):
                 # a run imported into that file keeps the file it was first written to as its source
-                runs[(run["config"], int(run["seed"]))] = run | {"source": run.get("source") or str(path)}
+                runs[(run["config"], int(run["seed"]))] = run | {
+                    "source": run.get("source") or str(path),
+                    "decoded_outcomes": decode_outcomes(run.get("outcomes"), doc.get("outcome_instances") or {})}
         for config, c in (doc.get("costs") or {}).items():
             costs[config] = c | {"source": c.get("source") or str(path)}
     return runs, costs
@@ -567,6 +572,7 @@ def import_run(r: RunRecord, run: dict) -> None:
     r.checkpoint = Path(run["checkpoint"]) if run.get("checkpoint") else None
     r.metrics, r.metrics_network, r.inference = run["metrics"], run.get("metrics_network"), run.get("inference")
     r.validation, r.notes = list(run.get("validation") or []), list(run.get("notes") or [])
+    r.outcomes = run.get("decoded_outcomes")
     print(f"\n== {r.config} seed {r.seed}: evaluated in an earlier sitting ({r.source}), imported")
 
 
@@ -727,16 +733,55 @@ def paired_test(base: dict, other: dict) -> dict:
     return {"instances": len(base), "mended": mended, "lost": lost, "p": float(p)}
 
 
+def run_outcomes(r: RunRecord) -> tuple[dict | None, dict | None]:
+    """A run's per-instance outcomes (with the depth refinement, the network alone): from its ``errors.csv``
+    in OUT, or for an imported run those its results.json carried (None where neither has them)."""
+    if r.metrics is None:
+        return None, None
+    if r.source is not None:
+        got = r.outcomes or {}
+        return got.get("with_icp"), got.get("network_only")
+    return (correct_by_instance(r.eval_dir),
+            correct_by_instance(r.eval_dir / NETWORK_ONLY) if r.metrics_network is not None else None)
+
+
+def encode_outcomes(r: RunRecord, keys: dict[str, list]) -> dict | None:
+    """results.json's form of :func:`run_outcomes`: per scoring ``{"instances": digest, "correct": "0110…"}``
+    over the instances sorted; ``keys`` (digest -> the sorted instances as "scene/im/obj/rank") collects the
+    instance lists, written once for all runs."""
+    out = {}
+    for name, got in zip(("with_icp", "network_only"), run_outcomes(r)):
+        if got is None:
+            continue
+        order = sorted(got)
+        listed = ["/".join(str(v) for v in k) for k in order]
+        digest = hashlib.sha256("\n".join(listed).encode()).hexdigest()[:16]
+        keys.setdefault(digest, listed)
+        out[name] = {"instances": digest, "correct": "".join("1" if got[k] else "0" for k in order)}
+    return out or None
+
+
+def decode_outcomes(encoded: dict | None, keys: dict[str, list]) -> dict | None:
+    """:func:`encode_outcomes` back to ``{"with_icp" / "network_only": {instance: correct}}`` (None without)."""
+    if not encoded:
+        return None
+    out = {}
+    for name, e in encoded.items():
+        listed = keys.get(e["instances"])
+        if listed is None or len(listed) != len(e["correct"]):
+            continue
+        inst = [tuple(s.split("/")) for s in listed]
+        out[name] = {(a, b, c, int(rank)): bit == "1" for (a, b, c, rank), bit in zip(inst, e["correct"])}
+    return out or None
+
+
 def paired_vs_small(records: list[RunRecord], configs: list[str]) -> dict[str, list[dict]]:
-    """Per config other than `small`: for each seed that both it and `small` have evaluated in OUT, the
+    """Per config other than `small`: for each seed that both it and `small` have evaluated, the
     :func:`paired_test` against `small`'s run of that seed, with the depth refinement (``with_icp``) and the
-    network's own poses (``network_only``, where both have them). Imported runs (no ``errors.csv``) are not
-    paired. ``{}`` without `small`."""
-    def outcomes(r: RunRecord) -> tuple[dict | None, dict | None]:
-        if r.source is not None or r.metrics is None:
-            return None, None
-        return (correct_by_instance(r.eval_dir),
-                correct_by_instance(r.eval_dir / NETWORK_ONLY) if r.metrics_network is not None else None)
+    network's own poses (``network_only``, where both have them): from the runs' ``errors.csv`` in OUT, or an
+    imported run's outcomes carried in its results.json (:func:`run_outcomes`; an import without them is
+    not paired). ``{}`` without `small`."""
+    outcomes = run_outcomes
 
     small = {r.seed: outcomes(r) for r in records if r.config == "small"}
     paired: dict[str, list[dict]] = {}
@@ -1228,6 +1273,7 @@ def write_results(a: argparse.Namespace, out: Path, records: list[RunRecord], si
                                                         f" (interim: {pending} of {len(records)} runs to come)")
     name = (lambda n: n) if final else INTERIM_FILES.get
     (out / name("table.md")).write_text(title + "\n\n" + table)
+    outcome_keys: dict[str, list] = {}
     _write_json(out / name("results.json"), {
         "complete": final, "command": command, "machine": _machine(a.device),
         "budget": {"steps": a.steps, "seeds": list(range(a.seeds)),
@@ -1248,8 +1294,10 @@ def write_results(a: argparse.Namespace, out: Path, records: list[RunRecord], si
                   "train_s": r.train_s, "eval_wall_s": r.eval_wall_s,
                   "eval_network_wall_s": r.eval_network_wall_s, "notes": r.notes, "inference": r.inference,
                   "source": r.source, "validation": r.validation,
-                  "metrics": _kept_metrics(r.metrics), "metrics_network": _kept_metrics(r.metrics_network)}
+                  "metrics": _kept_metrics(r.metrics), "metrics_network": _kept_metrics(r.metrics_network),
+                  "outcomes": encode_outcomes(r, outcome_keys)}
                  for r in records],
+        "outcome_instances": outcome_keys,  # filled by the runs' encode_outcomes above
         "costs": costs,
         "paired_vs_small": paired_vs_small(records, a.configs),
     })

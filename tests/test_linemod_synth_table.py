@@ -3,6 +3,7 @@ says which configs ``small`` is behind, and the inference rows show each config'
 from __future__ import annotations
 
 import argparse
+import json
 import importlib.util
 import sys
 from pathlib import Path
@@ -293,6 +294,18 @@ def test_earlier_sittings_join_the_table_only_with_the_same_budget_and_data(benc
     (tmp_path / "other.json").write_text("{}")
     with pytest.raises(bench.StepFailed, match="not a results.json"):
         bench.load_earlier([tmp_path / "other.json"], a, sizes)
+    # the per-instance outcomes a results.json carries come back with the imported run
+    assert r.outcomes is None  # that file has none
+    scored = _record(bench, "small", 0, 0.40, 0.80, 100.0)
+    scored.eval_dir = tmp_path / "scored"
+    _errors_csv(scored.eval_dir, [1, 0, 1, 1, 0, 0])
+    keys: dict = {}
+    doc["runs"][0]["outcomes"] = bench.encode_outcomes(scored, keys)
+    doc["outcome_instances"] = keys
+    (tmp_path / "with_outcomes.json").write_text(bench.json.dumps(doc))
+    back = bench.RunRecord("small", 0, tmp_path / "r", tmp_path / "e")
+    bench.import_run(back, bench.load_earlier([tmp_path / "with_outcomes.json"], a, sizes)[0][("small", 0)])
+    assert back.outcomes == {"with_icp": bench.correct_by_instance(scored.eval_dir)}
 
 
 def test_wait_for_idle_returns_at_once_on_idle_cores_and_gives_up_on_a_busy_machine(bench, monkeypatch):
@@ -570,6 +583,13 @@ def test_the_table_pairs_each_config_with_small_of_the_same_seed(bench, tmp_path
     assert ("`small` average 60.0 %: ahead of `densefusion` (50.0); **tied with `ablation2_two_level_fusion` (60.0; "
             "paired p 1)**; **behind `ablation1_no_pyramid_resnet` (65.0; paired p 0.039)**. (One seed each: "
             "decided by the paired test below, at p < 0.05; 1 other by the averages.)") in text
-    # an imported run (no errors.csv of this sitting) is not paired
+    # an imported run pairs through the outcomes its results.json carried (encoded, decoded), the same test;
+    # one imported without them (a file written before they were kept) is not paired
+    keys: dict = {}
+    encoded = bench.encode_outcomes(records[1], keys)
+    assert set(encoded) == {"with_icp", "network_only"} and len(encoded["with_icp"]["correct"]) == 42
     records[1].source = "docs/results/x.json"
+    records[1].outcomes = bench.decode_outcomes(json.loads(json.dumps(encoded)), json.loads(json.dumps(keys)))
+    assert bench.paired_vs_small(records, configs)["ablation1_no_pyramid_resnet"] == [e1]
+    records[1].outcomes = None
     assert "ablation1_no_pyramid_resnet" not in bench.paired_vs_small(records, configs)
