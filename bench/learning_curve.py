@@ -66,7 +66,7 @@ def run_curve(config: str, data: Path, out: Path, name: str, minutes: float | No
              f"{os.cpu_count()} cores, torch {torch.__version__}, {torch.get_num_threads()} threads",
              "perf": res.perf, "points": points}
     (run / "curve.json").write_text(json.dumps(curve, indent=1))
-    plot_learning_curve(points, run / "curve.png", f"{config} — {name}")
+    plot_learning_curve(points, run / "curve.png", f"{config} — {name}", threshold=cfg.train.accuracy_threshold)
     return curve
 
 

@@ -770,8 +770,11 @@ def decode_outcomes(encoded: dict | None, keys: dict[str, list]) -> dict | None:
         listed = keys.get(e["instances"])
         if listed is None or len(listed) != len(e["correct"]):
             continue
-        inst = [tuple(s.split("/")) for s in listed]
-        out[name] = {(a, b, c, int(rank)): bit == "1" for (a, b, c, rank), bit in zip(inst, e["correct"])}
+        try:
+            inst = [tuple(s.split("/")) for s in listed]
+            out[name] = {(a, b, c, int(rank)): bit == "1" for (a, b, c, rank), bit in zip(inst, e["correct"])}
+        except ValueError:  # not this encoding's "scene/im/obj/rank": left unpaired, not a stop
+            continue
     return out or None
 
 

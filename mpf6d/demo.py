@@ -78,12 +78,14 @@ def _overall(metrics_path: Path) -> dict:
 
 def _learning_curve(run_dir: Path, out: Path, config: str) -> str:
     """The training run's learning curve as ``out/learning_curve.png`` and a markdown section."""
-    from mpf6d.training.curves import plot_learning_curve, validation_points
+    from mpf6d.training.curves import plot_learning_curve, run_accuracy_threshold, validation_points
 
     pts = validation_points(run_dir)
     if not pts:
         return ""
-    plot_learning_curve(pts, out / "learning_curve.png", f"'{config}' trained by the demo (held-out validation frames)")
+    d = f"{run_accuracy_threshold(run_dir):g}d"
+    plot_learning_curve(pts, out / "learning_curve.png", f"'{config}' trained by the demo (held-out validation frames)",
+                        threshold=run_accuracy_threshold(run_dir))
     icp = any("acc_pred_icp" in p for p in pts)
     rows = "\n".join(
         f"| {int(p['step'])} | {p.get('elapsed_s', float('nan')) / 60:.1f} | {p.get('miou', 0):.3f} | "
@@ -92,8 +94,8 @@ def _learning_curve(run_dir: Path, out: Path, config: str) -> str:
         for p in pts)
     return ("\n## Learning curve (validation frames held out of the training split)\n\n"
             "![learning curve](learning_curve.png)\n\n"
-            "| step | training min | mIoU | found (mask IoU ≥ 0.5) | ADD(-S) < 0.1d, GT masks | "
-            "ADD(-S) < 0.1d, predicted masks |" + (" predicted masks + ICP |" if icp else "")
+            f"| step | training min | mIoU | found (mask IoU ≥ 0.5) | ADD(-S) < {d}, GT masks | "
+            f"ADD(-S) < {d}, predicted masks |" + (" predicted masks + ICP |" if icp else "")
             + "\n|---|---|---|---|---|---|" + ("---|" if icp else "") + "\n" + rows + "\n")
 
 

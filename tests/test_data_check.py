@@ -57,6 +57,15 @@ def test_nothing_measured_is_a_problem_not_a_pass(tmp_path, capfd):
     assert rc == 1 and r["empty_masks"] == 6 and r["mask_hit_fraction"] is None
     assert r["problems"] == ["6 of 6 sampled instances have an empty mask (masks of another object or frame, or "
                              "label values / class indices off by one?)"]
+    # fully hidden instances (BOP lists them: visib_fract 0, an empty visible mask) are no problem
+    gt_info = tmp_path / "masks" / "test" / "000001" / "scene_gt_info.json"
+    info = json.loads(gt_info.read_text())
+    for frame in info.values():
+        for inst in frame:
+            inst["visib_fract"] = 0.0
+    gt_info.write_text(json.dumps(info))
+    rc, r, _ = check_json(tmp_path / "masks", capfd)
+    assert rc == 0 and r["problems"] == [] and r["empty_masks"] == 0
     write_bop(tmp_path / "depth")
     for f in (tmp_path / "depth" / "test" / "000001" / "depth").glob("*.png"):
         cv2.imwrite(str(f), np.zeros((120, 160), np.uint16))

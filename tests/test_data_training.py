@@ -284,5 +284,14 @@ def test_trainer_preloads_the_modules_its_workers_unpickle():
     t = Trainer.__new__(Trainer)  # only the attributes _worker_modules reads
     t.collate, t.train_set, t.val_set = collate_frames, TrainingDataset.__new__(TrainingDataset), None
     mods = t._worker_modules()
-    assert {"mpf6d.training.sampler", "mpf6d.data.training_dataset", "mpf6d.data.batch",
+    assert {"mpf6d.data.loader", "mpf6d.data.training_dataset", "mpf6d.data.batch",
             "mpf6d.training.trainer", "mpf6d.data.augment"} <= set(mods)
+
+
+def test_a_negative_dataset_seed_is_refused_up_front(bop):
+    """(numpy's per-frame augmentation streams would raise inside a DataLoader worker)"""
+    from mpf6d.errors import ConfigError
+
+    ds, _ = bop
+    with pytest.raises(ConfigError, match="seed must be ≥ 0, got -1"):
+        TrainingDataset(ds, [1, 2], augment=True, seed=-1)

@@ -26,6 +26,9 @@ def test_learning_curve_table_and_summary_carry_the_icp_figure_and_the_last_vali
     _metrics(plain, [(100, n, v) for n, v in base])
     md = _learning_curve(plain, tmp_path, "small")
     assert "ICP" not in md and "| 100 | 1.0 | 0.300 | 40.0% | 20.0% | 5.0% |" in md
+    assert "ADD(-S) < 0.1d, GT masks" in md  # no config.yaml: LineMOD's 0.1 d
+    (plain / "config.yaml").write_text("train:\n  accuracy_threshold: 0.05\n")  # the run's own threshold
+    assert "ADD(-S) < 0.05d, GT masks" in _learning_curve(plain, tmp_path, "small")
     assert _last_validation(plain) == "; its last validation: mIoU 0.300"
     _metrics(tmp_path / "none", [(10, "train/loss", 1.0)])
     assert _last_validation(tmp_path / "none") == "" and _learning_curve(tmp_path / "none", tmp_path, "x") == ""

@@ -157,6 +157,8 @@ def _check_frames(ds: PoseDataset, indices: np.ndarray, points: int, seed: int) 
 
 def _check_instance(acc: _Accumulator, inst: Instance, frame: Frame, model: ObjectModel,
                     hit_points: np.ndarray, dense_points: np.ndarray) -> None:
+    if inst.mask is not None and inst.visib_fract is not None and inst.visib_fract <= 0.0:
+        return  # fully hidden (BOP lists them, with empty visible masks): nothing to measure, nothing wrong
     obj = acc.per_object.setdefault(inst.obj_id, {"hits": [], "residuals": []})
     acc.instances += 1
     if inst.mask is not None:

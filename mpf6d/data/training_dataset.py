@@ -16,10 +16,9 @@ Augmentation (``augment=True``):
   ``occluder_prob`` a random textured polygon is pasted over part of one instance, at a depth 5–20 cm in
   front of it; the visible masks and labels lose the covered pixels.
 
-The random stream of each DataLoader worker is seeded from the worker's torch seed (itself derived from
-the loader's generator, see :func:`mpf6d.data.make_loader`), so a run is reproducible for a given seed
-and number of workers, and workers never share a stream. After :meth:`TrainingDataset.set_epoch`, frame
-``index`` is augmented from ``(seed, epoch, index)`` alone, whatever the worker layout (exact resumes).
+Frame ``index`` of epoch ``e`` (:meth:`TrainingDataset.set_epoch`; :func:`mpf6d.data.make_loader` and the
+trainer pass the epoch to the workers with each index) is augmented from ``(seed, e, index)`` alone,
+whatever the worker layout (exact resumes); ``seed`` must be ≥ 0.
 """
 from __future__ import annotations
 
@@ -37,7 +36,7 @@ from mpf6d.data.augment import ColorJitter, SensorNoise, procedural_texture, ran
 from mpf6d.data.dataset import PoseDataset, mask_bbox
 from mpf6d.data.io import read_rgb
 from mpf6d.data.types import Frame
-from mpf6d.errors import DataError
+from mpf6d.errors import ConfigError, DataError
 
 OCCLUDER_DEPTH_OFFSET_M = (0.05, 0.20)  # how far in front of the occluded object a pasted occluder sits
 
@@ -93,6 +92,8 @@ class TrainingDataset(Dataset):
             raise DataError(f"obj_ids has duplicates: {self.obj_ids}")
         self.class_of = {o: k + 1 for k, o in enumerate(self.obj_ids)}
         self.augment = augment
+        if int(seed) < 0:  # numpy's per-frame streams take non-negative seeds (it would raise in a worker)
+            raise ConfigError(f"TrainingDataset seed must be ≥ 0, got {seed}")
         self.seed = seed
         self.jitter = jitter
         self.sensor_noise = sensor_noise if sensor_noise is not None and sensor_noise.enabled else None

@@ -100,7 +100,8 @@ class OnnxBackend:
         self.inputs = {k: [i.name for i in s.get_inputs()] for k, s in self.sessions.items()}
         self.outputs = {k: {o.name for o in s.get_outputs()} for k, s in self.sessions.items()}
         # where the graphs run (the provider); their outputs come back to the CPU, where the glue runs
-        self.device = torch.device("cuda" if providers[0] == "CUDAExecutionProvider" else "cpu")
+        used = next(iter(self.sessions.values())).get_providers()[0] if self.sessions else providers[0]
+        self.device = torch.device("cuda" if used == "CUDAExecutionProvider" else "cpu")  # falls back silently
 
     def _run(self, stage: str, named: dict[str, Tensor], outputs: list[str] | None = None) -> list[Tensor]:
         # Feed by name: an exporter may drop an input the graph does not use (DenseFusion's mask crop).

@@ -16,6 +16,17 @@ CURVES = (("miou", "val mIoU"), ("found", "found (mask IoU ≥ 0.5)"), ("acc_gt"
           ("acc_pred", "ADD(-S) < {d}d, predicted masks"), ("acc_pred_icp", "ADD(-S) < {d}d, predicted masks + ICP"))
 
 
+def run_accuracy_threshold(run_dir: str | Path) -> float:
+    """The run's ``train.accuracy_threshold`` (× diameter) from its ``config.yaml``; 0.1 without one."""
+    import yaml
+
+    path = Path(run_dir) / "config.yaml"
+    if not path.is_file():
+        return 0.1
+    doc = yaml.safe_load(path.read_text()) or {}
+    return float((doc.get("train") or {}).get("accuracy_threshold", 0.1))
+
+
 def validation_points(run_dir: str | Path) -> list[dict]:
     """One dict per validation of the run, in step order: ``step`` and every ``val/<key>`` as ``<key>``."""
     by_step: dict[int, dict] = {}
