@@ -83,9 +83,10 @@ def _learning_curve(run_dir: Path, out: Path, config: str) -> str:
     pts = validation_points(run_dir)
     if not pts:
         return ""
-    d = f"{run_accuracy_threshold(run_dir):g}d"
+    threshold = run_accuracy_threshold(run_dir)  # the run's, read once for the plot and the table
+    d = f"{threshold:g}d"
     plot_learning_curve(pts, out / "learning_curve.png", f"'{config}' trained by the demo (held-out validation frames)",
-                        threshold=run_accuracy_threshold(run_dir))
+                        threshold=threshold)
     icp = any("acc_pred_icp" in p for p in pts)
     rows = "\n".join(
         f"| {int(p['step'])} | {p.get('elapsed_s', float('nan')) / 60:.1f} | {p.get('miou', 0):.3f} | "
