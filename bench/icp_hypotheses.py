@@ -41,10 +41,11 @@ from mpf6d.geometry.icp import class_normal_table, class_point_table, icp_refine
 from mpf6d.geometry.multi_start_icp import START_SETS, depth_agreement, start_rotations
 from mpf6d.models.mpf6d import icp_observed_points
 from mpf6d.models.mask_postprocess import mask_boxes
-from mpf6d.training.distributed import DistContext
 from mpf6d.training.losses import add_distance
 from mpf6d.training.sampler import ShardedBatchSampler
-from mpf6d.training.trainer import VAL_MODEL_POINTS, Trainer, plan_run
+from mpf6d.training.loaders import run_loader, worker_modules
+from mpf6d.training.plan import plan_run
+from mpf6d.training.validation import VAL_MODEL_POINTS, Validator, network_from_state
 
 TAUS_M = (0.005, 0.01, 0.02)
 VISIBLE_TAUS_M = (0.01, 0.02)
@@ -95,20 +96,21 @@ def main(argv: list[str] | None = None) -> int:
         run = os.path.join(tmp, "run")
         plan = (plan_run(cfg, args.data, run, val_data=args.val_data, val_split=args.val_split) if args.val_data
                 else plan_run(cfg, args.data, run, val_split="heldout"))
-        trainer = Trainer(plan, DistContext())
-        trainer.load_weights(ckpt.model_state)
-        model = trainer.module.eval()
-        table = class_point_table([i.points for i in trainer.object_infos])[0].to(trainer.device)
-        normals = (class_normal_table([i.points for i in trainer.object_infos]).to(trainer.device)
+        # the validation's frames, object table and checkpoint records, without a trainer
+        val = Validator.for_plan(plan)
+        device = val.device
+        model = network_from_state(plan.config, len(plan.config.objects), ckpt.model_state, device)
+        table = class_point_table([i.points for i in val.objects])[0].to(device)
+        normals = (class_normal_table([i.points for i in val.objects]).to(device)
                    if m.icp_metric == "plane" else None)  # the checkpoint's ICP step, as inference takes it
         refine = m.refine_iters_eval if refiner_trained(ckpt) else 0  # as inference runs it
-        loader = trainer._loader(trainer.val_set, ShardedBatchSampler(trainer.plan.val_indices, 8, shuffle=False,
-                                                                        pad=False))
-        gen = torch.Generator(device=trainer.device).manual_seed(0)
-        icp_gen = torch.Generator(device=trainer.device).manual_seed(1)
+        loader = run_loader(val.val_set, ShardedBatchSampler(plan.val_indices, 8, shuffle=False, pad=False),
+                            plan.config.train, device, worker_modules(val.val_set))
+        gen = torch.Generator(device=device).manual_seed(0)
+        icp_gen = torch.Generator(device=device).manual_seed(1)
         with torch.inference_mode():
             for batch in loader:
-                batch = batch.to(trainer.device)
+                batch = batch.to(device)
                 cls, fr = batch.inst_class, batch.inst_frame
                 if len(cls) == 0:
                     continue
@@ -117,8 +119,8 @@ def main(argv: list[str] | None = None) -> int:
                 gt_masks = batch.inst_mask.bool()
                 gt_boxes, gt_found = mask_boxes(gt_masks)
                 pred = model.predict_masks(seg_logits, fr, cls, model.labels(seg_logits))
-                x = trainer.table.sample_points(cls, VAL_MODEL_POINTS, None)
-                sym, diam = trainer.table.symmetric[cls], trainer.table.diameter[cls]
+                x = val.table.sample_points(cls, VAL_MODEL_POINTS, None)
+                sym, diam = val.table.symmetric[cls], val.table.diameter[cls]
                 for masks_name, (masks, stride, boxes, found) in {
                         "GT masks": (gt_masks, 1, gt_boxes, gt_found),
                         "predicted masks": (pred.masks, pred.stride, pred.boxes, pred.found)}.items():
@@ -133,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
                     for set_name, G in sets.items():
                         K = G.shape[0]
                         rep = lambda a: a.repeat_interleave(K, 0)  # noqa: E731  (I, ...) → (I·K, ...)
-                        R0 = (R_net.float()[:, None] @ G.to(trainer.device)[None]).reshape(-1, 3, 3)
+                        R0 = (R_net.float()[:, None] @ G.to(device)[None]).reshape(-1, 3, 3)
                         P, X = rep(observed.float()), rep(table[cls])
                         R, t = icp_refine(P, X, R0, rep(t_net.float()), iters, tuple(m.icp_max_distance),
                                           m.icp_trim, rep(out.valid), None if normals is None else rep(normals[cls]))

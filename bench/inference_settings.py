@@ -2,7 +2,7 @@
 
 The settings that do not change what the weights learnt (``mpf6d export --weights-only --set`` accepts
 them: translation vote, background logit bias, mask post-processing, refiner iterations) are chosen on
-held-out frames of the training data, never on a test split. This runs :meth:`Trainer.validate` of the
+held-out frames of the training data, never on a test split. This runs the training validation (:class:`~mpf6d.training.validation.Validator`) of the
 checkpoint once per variant on the same frames and prints one row per variant: mIoU, the found rate
 (predicted mask IoU ≥ 0.5), the share not found (no predicted mask at all, as ``mpf6d eval`` counts it; ``val/gap_lost``),
 ADD(-S) < 0.1 d from GT and from predicted masks, and the predicted-mask error split into translation
@@ -10,7 +10,7 @@ alone and rotation alone (metres); with ``model.icp_iters`` > 0, the same after 
 (a dash where a variant has none). The last four columns say where the predicted masks' failures go
 (with ICP where it runs; the not-found share is the fifth kind): instances that the GT mask poses right
 and a predicted mask of IoU < 0.5, 0.5–0.8 or ≥ 0.8 with the visible one does not, and those that fail
-from GT masks too (``val/gap_*``, :func:`mpf6d.training.trainer.mask_gap_counts`); with the
+from GT masks too (``val/gap_*``, :func:`mpf6d.training.validation.mask_gap_counts`); with the
 predicted-mask pass rate they sum to 100 %.
 
     .venv/bin/python bench/inference_settings.py --checkpoint runs/ship_demo/best.pt --data runs/ship_data \\
@@ -51,8 +51,8 @@ from mpf6d.checkpoint import INFERENCE_KEYS, load_checkpoint, refiner_trained
 from mpf6d.config import config_from_dict
 from mpf6d.configtools import merge, parse_overrides
 from mpf6d.errors import ConfigError
-from mpf6d.training.distributed import DistContext
-from mpf6d.training.trainer import Trainer, plan_run
+from mpf6d.training.plan import plan_run
+from mpf6d.training.validation import Validator, network_from_state
 
 COLUMNS = (("val/miou", "mIoU", 1.0, ".3f"), ("val/found", "found %", 100.0, ".1f"),
            ("val/gap_lost", "not found %", 100.0, ".1f"),
@@ -132,10 +132,10 @@ def main(argv: list[str] | None = None) -> int:
                 plan = dataclasses.replace(plan, val_ds=plan.train_ds, val_indices=chosen,
                                            val_source=f"{len(chosen)} training frames, evenly spaced",
                                            sources={**plan.sources, "val_indices": chosen})
-            trainer = Trainer(plan, DistContext())
-            trainer.load_weights(ckpt.model_state)
+            validator = Validator.for_plan(plan)
+            model = network_from_state(plan.config, len(plan.config.objects), ckpt.model_state)
             # the refiner as inference runs it: model.refine_iters_eval iterations once it was trained
-            m = trainer.validate(cfg.model.refine_iters_eval if refiner_trained(ckpt) else 0)
+            m = validator(model, cfg.model.refine_iters_eval if refiner_trained(ckpt) else 0, use_gt_masks=False)
         cells = " | ".join(f"{m[k] * scale:{fmt}}" if k in m else "–" for k, _, scale, fmt in COLUMNS)
         print(f"| {name} | {cells} |", flush=True)
     return 0

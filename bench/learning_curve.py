@@ -2,7 +2,7 @@
 
 One run of ``mpf6d train`` (in this process) of a config on a dataset, for a wall-clock budget
 (``train.max_minutes``) or a step budget, validating on frames held out of the training split every
-``--val-every`` steps. Each validation records (all from :meth:`Trainer.validate`):
+``--val-every`` steps. Each validation records (all from the training validation, :class:`~mpf6d.training.validation.Validator`):
 
 * segmentation mIoU (object classes) and the found rate (predicted mask IoU ≥ 0.5 with the visible GT
   mask, before post-processing);

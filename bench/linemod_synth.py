@@ -31,15 +31,15 @@ Steps, every one an ``mpf6d`` subcommand run as a subprocess (printed as it goes
    evaluation of the benchmark runs beside it, and it waits (up to 4 min) for the load average to fall first.
    ``--retime`` measures what each config costs after all trainings, back to back on idle cores, into
    OUT/costs/<config>.json: ``TRAIN_TIMING_STEPS`` training steps on the same frames (no checkpoint needed,
-   so configs trained in an earlier sitting are covered too), and ``mpf6d bench`` of the evaluated
-   checkpoint where this sitting has it (elsewhere that config's last inference figures, from OUT/costs or
+   so configs trained by an earlier invocation are covered too), and ``mpf6d bench`` of the evaluated
+   checkpoint where OUT has it (elsewhere that config's last inference figures, from OUT/costs or
    ``--results-from``, are kept with their date). A run's wall time counts whatever shared the cores with it; these
    figures do not.
-5. ``--results-from FILE...``: evaluated runs of earlier sittings (their ``results.json``, e.g. the ones
-   committed in docs/results/) join the table when their budget and data are this sitting's (seeds, synth
+5. ``--results-from FILE...``: evaluated runs of earlier invocations (their ``results.json``, e.g. the ones
+   committed in docs/results/) join the table when their budget and data are this invocation's (seeds, synth
    scene, frames and instances of every split, steps, overrides; refused otherwise). A run evaluated in
    OUT wins over an imported one; an imported one is not trained again. For a table whose runs do not fit
-   one sitting and whose run folders do not outlive it.
+   one invocation (one call of this script) and whose run folders do not outlive it.
    ``--seeds-of CONFIG=N`` gives some configs more (or fewer) training seeds than ``--seeds``.
 6. The table (ADD(-S) < 0.1 d, %, rows: objects + average, columns: configs; cells mean (std) over seeds
    and a best-of-N column for `small`; then mean ADD(-S), wall times and inference time per frame; then
@@ -50,13 +50,12 @@ Steps, every one an ``mpf6d`` subcommand run as a subprocess (printed as it goes
    data sizes and command:
    printed, written to OUT/table.md, all numbers in OUT/results.json. After each run (evaluated and timed,
    or failed) the same goes to OUT/table.interim.md and OUT/results.interim.json (``"complete": false``,
-   the runs still to come ``pending``; removed by the final write), so that a sitting ended midway leaves
-   the table of what it finished, and an earlier sitting's complete files stand.
+   the runs still to come ``pending``; removed by the final write), so that an invocation ended midway leaves
+   the table of what it finished, and an earlier invocation's complete files stand.
 """
 from __future__ import annotations
 
 import argparse
-import csv
 import hashlib
 import json
 import math
@@ -74,6 +73,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from mpf6d.errors import Mpf6dError
+from mpf6d.evaluation.paired import (PAIRED_ALPHA, Outcomes, correct_by_instance, decode_outcomes,
+                                      encode_outcomes, paired_test, paired_verdict)
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MODELS = REPO / ".." / "shared" / "data" / "linemod_models"
@@ -150,7 +151,7 @@ class RunRecord:
     eval_dir: Path
     status: str = "pending"  # trained / evaluated / failed: ...
     train_wall_s: float | None = None
-    train_s: float | None = None  # training seconds without validations, all sittings (the trainer's elapsed_s)
+    train_s: float | None = None  # training seconds without validations, all parts (the trainer's elapsed_s)
     eval_wall_s: float | None = None
     eval_network_wall_s: float | None = None  # the second, network-only evaluation
     checkpoint: Path | None = None
@@ -158,9 +159,9 @@ class RunRecord:
     metrics: dict | None = None  # the checkpoint's own inference settings (depth refinement included)
     metrics_network: dict | None = None  # the network's own poses, no depth refinement (NETWORK_ONLY)
     inference: dict | None = None  # objects per frame (str) -> `mpf6d bench --json` figures
-    source: str | None = None  # the results.json it was imported from (--results-from); None: this sitting's
-    #: an imported run's per-instance outcomes (:func:`decode_outcomes`): "with_icp" / "network_only" ->
-    #: {instance: correct}, so that it pairs with `small` like a run of this sitting
+    source: str | None = None  # the results.json it was imported from (--results-from); None: trained in OUT
+    #: an imported run's per-instance outcomes (:func:`decode_run_outcomes`): "with_icp" / "network_only" ->
+    #: {instance: correct}, so that it pairs with `small` like a run in OUT
     outcomes: dict | None = None
     validation: list[dict] = field(default_factory=list)  # the run's validations (training.curves.validation_points)
     notes: list[str] = field(default_factory=list)
@@ -262,7 +263,7 @@ def budget_overrides(config: str, extra: list[str], steps: int, train_frames: in
 
 def _progress(path: Path) -> tuple[int, float | None]:
     """(optimiser step, training seconds) of a run's ``last.pt``. The seconds are the trainer's own
-    ``elapsed_s``: validations excluded, summed over every sitting, so exact where the subprocess wall time
+    ``elapsed_s``: validations excluded, summed over every part of the run (each resume), so exact where the subprocess wall time
     misses an interrupted part."""
     from mpf6d.checkpoint import load_checkpoint
 
@@ -455,7 +456,7 @@ def measure_costs(config: str, a: argparse.Namespace, train_data: Path, out: Pat
     """``--retime``: what one config costs on idle cores, into OUT/costs/<config>.json; returns it.
 
     * ``inference``: objects per frame (str) -> ``mpf6d bench --checkpoint CKPT --json`` figures of the run's
-      evaluated checkpoint. Without one (a run of an earlier sitting), ``earlier``'s figures (that config's
+      evaluated checkpoint. Without one (a run of an earlier invocation), ``earlier``'s figures (that config's
       costs as last stored: OUT/costs or ``--results-from``) are kept, with their ``inference_measured``
       date, rather than dropped; None if it has none. Not ``--config``: random
       weights do not do a trained network's work (the trainer's checkpoint turns an untrained refiner off,
@@ -475,7 +476,7 @@ def measure_costs(config: str, a: argparse.Namespace, train_data: Path, out: Pat
         measured_inference = earlier.get("inference_measured") or earlier.get("measured")
         kept = {"inference_source": (earlier.get("inference_source") or earlier.get("source")
                                      or "OUT/costs (an earlier --retime)")}
-        print(f"   no checkpoint of '{config}' in this sitting: its inference figures of {measured_inference} kept",
+        print(f"   no checkpoint of '{config}' in OUT: its inference figures of {measured_inference} kept",
               flush=True)
     else:
         inference, shown, measured_inference = None, [], None
@@ -515,8 +516,8 @@ def measure_costs(config: str, a: argparse.Namespace, train_data: Path, out: Pat
     return costs
 
 
-# ------------------------------------------------------------------------------------------ earlier sittings
-#: results.json keys that must equal this sitting's for its runs to share a table with them
+# --------------------------------------------------------------------------------------- earlier invocations
+#: results.json keys that must equal this invocation's for its runs to share a table with them
 _SAME_KEYS = (("budget", "steps"), ("budget", "eval_checkpoint"), ("budget", "extra_overrides"), ("data", "synth"),
               ("data", "train_seed"), ("data", "test_seed"))
 
@@ -526,19 +527,21 @@ def seeds_of(a: argparse.Namespace, config: str) -> int:
     return (getattr(a, "seeds_of", None) or {}).get(config, a.seeds)
 
 
-def _this_sitting(a: argparse.Namespace, sizes: dict) -> dict:
+def budget_and_data(a: argparse.Namespace, sizes: dict) -> dict:
+    """This invocation's budget and data as results.json gives them (the keys :data:`_SAME_KEYS` compares,
+    and each split's frames and instances)."""
     return {"budget": {"steps": a.steps, "eval_checkpoint": a.eval_checkpoint, "extra_overrides": list(a.extra_set)},
             "data": {"synth": SYNTH_SCENE, "train_seed": a.data_seed, "test_seed": a.test_seed,
                      **{k: {"frames": sizes[k][0], "instances": sizes[k][1]} for k in ("train", "val", "test")}}}
 
 
 def load_earlier(paths: list[Path], a: argparse.Namespace, sizes: dict) -> tuple[dict, dict]:
-    """``--results-from``: ({(config, seed): run dict}, {config: costs}) of earlier sittings' results.json.
+    """``--results-from``: ({(config, seed): run dict}, {config: costs}) of earlier invocations' results.json.
 
-    Refused (StepFailed, saying what differs) unless each file's budget and data are this sitting's: the same
+    Refused (StepFailed, saying what differs) unless each file's budget and data are this invocation's: the same
     master seeds and scene (so, by seed, the same frames), the same frames and instances in every split, the same
     steps, evaluated checkpoint and overrides. A later file's run replaces an earlier one's."""
-    now = _this_sitting(a, sizes)
+    now = budget_and_data(a, sizes)
     runs: dict[tuple[str, int], dict] = {}
     costs: dict[str, dict] = {}
     for path in paths:
@@ -558,14 +561,14 @@ def load_earlier(paths: list[Path], a: argparse.Namespace, sizes: dict) -> tuple
                 # a run imported into that file keeps the file it was first written to as its source
                 runs[(run["config"], int(run["seed"]))] = run | {
                     "source": run.get("source") or str(path),
-                    "decoded_outcomes": decode_outcomes(run.get("outcomes"), doc.get("outcome_instances") or {})}
+                    "decoded_outcomes": decode_run_outcomes(run.get("outcomes"), doc.get("outcome_instances") or {})}
         for config, c in (doc.get("costs") or {}).items():
             costs[config] = c | {"source": c.get("source") or str(path)}
     return runs, costs
 
 
 def import_run(r: RunRecord, run: dict) -> None:
-    """Fill a record from an earlier sitting's results.json run (its checkpoint is not looked at)."""
+    """Fill a record from an earlier invocation's results.json run (its checkpoint is not looked at)."""
     r.status, r.source = "evaluated", run["source"]
     r.train_wall_s, r.train_s, r.eval_wall_s = run.get("train_wall_s"), run.get("train_s"), run.get("eval_wall_s")
     r.eval_network_wall_s = run.get("eval_network_wall_s")
@@ -573,7 +576,7 @@ def import_run(r: RunRecord, run: dict) -> None:
     r.metrics, r.metrics_network, r.inference = run["metrics"], run.get("metrics_network"), run.get("inference")
     r.validation, r.notes = list(run.get("validation") or []), list(run.get("notes") or [])
     r.outcomes = run.get("decoded_outcomes")
-    print(f"\n== {r.config} seed {r.seed}: evaluated in an earlier sitting ({r.source}), imported")
+    print(f"\n== {r.config} seed {r.seed}: evaluated by an earlier invocation ({r.source}), imported")
 
 
 # ----------------------------------------------------------------------------------------------------- table
@@ -693,49 +696,10 @@ def aggregate(records: list[RunRecord], configs: list[str], which: str = "metric
     return {"objects": objects, "configs": agg}
 
 
-#: the significance level of the paired comparison's verdict (exact two-sided sign test)
-PAIRED_ALPHA = 0.05
-
-
-def correct_by_instance(eval_dir: Path) -> dict[tuple[str, str, str, int], bool] | None:
-    """Each test instance's outcome in an ``mpf6d eval`` folder's ``errors.csv``: (scene_id, im_id, obj_id,
-    its rank among that object's instances of the frame) -> counted correct (ADD(-S) < 0.1 d, a lost one
-    false); None when the folder has no ``errors.csv`` or it has no ``correct`` column (another protocol)."""
-    path = Path(eval_dir) / "errors.csv"
-    if not path.is_file():
-        return None
-    out: dict[tuple[str, str, str, int], bool] = {}
-    seen: dict[tuple[str, str, str], int] = {}
-    with path.open(newline="") as f:
-        rows = csv.DictReader(f)
-        if not {"scene_id", "im_id", "obj_id", "correct"} <= set(rows.fieldnames or ()):
-            return None  # not a linemod-protocol errors.csv: nothing to pair
-        for row in rows:
-            frame_obj = (row["scene_id"], row["im_id"], row["obj_id"])
-            rank = seen[frame_obj] = seen.get(frame_obj, -1) + 1
-            out[(*frame_obj, rank)] = row["correct"] == "1"
-    return out
-
-
-def paired_test(base: dict, other: dict) -> dict:
-    """``other`` against ``base`` on the same test instances (:func:`correct_by_instance` of each): how many
-    ``other`` gets right that ``base`` misses (``mended``) and the reverse (``lost``), and the exact two-sided
-    sign test's p of ``mended`` against ``lost`` (McNemar's exact test; instances both get right or both miss
-    say nothing of the difference). Raises ValueError when the two were not scored on the same instances."""
-    from scipy.stats import binomtest
-
-    if base.keys() != other.keys():
-        raise ValueError(f"not the same test instances ({len(base)} against {len(other)}; "
-                         f"{len(base.keys() ^ other.keys())} in one only)")
-    mended = sum(other[k] and not base[k] for k in base)
-    lost = sum(base[k] and not other[k] for k in base)
-    p = binomtest(mended, mended + lost, 0.5).pvalue if mended + lost else 1.0
-    return {"instances": len(base), "mended": mended, "lost": lost, "p": float(p)}
-
-
-def run_outcomes(r: RunRecord) -> tuple[dict | None, dict | None]:
+def run_outcomes(r: RunRecord) -> tuple[Outcomes | None, Outcomes | None]:
     """A run's per-instance outcomes (with the depth refinement, the network alone): from its ``errors.csv``
-    in OUT, or for an imported run those its results.json carried (None where neither has them)."""
+    in OUT (:func:`~mpf6d.evaluation.paired.correct_by_instance`), or for an imported run those its
+    results.json carried (None where neither has them)."""
     if r.metrics is None:
         return None, None
     if r.source is not None:
@@ -745,48 +709,32 @@ def run_outcomes(r: RunRecord) -> tuple[dict | None, dict | None]:
             correct_by_instance(r.eval_dir / NETWORK_ONLY) if r.metrics_network is not None else None)
 
 
-def encode_outcomes(r: RunRecord, keys: dict[str, list]) -> dict | None:
-    """results.json's form of :func:`run_outcomes`: per scoring ``{"instances": digest, "correct": "0110…"}``
-    over the instances sorted; ``keys`` (digest -> the sorted instances as "scene/im/obj/rank") collects the
-    instance lists, written once for all runs."""
-    out = {}
-    for name, got in zip(("with_icp", "network_only"), run_outcomes(r)):
-        if got is None:
-            continue
-        order = sorted(got)
-        listed = ["/".join(str(v) for v in k) for k in order]
-        digest = hashlib.sha256("\n".join(listed).encode()).hexdigest()[:16]
-        keys.setdefault(digest, listed)
-        out[name] = {"instances": digest, "correct": "".join("1" if got[k] else "0" for k in order)}
+def encode_run_outcomes(r: RunRecord, lists: dict[str, list[str]]) -> dict | None:
+    """results.json's form of :func:`run_outcomes`: per scoring (``with_icp``, ``network_only``)
+    :func:`~mpf6d.evaluation.paired.encode_outcomes`, ``{"instances": digest, "correct": "0110…"}``; ``lists``
+    (digest -> the sorted instances as "scene/im/obj/rank") collects the instance lists, written once for all
+    runs. None for a run without outcomes."""
+    out = {name: encode_outcomes(got, lists)
+           for name, got in zip(("with_icp", "network_only"), run_outcomes(r)) if got is not None}
     return out or None
 
 
-def decode_outcomes(encoded: dict | None, keys: dict[str, list]) -> dict | None:
-    """:func:`encode_outcomes` back to ``{"with_icp" / "network_only": {instance: correct}}`` (None without)."""
-    if not encoded:
-        return None
-    out = {}
-    for name, e in encoded.items():
-        listed = keys.get(e["instances"])
-        if listed is None or len(listed) != len(e["correct"]):
-            continue
-        try:
-            inst = [tuple(s.split("/")) for s in listed]
-            out[name] = {(a, b, c, int(rank)): bit == "1" for (a, b, c, rank), bit in zip(inst, e["correct"])}
-        except ValueError:  # not this encoding's "scene/im/obj/rank": left unpaired, not a stop
-            continue
+def decode_run_outcomes(encoded: dict | None, lists: dict[str, list[str]]) -> dict | None:
+    """:func:`encode_run_outcomes` back to ``{"with_icp" / "network_only": {instance: correct}}``; a scoring
+    that does not decode (:func:`~mpf6d.evaluation.paired.decode_outcomes`) is left out, unpaired. None
+    without any."""
+    decoded = {name: decode_outcomes(e, lists) for name, e in (encoded or {}).items()}
+    out = {name: got for name, got in decoded.items() if got is not None}
     return out or None
 
 
 def paired_vs_small(records: list[RunRecord], configs: list[str]) -> dict[str, list[dict]]:
     """Per config other than `small`: for each seed that both it and `small` have evaluated, the
-    :func:`paired_test` against `small`'s run of that seed, with the depth refinement (``with_icp``) and the
+    :func:`~mpf6d.evaluation.paired.paired_test` against `small`'s run of that seed, with the depth refinement (``with_icp``) and the
     network's own poses (``network_only``, where both have them): from the runs' ``errors.csv`` in OUT, or an
     imported run's outcomes carried in its results.json (:func:`run_outcomes`; an import without them is
     not paired). ``{}`` without `small`."""
-    outcomes = run_outcomes
-
-    small = {r.seed: outcomes(r) for r in records if r.config == "small"}
+    small = {r.seed: run_outcomes(r) for r in records if r.config == "small"}
     paired: dict[str, list[dict]] = {}
     for c in configs:
         if c == "small":
@@ -794,7 +742,7 @@ def paired_vs_small(records: list[RunRecord], configs: list[str]) -> dict[str, l
         for r in records:
             if r.config != c or r.seed not in small:
                 continue
-            (b_icp, b_net), (o_icp, o_net) = small[r.seed], outcomes(r)
+            (b_icp, b_net), (o_icp, o_net) = small[r.seed], run_outcomes(r)
             if b_icp is None or o_icp is None:
                 continue
             try:
@@ -805,13 +753,6 @@ def paired_vs_small(records: list[RunRecord], configs: list[str]) -> dict[str, l
                 entry = {"seed": r.seed, "with_icp": None, "network_only": None, "error": str(e)}
             paired.setdefault(c, []).append(entry)
     return paired
-
-
-def paired_verdict(t: dict) -> str:
-    """``ahead of`` / ``behind`` / ``tied with`` `small` for a :func:`paired_test` of a config against it."""
-    if t["p"] >= PAIRED_ALPHA:
-        return "tied with"
-    return "ahead of" if t["mended"] > t["lost"] else "behind"
 
 
 def paired_note(paired: dict[str, list[dict]]) -> str | None:
@@ -1111,9 +1052,9 @@ def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], siz
                     f"cores (load average at the start {min(c_loads):.2f}–{max(c_loads):.2f}): "
                     f"{TRAIN_TIMING_STEPS} training steps of `mpf6d train --config CONFIG` on the same frames, and "
                     f"`mpf6d bench --checkpoint CKPT --frames {BENCH_FRAMES} --objects K --json` of each config "
-                    f"whose evaluated checkpoint is in this sitting (n/a: trained in an earlier one"
+                    f"whose evaluated checkpoint is in OUT (n/a: trained by an earlier invocation"
                     + (", except where that config's last figures were kept: "
-                       + "; ".join(f"`{c}` of {g.get('inference_measured') or 'an undated sitting'} "
+                       + "; ".join(f"`{c}` of {g.get('inference_measured') or 'an unknown date'} "
                                    f"({g['inference_source']})" for c, g in costs.items() if g.get("inference_source"))
                        if any(g.get("inference_source") for g in costs.values()) else "") + ").")
     body.append(f"- Command: `{command}`")
@@ -1121,7 +1062,7 @@ def render_table(a: argparse.Namespace, agg: dict, records: list[RunRecord], siz
                       | {g["inference_source"] for g in costs.values()
                          if str(g.get("inference_source", "")).endswith(".json")})
     if imported:
-        body.append("- From earlier sittings (`--results-from`, same budget and data): "
+        body.append("- From earlier invocations (`--results-from`, same budget and data): "
                     + "; ".join(f"`{src}`: " + ", ".join(f"`{r.config}` seed {r.seed}" for r in records
                                                          if r.source == src)
                                 + (" (costs of " + ", ".join(f"`{c}`" for c, g in costs.items()
@@ -1201,14 +1142,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="copy the best `small` checkpoint to PATH (e.g. checkpoints/linemod_synth_small.pt) and "
                         "its config to PATH with .yaml")
     p.add_argument("--retime", action="store_true", help="after the trainings, time each config's training "
-                   "step and (where this sitting has its evaluated checkpoint) its inference, back to back on "
+                   "step and (where OUT has its evaluated checkpoint) its inference, back to back on "
                    "idle cores, into OUT/costs/: the table's cost rows under one condition")
     p.add_argument("--results-from", nargs="+", type=Path, default=[], metavar="RESULTS_JSON",
-                   help="earlier sittings' results.json (e.g. docs/results/...): their evaluated runs and costs "
+                   help="earlier invocations' results.json (e.g. docs/results/...): their evaluated runs and costs "
                         "join the table when budget and data match (refused otherwise), and are not trained again")
     p.add_argument("--retrain", nargs="+", default=[], metavar="CONFIG",
-                   help="train these configs in OUT although --results-from has them (e.g. to score a run whose "
-                        "checkpoint went with its sitting in a way the file lacks); the new run replaces the import")
+                   help="train these configs in OUT although --results-from has them (e.g. to score in a way the "
+                        "file lacks a run whose checkpoint is gone); the new run replaces the import")
     p.add_argument("--no-train", action="store_true", help="start or continue no training: the table of what is "
                    "trained (in OUT, or --results-from), the rest reported missing; with --retime, costs of all")
     p.add_argument("--quiet", action="store_true", help="train/eval output to the logs only")
@@ -1234,7 +1175,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def kept_costs(configs: list[str], out: Path, earlier_costs: dict) -> dict:
-    """Each config's costs without timing again: the last ``--retime`` in OUT, else an earlier sitting's
+    """Each config's costs without timing again: the last ``--retime`` in OUT, else an earlier invocation's
     (``--results-from``); a config with neither is left out."""
     kept = {}
     for c in configs:
@@ -1245,12 +1186,12 @@ def kept_costs(configs: list[str], out: Path, earlier_costs: dict) -> dict:
     return kept
 
 
-#: where an interim write goes (never over a sitting's complete table.md / results.json)
+#: where an interim write goes (never over an invocation's complete table.md / results.json)
 INTERIM_FILES = {"table.md": "table.interim.md", "results.json": "results.interim.json"}
 
 
 def write_interim(*args, **kw) -> None:
-    """:func:`write_results` with ``final=False``; a failure is a warning (the sitting goes on)."""
+    """:func:`write_results` with ``final=False``; a failure is a warning (the invocation goes on)."""
     try:
         write_results(*args, **kw, final=False)
     except Exception as e:  # an interim table must never stop the runs
@@ -1260,9 +1201,9 @@ def write_interim(*args, **kw) -> None:
 def write_results(a: argparse.Namespace, out: Path, records: list[RunRecord], sizes: dict, command: str,
                   costs: dict, data: tuple[Path, Path], final: bool = True) -> dict:
     """Write OUT/table.md, OUT/results.json and OUT/validation.png from what ``records`` hold now; return the
-    aggregate. ``final`` False: an interim write after one run of a sitting whose other runs are still to
+    aggregate. ``final`` False: an interim write after one run of an invocation whose other runs are still to
     come (their status ``pending``: the table's missing runs), into :data:`INTERIM_FILES` instead, so that
-    a sitting ended midway leaves its finished runs' table behind and an earlier sitting's complete one
+    an invocation ended midway leaves its finished runs' table behind and an earlier invocation's complete one
     stands; results.json's ``complete`` says which."""
     train_data, test_data = data
     agg = aggregate(records, a.configs)
@@ -1298,9 +1239,9 @@ def write_results(a: argparse.Namespace, out: Path, records: list[RunRecord], si
                   "eval_network_wall_s": r.eval_network_wall_s, "notes": r.notes, "inference": r.inference,
                   "source": r.source, "validation": r.validation,
                   "metrics": _kept_metrics(r.metrics), "metrics_network": _kept_metrics(r.metrics_network),
-                  "outcomes": encode_outcomes(r, outcome_keys)}
+                  "outcomes": encode_run_outcomes(r, outcome_keys)}
                  for r in records],
-        "outcome_instances": outcome_keys,  # filled by the runs' encode_outcomes above
+        "outcome_instances": outcome_keys,  # filled by the runs' encode_run_outcomes above
         "costs": costs,
         "paired_vs_small": paired_vs_small(records, a.configs),
     })
@@ -1328,7 +1269,7 @@ def main(argv: list[str] | None = None) -> int:
     records = [RunRecord(c, s, out / "runs" / c / f"seed{s}", out / "eval" / c / f"seed{s}")
                for c in a.configs for s in range(seeds_of(a, c))]
     def imported(r: RunRecord) -> bool:
-        # a run begun or evaluated in OUT is this sitting's; otherwise an earlier sitting's stands for it
+        # a run begun or evaluated in OUT is this invocation's; otherwise an earlier invocation's stands for it
         return ((r.config, r.seed) in earlier and r.config not in a.retrain
                 and not ((r.eval_dir / EVAL_MARKER).is_file() or (r.run_dir / "last.pt").is_file()))
 
@@ -1360,7 +1301,7 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 here = next((r.checkpoint for r in records if r.config == c and r.status == "evaluated"
                              and r.source is None and r.checkpoint is not None and r.checkpoint.is_file()), None)
-                # the figures to keep where this sitting lacks the checkpoint: OUT's last --retime first
+                # the figures to keep where OUT lacks the checkpoint: OUT's last --retime first
                 before = next((g for g in (_read_json(out / "costs" / f"{c}.json"), earlier_costs.get(c))
                                if keepable_inference(g)), None)
                 costs[c] = measure_costs(c, a, train_data, out, here, before)

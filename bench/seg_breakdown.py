@@ -32,7 +32,7 @@ before a pose validation (``bench/inference_settings.py``) spends ten on it.
 Validation frames only: the frames that a run of the checkpoint's config on ``--data`` with
 ``--val-split heldout`` validates on (as ``bench/inference_settings.py``), or with ``--split SPLIT
 --frames N`` the first N frames of another split (never a test split one means to report).
-Instances with an empty visible mask (fully occluded) are left out, as ``Trainer.validate`` does.
+Instances with an empty visible mask (fully occluded) are left out, as validation does (:class:`~mpf6d.training.validation.Validator`).
 """
 from __future__ import annotations
 

@@ -12,7 +12,7 @@ Segmentation only: no pose, no ICP.
     .venv/bin/python bench/seg_recall.py --checkpoint checkpoints/demo_small.pt --data runs/ship_val --split test
 
 Validation frames only (never a test split one means to report): this chooses inference settings.
-Instances with an empty visible mask (fully occluded) are left out, as ``Trainer.validate`` does.
+Instances with an empty visible mask (fully occluded) are left out, as validation does (:class:`~mpf6d.training.validation.Validator`).
 """
 from __future__ import annotations
 

@@ -280,12 +280,10 @@ def test_forkserver_workers_started_later_do_not_import_an_edited_tree(tmp_path,
 
 
 def test_trainer_preloads_the_modules_its_workers_unpickle():
-    from mpf6d.training.trainer import Trainer
-    t = Trainer.__new__(Trainer)  # only the attributes _worker_modules reads
-    t.collate, t.train_set, t.val_set = collate_frames, TrainingDataset.__new__(TrainingDataset), None
-    mods = t._worker_modules()
+    from mpf6d.training.loaders import worker_modules
+    mods = worker_modules(TrainingDataset.__new__(TrainingDataset), None)  # the trainer's two sets
     assert {"mpf6d.data.loader", "mpf6d.data.training_dataset", "mpf6d.data.batch",
-            "mpf6d.training.trainer", "mpf6d.data.augment"} <= set(mods)
+            "mpf6d.training.loaders", "mpf6d.data.augment"} <= set(mods)
 
 
 def test_a_negative_dataset_seed_is_refused_up_front(bop):

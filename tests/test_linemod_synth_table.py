@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from mpf6d.evaluation.paired import correct_by_instance
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -210,7 +212,7 @@ def test_measure_costs_times_the_config_and_its_training_step(bench, tmp_path, m
     assert "train.cache_frames=true" in train_cmd and f"train.max_steps={bench.TRAIN_TIMING_STEPS}" in train_cmd
     assert not (tmp_path / "scratch" / "train_step_small").exists()
     assert bench._read_json(tmp_path / "costs" / "small.json")["train_step"]["step_time_s"] == pytest.approx(0.812)
-    shown.clear()  # a config trained in an earlier sitting: its training step only
+    shown.clear()  # a config trained by an earlier invocation: its training step only
     costs = bench.measure_costs("small", _namespace(["small"]), tmp_path / "data", tmp_path, None)
     assert costs["inference"] is None and len(shown) == 1 and "train" in shown[0]
     shown.clear()  # ... whose inference was timed before (an earlier --retime): those figures are kept, dated
@@ -237,7 +239,7 @@ def test_measure_costs_times_the_config_and_its_training_step(bench, tmp_path, m
 
 
 def _results_json(bench, path: Path, a: argparse.Namespace, sizes: dict, runs: list, costs: dict) -> Path:
-    now = bench._this_sitting(a, sizes)
+    now = bench.budget_and_data(a, sizes)
     doc = {"budget": now["budget"] | {"seeds": [0]}, "data": now["data"], "costs": costs,
            "runs": [{"config": r.config, "seed": r.seed, "status": r.status, "checkpoint": "/gone/last.pt",
                      "train_wall_s": r.train_wall_s, "train_s": r.train_s, "eval_wall_s": r.eval_wall_s,
@@ -263,8 +265,8 @@ def test_a_results_json_without_the_network_only_scores_still_imports(bench, tmp
     assert r.metrics["class_mean"][bench.ACC_KEY] > 0.3 and r.metrics_network is None and r.eval_network_wall_s is None
 
 
-def test_earlier_sittings_join_the_table_only_with_the_same_budget_and_data(bench, tmp_path):
-    """--results-from: an earlier sitting's evaluated run and costs come back with their figures and their
+def test_earlier_invocations_join_the_table_only_with_the_same_budget_and_data(bench, tmp_path):
+    """--results-from: an earlier invocation's evaluated run and costs come back with their figures and their
     source named in the table; another step budget or another test split is refused, saying what differs."""
     a = _namespace(["small", "densefusion"])
     sizes = {"train": (1500, 6715), "val": (60, 269), "test": (200, 902)}
@@ -285,7 +287,7 @@ def test_earlier_sittings_join_the_table_only_with_the_same_budget_and_data(benc
         bench.load_earlier([earlier], _namespace(["small"], steps=3000), sizes)
     with pytest.raises(bench.StepFailed, match="test split"):
         bench.load_earlier([earlier], a, sizes | {"test": (200, 901)})
-    # a file that itself imported the run (a later sitting's results.json) names the first source
+    # a file that itself imported the run (a later invocation's results.json) names the first source
     doc = bench.json.loads(earlier.read_text())
     doc["runs"][0]["source"] = "docs/results/first.json"
     (tmp_path / "later.json").write_text(bench.json.dumps(doc))
@@ -300,12 +302,12 @@ def test_earlier_sittings_join_the_table_only_with_the_same_budget_and_data(benc
     scored.eval_dir = tmp_path / "scored"
     _errors_csv(scored.eval_dir, [1, 0, 1, 1, 0, 0])
     keys: dict = {}
-    doc["runs"][0]["outcomes"] = bench.encode_outcomes(scored, keys)
+    doc["runs"][0]["outcomes"] = bench.encode_run_outcomes(scored, keys)
     doc["outcome_instances"] = keys
     (tmp_path / "with_outcomes.json").write_text(bench.json.dumps(doc))
     back = bench.RunRecord("small", 0, tmp_path / "r", tmp_path / "e")
     bench.import_run(back, bench.load_earlier([tmp_path / "with_outcomes.json"], a, sizes)[0][("small", 0)])
-    assert back.outcomes == {"with_icp": bench.correct_by_instance(scored.eval_dir)}
+    assert back.outcomes == {"with_icp": correct_by_instance(scored.eval_dir)}
 
 
 def test_wait_for_idle_returns_at_once_on_idle_cores_and_gives_up_on_a_busy_machine(bench, monkeypatch):
@@ -320,8 +322,8 @@ def test_wait_for_idle_returns_at_once_on_idle_cores_and_gives_up_on_a_busy_mach
 _SIZES = {"train": (1500, 6715), "val": (60, 269), "test": (200, 902)}
 
 
-def _table_only_sitting(bench, tmp_path: Path, monkeypatch, earlier: Path, configs: list[str]) -> list[str]:
-    """argv of a `--no-train` sitting over ``earlier`` in tmp_path/out: no data rendered, the split sizes
+def _table_only_invocation(bench, tmp_path: Path, monkeypatch, earlier: Path, configs: list[str]) -> list[str]:
+    """argv of a `--no-train` invocation over ``earlier`` in tmp_path/out: no data rendered, the split sizes
     :data:`_SIZES`, and any `mpf6d` subcommand a failure."""
     models = tmp_path / "models"
     models.mkdir()
@@ -336,7 +338,7 @@ def _table_only_sitting(bench, tmp_path: Path, monkeypatch, earlier: Path, confi
             "--set", "train.cache_frames=true", "--results-from", str(earlier), "--no-train"]
 
 
-def test_a_table_only_sitting_imports_earlier_runs_and_trains_nothing(bench, tmp_path, monkeypatch):
+def test_a_table_only_invocation_imports_earlier_runs_and_trains_nothing(bench, tmp_path, monkeypatch):
     """`--no-train --results-from`: the earlier `small` joins the table and results.json with its source; the
     config trained nowhere is reported missing, and no `mpf6d` subcommand runs."""
     sizes = {"train": (1500, 6715), "val": (60, 269), "test": (200, 902)}
@@ -344,7 +346,7 @@ def test_a_table_only_sitting_imports_earlier_runs_and_trains_nothing(bench, tmp
     earlier = _results_json(bench, tmp_path / "small.json", a, sizes, [_record(bench, "small", 0, 0.40, 0.80, 100.0)],
                             {})
     out = tmp_path / "out"
-    rc = bench.main(_table_only_sitting(bench, tmp_path, monkeypatch, earlier, ["small", "densefusion"]))
+    rc = bench.main(_table_only_invocation(bench, tmp_path, monkeypatch, earlier, ["small", "densefusion"]))
     assert rc == 0
     res = bench._read_json(out / "results.json")
     runs = {r["config"]: r for r in res["runs"]}
@@ -365,7 +367,7 @@ def test_seeds_of_asks_more_seeds_of_one_config_and_the_table_counts_them(bench,
     earlier = _results_json(bench, tmp_path / "e.json", a, sizes, [small,
                                                                    _record(bench, "densefusion", 0, 0.2, 0.2, 90.0)],
                             {})
-    argv = _table_only_sitting(bench, tmp_path, monkeypatch, earlier, ["small", "densefusion"])
+    argv = _table_only_invocation(bench, tmp_path, monkeypatch, earlier, ["small", "densefusion"])
     assert bench.main(argv + ["--seeds-of", "small=3"]) == 0
     res = bench._read_json(tmp_path / "out" / "results.json")
     assert sorted((r["config"], r["seed"], r["status"]) for r in res["runs"]) == [
@@ -434,9 +436,10 @@ def test_each_checkpoint_is_evaluated_twice_and_the_network_only_table_shows_its
     assert _rows(net_table)["**Average**"] == ["30.0", "30.0", "n/a"]
 
 
-def test_an_interrupted_runs_note_outlives_the_sitting_that_resumed_it(bench, tmp_path, monkeypatch):
+def test_an_interrupted_runs_note_outlives_the_invocation_that_resumed_it(bench, tmp_path, monkeypatch):
     """A run resumed from last.pt without a marker is noted (its wall time misses the interrupted part); the
-    note is kept in bench_train.json, so the next sitting, which skips the run, still reports it."""
+    note is kept in bench_train.json, so the next invocation (call of the script), which skips the run, still
+    reports it."""
     run = tmp_path / "run"
     run.mkdir()
     (run / "last.pt").write_bytes(b"x")
@@ -455,7 +458,7 @@ def test_an_interrupted_runs_note_outlives_the_sitting_that_resumed_it(bench, tm
     bench.train_one(r, a, tmp_path / "data", tmp_path)
     assert "--resume" in shown[0] and r.train_wall_s == 900.0 and r.train_s == pytest.approx(2400.0)
     assert any("interrupted part" in n for n in r.notes)
-    again = bench.RunRecord("small", 0, run, tmp_path / "e")  # the next sitting: trained, skipped
+    again = bench.RunRecord("small", 0, run, tmp_path / "e")  # the next invocation: trained, skipped
     bench.train_one(again, a, tmp_path / "data", tmp_path)
     assert len(shown) == 1 and again.status == "trained" and again.notes == r.notes
 
@@ -463,16 +466,16 @@ def test_an_interrupted_runs_note_outlives_the_sitting_that_resumed_it(bench, tm
 def test_each_finished_run_leaves_an_interim_table_before_the_next_one_trains(bench, tmp_path, monkeypatch):
     """After `small` is trained, evaluated and timed, OUT/results.interim.json and table.interim.md hold it
     (complete: false, `densefusion` pending, in the missing runs) while `densefusion` trains, and an earlier
-    sitting's complete results.json stands beside them; the final write replaces that and removes the interim
+    invocation's complete results.json stands beside them; the final write replaces that and removes the interim
     files. A run that fails (without --keep-going) leaves the interim files saying so."""
     sizes = {"train": (1500, 6715), "val": (60, 269), "test": (200, 902)}
     a = _namespace(["small", "densefusion"])
     earlier = _results_json(bench, tmp_path / "e.json", a, sizes, [], {})
-    argv = [x for x in _table_only_sitting(bench, tmp_path, monkeypatch, earlier, ["small", "densefusion"])
+    argv = [x for x in _table_only_invocation(bench, tmp_path, monkeypatch, earlier, ["small", "densefusion"])
             if x != "--no-train"]
     out = tmp_path / "out"
     out.mkdir()
-    (out / "results.json").write_text('{"complete": true, "runs": []}')  # an earlier sitting's
+    (out / "results.json").write_text('{"complete": true, "runs": []}')  # an earlier invocation's
     seen = {}
 
     def fake_train(r, a, train_data, out_dir):
@@ -504,7 +507,7 @@ def test_each_finished_run_leaves_an_interim_table_before_the_next_one_trains(be
     assert "interim" not in (out / "table.md").read_text().splitlines()[0]
     assert final["aggregate"]["configs"]["densefusion"]["average"]["mean"] == pytest.approx(0.50)
     assert not (out / "results.interim.json").exists() and not (out / "table.interim.md").exists()
-    # a failing run: the sitting stops (2) and its interim files say which run failed
+    # a failing run: the invocation stops (2) and its interim files say which run failed
     seen["fail"] = True
     assert bench.main(argv) == 2
     interim = bench._read_json(out / "results.interim.json")
@@ -523,27 +526,6 @@ def _errors_csv(eval_dir: Path, correct: list[int]) -> None:
         obj = (1, 5, 1)[i % 3]
         rows.append(f"0,{i // 3},{obj},o,0.900,1,0.5,1.0,1.0,1.0,1.0,1.0,10.0,{c}")
     (eval_dir / "errors.csv").write_text("\n".join(rows) + "\n")
-
-
-def test_the_paired_comparison_counts_mended_and_lost_with_the_exact_sign_test(bench, tmp_path):
-    base = [1] * 20 + [0] * 10 + [1] * 2 + [0] * 10  # 42 instances
-    other = [1] * 20 + [1] * 10 + [0] * 2 + [0] * 10  # mends 10, loses 2, the rest alike
-    _errors_csv(tmp_path / "small", base)
-    _errors_csv(tmp_path / "abl", other)
-    a, b = bench.correct_by_instance(tmp_path / "small"), bench.correct_by_instance(tmp_path / "abl")
-    assert len(a) == 42  # the repeated object of a frame is its own instance
-    t = bench.paired_test(a, b)
-    # two-sided exact: 2 P(X ≥ 10), X ~ Bin(12, 1/2) = 2 (66 + 12 + 1) / 4096
-    assert (t["instances"], t["mended"], t["lost"]) == (42, 10, 2)
-    assert t["p"] == pytest.approx(158 / 4096)
-    assert bench.paired_verdict(t) == "ahead of"
-    assert bench.paired_verdict(bench.paired_test(b, a)) == "behind"
-    assert bench.paired_test(a, a) == {"instances": 42, "mended": 0, "lost": 0, "p": 1.0}
-    assert bench.paired_verdict(bench.paired_test(a, a)) == "tied with"
-    assert bench.correct_by_instance(tmp_path / "none") is None
-    _errors_csv(tmp_path / "short", other[:39])
-    with pytest.raises(ValueError, match="not the same test instances"):
-        bench.paired_test(a, bench.correct_by_instance(tmp_path / "short"))
 
 
 def test_the_table_pairs_each_config_with_small_of_the_same_seed(bench, tmp_path):
@@ -586,10 +568,10 @@ def test_the_table_pairs_each_config_with_small_of_the_same_seed(bench, tmp_path
     # an imported run pairs through the outcomes its results.json carried (encoded, decoded), the same test;
     # one imported without them (a file written before they were kept) is not paired
     keys: dict = {}
-    encoded = bench.encode_outcomes(records[1], keys)
+    encoded = bench.encode_run_outcomes(records[1], keys)
     assert set(encoded) == {"with_icp", "network_only"} and len(encoded["with_icp"]["correct"]) == 42
     records[1].source = "docs/results/x.json"
-    records[1].outcomes = bench.decode_outcomes(json.loads(json.dumps(encoded)), json.loads(json.dumps(keys)))
+    records[1].outcomes = bench.decode_run_outcomes(json.loads(json.dumps(encoded)), json.loads(json.dumps(keys)))
     assert bench.paired_vs_small(records, configs)["ablation1_no_pyramid_resnet"] == [e1]
     records[1].outcomes = None
     assert "ablation1_no_pyramid_resnet" not in bench.paired_vs_small(records, configs)

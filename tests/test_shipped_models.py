@@ -97,7 +97,7 @@ def test_depth_refinement_brings_the_shipped_demo_poses_closer(frames):
     from mpf6d.inference import Estimator
 
     est = Estimator.from_checkpoint(DEMO_SMALL, device="cpu")
-    assert est.icp_metric == "plane"  # as shipped (docs/models.md, sitting 20)
+    assert est.icp_metric == "plane"  # as shipped (docs/models.md)
     ds = open_dataset(frames, "test")
     errors: dict[tuple[int, int, str], list[tuple[int, int, float, float]]] = {
         (0, 0, "plane"): [], (40, 0, "plane"): [], (40, 512, "plane"): [], (40, 512, "point"): []}

@@ -67,7 +67,7 @@ def test_resume_with_another_config_and_overwrite(data, tmp_path, capsys):
     assert rc == 2 and "model.seg_test_flip" in capsys.readouterr().err
     # the run's own config and a longer budget are fine, and the change is said
     assert main(["train", "--data", str(data), "--out", str(run), "--resume", "--set", "train.max_steps=2"]) == 0
-    assert "resume: train.max_steps: 1 (the checkpoint's sitting) -> 2 (now)" in (run / "train.log").read_text()
+    assert "resume: train.max_steps: 1 (the checkpoint's part of the run) -> 2 (now)" in (run / "train.log").read_text()
     # a run trained on another number of processes continues, with a note that it is not the same run
     from mpf6d.checkpoint import save_checkpoint
 
@@ -100,7 +100,7 @@ def test_a_negative_seed_is_refused_before_any_step(data, tmp_path, capsys):
 def test_resume_may_bring_the_refiners_start_forward_and_says_so(data, tmp_path):
     """A schedule event (``train.refine_start_epoch``) may be set when resuming: the log names the
     change, the refiner trains from that epoch on, and config.yaml records it (only it: run length and
-    logistics stay the first sitting's, so a plain resume behaves as before); an event that already
+    logistics stay the run's first part's, so a plain resume behaves as before); an event that already
     happened is not undone, and the note says so."""
     run = tmp_path / "run"
     assert main(["train", "--config", "small", "--data", str(data), "--out", str(run), "--set", *FAST,
@@ -115,7 +115,7 @@ def test_resume_may_bring_the_refiners_start_forward_and_says_so(data, tmp_path)
     after = load_checkpoint(run / "last.pt")
     assert after.step == 2 and after.train_state["refining"] is True
     saved = load_config(str(run / "config.yaml")).train
-    assert saved.refine_start_epoch == 1 and saved.max_steps == 1  # run length stays the first sitting's
+    assert saved.refine_start_epoch == 1 and saved.max_steps == 1  # run length stays the run's first part's
     assert main(["train", "--data", str(data), "--out", str(run), "--resume", "--set", "train.max_steps=3",
                  "train.refine_start_epoch=0"]) == 0
     assert "train.refine_start_epoch: 1 -> 0 (no effect: the refiner already trains)" in (run / "train.log").read_text()

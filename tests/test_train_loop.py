@@ -274,7 +274,7 @@ def test_validation_reports_the_poses_after_the_depth_refinement_beside_the_netw
             runs[iters, points, metric] = trainer.validate()
         finally:
             trainer.logger.close()
-        assert (trainer._icp_normals is not None) == (metric == "plane")
+        assert (trainer.validator._icp_normals is not None) == (metric == "plane")
     plain, icp, icp_more = runs[0, 0, "point"], runs[10, 0, "point"], runs[10, 300, "point"]
     icp_plane = runs[10, 0, "plane"]
     assert not any(k.endswith("_icp") for k in plain)

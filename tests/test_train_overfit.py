@@ -6,7 +6,7 @@ is `small` shrunk by FAST (a tiny width/depth on 96 × 128 frames) to fit the 3-
 cores; the learning rate is raised and the data kept fixed (no augmentation, no translation noise, no
 refiner, ground-truth masks throughout) as an overfitting run should be. The criterion is the trainer's
 own validation on the same frames (ADD over the model points, most confident hypothesis). Where it is
-reached depends on the CPU's float kernels: ~150 steps on the machines of earlier sessions, 310 on an
+reached depends on the CPU's float kernels: ~150 steps on earlier machines, 310 on an
 AMD EPYC (a plateau at 12–15 mm from step 200 to 290, then 2 mm); the budget is 400 steps.
 """
 from __future__ import annotations

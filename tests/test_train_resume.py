@@ -6,7 +6,7 @@ import torch
 
 from mpf6d.checkpoint import load_checkpoint, load_model
 from mpf6d.config import load_config
-from mpf6d.training import trainer as trainer_mod
+from mpf6d.training import step as step_mod
 from mpf6d.training.run_log import read_metrics
 from mpf6d.training.trainer import TrainingDivergedError, train
 from train_data import write_bop
@@ -62,7 +62,7 @@ def test_interrupted_and_resumed_run_gives_the_same_losses(data, tmp_path):
 
 def test_nan_loss_stops_with_a_clear_message_and_keeps_the_last_checkpoint(data, tmp_path, monkeypatch):
     cfg = load_config("small", FAST + ["train.epochs=10", "train.val_every=10", "train.ckpt_every=2"])
-    real = trainer_mod.pose_loss
+    real = step_mod.pose_loss
     calls = {"n": 0}
 
     def poisoned(*args, **kwargs):
@@ -72,7 +72,7 @@ def test_nan_loss_stops_with_a_clear_message_and_keeps_the_last_checkpoint(data,
             out.loss = out.loss * float("nan")
         return out
 
-    monkeypatch.setattr(trainer_mod, "pose_loss", poisoned)
+    monkeypatch.setattr(step_mod, "pose_loss", poisoned)
     with pytest.raises(TrainingDivergedError, match=r"diverged at step 4 .*last good checkpoint .*last\.pt \(step 2\)"):
         train(cfg, data, tmp_path / "run", split="train_synth")
     ck = load_checkpoint(tmp_path / "run" / "last.pt")

@@ -5,7 +5,7 @@ vertices crowd where the scan had detail: the LineMOD meshes have 5,000–23,000
 of them drawn at random leave large patches of the surface bare. ICP matches each observed depth point
 to its nearest model point, so a bare patch pulls the pose towards the nearest crowded one; points
 spread evenly by area (trimesh's Poisson-disk-like :func:`trimesh.sample.sample_surface_even`) do not
-(docs/models.md, linemod "Sitting 19").
+(docs/models.md, the ``linemod_synth_small`` card).
 """
 from __future__ import annotations
 

@@ -8,6 +8,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from mpf6d.errors import ConfigError
+
+#: the values of ``train.lr_schedule`` / ``train.pose_lr_schedule``
+LR_SCHEDULES = ("constant", "poly", "cosine", "wsd")
+#: the values of ``train.best_metric``
+BEST_METRICS = ("distance", "accuracy")
+
 
 @dataclass
 class TrainConfig:
@@ -227,3 +234,46 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"
     """'auto' (CUDA when available, else CPU), 'cpu', 'cuda', 'cuda:1', ..."""
+
+
+def check_train_config(t: TrainConfig) -> None:
+    """Refuse values no run can use, each with what to set instead.
+
+    Raises:
+        ConfigError: the first bad value.
+    """
+    if t.optimizer not in ("adam", "sgd"):
+        raise ConfigError(f"train.optimizer must be adam or sgd, got '{t.optimizer}'")
+    if t.lr_schedule not in LR_SCHEDULES:
+        raise ConfigError(f"train.lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got '{t.lr_schedule}'")
+    if t.pose_lr_schedule is not None and t.pose_lr_schedule not in LR_SCHEDULES:
+        raise ConfigError(f"train.pose_lr_schedule must be one of {', '.join(LR_SCHEDULES)} or null (the "
+                          f"segmentation's), got '{t.pose_lr_schedule}'")
+    if not 0.0 < t.lr_decay_share <= 1.0:
+        raise ConfigError(f"train.lr_decay_share must be in (0, 1], got {t.lr_decay_share}")
+    if not 0 <= t.seg_instance_size_power <= 1:
+        raise ConfigError(f"train.seg_instance_size_power must be in [0, 1] (0: plain cross-entropy, 1: every "
+                          f"instance weighs the same), got {t.seg_instance_size_power}")
+    if not t.seg_dice_weight >= 0:
+        raise ConfigError(f"train.seg_dice_weight must be ≥ 0 (0: cross-entropy alone), got {t.seg_dice_weight}")
+    if not t.pose_lr_scale > 0:
+        raise ConfigError(f"train.pose_lr_scale must be > 0 (1: one rate for the whole network), got {t.pose_lr_scale}")
+    if t.seg_updates_per_step < 1:
+        raise ConfigError(f"train.seg_updates_per_step must be ≥ 1 (1: the segmentation steps with the pose "
+                          f"branch only), got {t.seg_updates_per_step}")
+    if t.best_metric not in BEST_METRICS:
+        raise ConfigError(f"train.best_metric must be one of {', '.join(BEST_METRICS)}, got '{t.best_metric}'")
+    if t.gt_mask_perturb_px < 0:
+        raise ConfigError(f"train.gt_mask_perturb_px must be ≥ 0 (0: the GT masks as they are), "
+                          f"got {t.gt_mask_perturb_px}")
+    if not 0.0 <= t.pose_min_mask_iou <= 1.0:
+        raise ConfigError(f"train.pose_min_mask_iou must be in [0, 1] (0: every found instance), "
+                          f"got {t.pose_min_mask_iou}")
+    if int(t.seed) < 0:  # numpy's per-frame augmentation streams take non-negative seeds only
+        raise ConfigError(f"train.seed must be ≥ 0, got {t.seed}")
+    for key in ("batch_size", "log_every", "ckpt_every", "val_every"):
+        if int(getattr(t, key)) < 1:
+            raise ConfigError(f"train.{key} must be ≥ 1, got {getattr(t, key)}")
+    if t.val_max_frames is not None and t.val_max_frames < 1:
+        raise ConfigError(f"train.val_max_frames must be ≥ 1 or null (every validation frame), "
+                          f"got {t.val_max_frames}")

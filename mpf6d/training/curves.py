@@ -1,7 +1,7 @@
 """Learning curves of a run: the validation figures of ``metrics.csv`` against training time, as a PNG.
 
 Used by the demo's report and by ``bench/learning_curve.py``. The figures are those of
-:meth:`mpf6d.training.trainer.Trainer.validate`: segmentation mIoU, the found rate (predicted mask IoU
+:class:`mpf6d.training.validation.Validator`: segmentation mIoU, the found rate (predicted mask IoU
 ≥ 0.5 with the visible GT mask) and ADD(-S) < 0.1 d with ground-truth and with predicted masks (and after
 the depth refinement, where the run's config runs it).
 """

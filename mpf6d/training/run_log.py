@@ -41,7 +41,7 @@ class RunLogger:
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
 
-            # events after the checkpoint's step (a killed sitting's) are dropped, as metrics.csv drops them;
+            # events after the checkpoint's step (a killed part of the run's) are dropped, as metrics.csv drops them;
             # the checkpoint's own step stays (its validation was logged before last.pt was written)
             self._writer = SummaryWriter(str(run_dir / "tb"),
                                          purge_step=None if resume_step is None else resume_step + 1)
