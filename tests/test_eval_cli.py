@@ -57,6 +57,11 @@ def test_eval_ycbv_protocol_on_a_subset_and_bad_input(tmp_path, capsys):
     assert metrics["dataset"]["frames"] == 1 and "auc_adds" in metrics["all"]
     assert not (out / "overlays").exists()
     assert metrics["estimator"]["icp_iters"] == 0  # the config's default: the network's poses
+    from mpf6d.inference.settings import InferenceSettings
+
+    # every inference setting scored is named, by the keys `mpf6d bench --json` names the ones it timed
+    assert set(InferenceSettings().to_dict()) <= set(metrics["estimator"])
+    assert metrics["estimator"]["translation_vote"] in ("best", "mean", "median")
     assert main(["eval", "--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--protocol", "ycbv",
                  "--out", str(tmp_path / "icp"), "--max-frames", "1", "--overlays", "0", "--icp-iters", "3",
                  "--icp-points", "200", "--icp-starts", "flips", "--icp-start-margin", "0", "--seg-flip",

@@ -154,19 +154,21 @@ def test_predict_on_image_files_and_folders(tmp_path, capsys):
         (["--rgb", str(rgb), "--depth", str(depth), "--camera", str(data / "camera.json"), "--backend", "torch",
           "--onnx", str(tmp_path / "b.json")], "runs on the onnxruntime backend, not torch"),
         (["--rgb", str(rgb), "--depth", str(depth), "--camera", str(data / "camera.json"), "--threads", "0"],
-         "--threads must be >= 1"),
+         "--threads must be ≥ 1"),
     ]:
         assert main(["predict", "--checkpoint", str(ckpt), *argv, "--out", str(tmp_path / "bad")]) == 2
         err = capsys.readouterr().err
         assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
 
 
-def test_eval_and_predict_build_the_estimator_from_the_same_options(monkeypatch):
-    """`mpf6d eval` and `mpf6d predict` hand the runtime options (device, backend, ONNX bundle, refiner
-    iterations, threads) to the Estimator alike and apply the inference ones; --threads also sets torch's."""
+def test_eval_predict_and_bench_build_the_estimator_from_the_same_options(monkeypatch):
+    """`mpf6d eval`, `mpf6d predict` and `mpf6d bench --checkpoint` hand the runtime options (device, backend,
+    ONNX bundle, threads, memory format) and the inference settings to the Estimator alike; --threads also
+    sets torch's."""
     import torch
 
     from mpf6d.inference import Estimator
+    from mpf6d.inference.settings import InferenceSettings
 
     data, ckpt = synth_dataset(), trained_checkpoint()
     built: list[dict] = []
@@ -181,18 +183,22 @@ def test_eval_and_predict_build_the_estimator_from_the_same_options(monkeypatch)
     monkeypatch.setattr(Estimator, "from_checkpoint", classmethod(from_checkpoint))
     threads: list[int] = []
     monkeypatch.setattr(torch, "set_num_threads", threads.append)
-    common = ["--checkpoint", str(ckpt), "--data", str(data), "--split", "test", "--device", "cpu",
-              "--backend", "onnxruntime", "--onnx", "bundle/model.json", "--refine-iters", "1", "--threads", "1",
-              "--icp-iters", "3", "--icp-metric", "plane"]
-    for argv in (["eval", *common, "--protocol", "linemod", "--out", "e"], ["predict", *common, "--out", "p"]):
+    common = ["--checkpoint", str(ckpt), "--device", "cpu", "--backend", "onnxruntime", "--onnx", "bundle/model.json",
+              "--refine-iters", "1", "--threads", "1", "--icp-iters", "3", "--icp-metric", "plane",
+              "--set", "model.icp_trim=0.8"]
+    for argv in (["eval", *common, "--data", str(data), "--split", "test", "--protocol", "linemod", "--out", "e"],
+                 ["predict", *common, "--data", str(data), "--split", "test", "--out", "p"],
+                 ["bench", *common]):
         with pytest.raises(Built):
             main(argv)
     monkeypatch.undo()
-    assert len(built) == 2 and set(threads) == {1}
+    assert len(built) == 3 and set(threads) == {1}
     for kw in built:
-        assert kw == {"path": str(ckpt), "device": "cpu", "backend": "onnxruntime", "refine_iters": 1,
-                      "onnx": "bundle/model.json", "threads": 1}
-    # the inference options are applied after from_checkpoint returns: checked on a real one
+        assert kw == {"path": str(ckpt), "device": "cpu", "backend": "onnxruntime", "onnx": "bundle/model.json",
+                      "threads": 1, "channels_last": None,
+                      "settings": InferenceSettings(refine_iters=1, icp_iters=3, icp_metric="plane",
+                                                    model={"icp_trim": 0.8})}
+    # the settings are the estimator's: checked on a real one
     from mpf6d.cli.inference_args import estimator_from_args
     from mpf6d.cli.main import build_parser
 
@@ -200,3 +206,4 @@ def test_eval_and_predict_build_the_estimator_from_the_same_options(monkeypatch)
                                                          "--threads", "1", "--icp-iters", "3",
                                                          "--icp-metric", "plane"]))
     assert est.icp_iters == 3 and est.icp_metric == "plane"
+    assert est.settings.icp_iters == 3 and est.settings.icp_metric == "plane"

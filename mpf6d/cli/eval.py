@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from mpf6d.cli.inference_args import add_inference_args, add_runtime_args, estimator_from_args
+from mpf6d.cli.inference_args import add_inference_args, estimator_from_args
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -22,7 +22,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--max-frames", type=int, default=None, metavar="N", help="evaluate N frames spread over the split")
     p.add_argument("--overlays", type=int, default=4, metavar="N", help="overlay PNGs of the first N frames (default 4)")
-    add_runtime_args(p)
     add_inference_args(p)
     p.add_argument("--model-points", type=int, default=None, metavar="N", help="subsample model points for scoring")
     p.add_argument("--faithful-densefusion", action="store_true",

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from mpf6d.cli.inference_args import add_inference_args, add_runtime_args, estimator_from_args
+from mpf6d.cli.inference_args import add_inference_args, estimator_from_args
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -30,7 +30,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                      help="metres per depth unit (0.001 for millimetre PNGs); overrides camera.json's, whose "
                      "scale applies to integer images only (a float TIFF / EXR is read as metres unless this is given)")
     p.add_argument("--out", required=True, help="output folder")
-    add_runtime_args(p)
     add_inference_args(p)
     p.add_argument("--no-overlay", action="store_true", help="do not write overlay PNGs")
     p.add_argument("--quiet", action="store_true", help="do not print each pose (name, confidence, t, R)")

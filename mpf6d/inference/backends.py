@@ -63,11 +63,11 @@ class TorchBackend:
 
 
 class OnnxBackend:
-    """The stages as onnxruntime sessions of an exported bundle (see :mod:`mpf6d.inference.export`).
+    """The stages as onnxruntime ``InferenceSession`` objects of an exported bundle (see :mod:`mpf6d.inference.export`).
 
     Args:
         files: stage name → ``.onnx`` file (``segmentation``, ``features``, ``fusion_heads``, ``refinement``).
-        threads: intra-op threads of each session (None: onnxruntime's default, all cores).
+        threads: intra-op threads of each stage's ``InferenceSession`` (None: onnxruntime's default, all cores).
         device: "cpu", or "cuda" to use the CUDA execution provider when onnxruntime has it.
     """
 
@@ -89,24 +89,24 @@ class OnnxBackend:
             if "CUDAExecutionProvider" not in ort.get_available_providers():
                 raise Mpf6dError("onnxruntime has no CUDA execution provider here; use device='cpu' or backend='torch'")
             providers.insert(0, "CUDAExecutionProvider")
-        self.sessions = {}
+        self.stage_runners = {}
         for stage, path in files.items():
             if not Path(path).is_file():
                 raise Mpf6dError(f"ONNX file of stage '{stage}' not found", path)
             try:
-                self.sessions[stage] = ort.InferenceSession(str(path), opts, providers=providers)
+                self.stage_runners[stage] = ort.InferenceSession(str(path), opts, providers=providers)
             except Exception as e:  # noqa: BLE001 - onnxruntime raises its own exception types
                 raise Mpf6dError(f"onnxruntime cannot load it ({str(e).splitlines()[0][:200]})", path) from None
-        self.inputs = {k: [i.name for i in s.get_inputs()] for k, s in self.sessions.items()}
-        self.outputs = {k: {o.name for o in s.get_outputs()} for k, s in self.sessions.items()}
+        self.inputs = {k: [i.name for i in s.get_inputs()] for k, s in self.stage_runners.items()}
+        self.outputs = {k: {o.name for o in s.get_outputs()} for k, s in self.stage_runners.items()}
         # where the graphs run (the provider); their outputs come back to the CPU, where the glue runs
-        used = next(iter(self.sessions.values())).get_providers()[0] if self.sessions else providers[0]
+        used = next(iter(self.stage_runners.values())).get_providers()[0] if self.stage_runners else providers[0]
         self.device = torch.device("cuda" if used == "CUDAExecutionProvider" else "cpu")  # falls back silently
 
     def _run(self, stage: str, named: dict[str, Tensor], outputs: list[str] | None = None) -> list[Tensor]:
         # Feed by name: an exporter may drop an input the graph does not use (DenseFusion's mask crop).
         feeds = {name: np.ascontiguousarray(named[name].detach().cpu().numpy()) for name in self.inputs[stage]}
-        return [torch.from_numpy(o) for o in self.sessions[stage].run(outputs, feeds)]
+        return [torch.from_numpy(o) for o in self.stage_runners[stage].run(outputs, feeds)]
 
     def segment(self, rgb: Tensor) -> Tensor:
         return self._run("segmentation", {"rgb": rgb}, ["label"])[0]  # the logits are for the export check

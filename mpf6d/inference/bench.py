@@ -15,6 +15,10 @@ percentiles are over N frames after W warm-up frames.
 ``cpu_ms_median`` is the process's CPU time per frame (all threads): on a shared machine it is the
 more stable figure (wall time stretches with the load average, which is recorded too).
 
+The result names the inference settings it timed (``settings``: the estimator's
+:attr:`~mpf6d.inference.Estimator.settings`, every one, as ``mpf6d eval``'s metrics.json names the ones it
+scored; ``overrides``: the ``--set`` given), so that a figure is not read for another setting.
+
 Peak memory is the process's peak resident set (``getrusage``; it includes loading the model and any
 earlier work of the process — run one configuration per process to compare them) or, on a GPU, PyTorch's
 peak allocated CUDA memory during the timed frames.
@@ -35,6 +39,7 @@ import torch
 from mpf6d.errors import Mpf6dError
 from mpf6d.inference.estimator import Estimator, StageTimer
 from mpf6d.inference.inputs import prepare_frame
+from mpf6d.inference.settings import InferenceSettings
 from mpf6d.inference.stages import STAGES
 
 OBJECT_PX = 120  # side of the synthetic objects (a LineMOD box at 640×480)
@@ -68,6 +73,10 @@ class BenchResult:
     load_average: tuple[float, float, float] = (0.0, 0.0, 0.0)
     machine: dict = field(default_factory=dict)
     mask_components: int = 1  # pose hypotheses a class (``model.mask_components``)
+    #: the inference settings timed (:attr:`Estimator.settings <mpf6d.inference.Estimator.settings>`, flat)
+    settings: dict = field(default_factory=dict)
+    overrides: list = field(default_factory=list)  # the ``--set KEY=VALUE`` given (config or checkpoint)
+    memory_format: str | None = None  # the torch backend's: "channels_last" / "contiguous"; None: onnxruntime
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -96,7 +105,18 @@ class BenchResult:
                      f"CPU time {self.cpu_ms_median:.1f} ms per frame (all threads)")
         if self.posed_objects != self.objects:
             lines.append(f"note: {self.posed_objects} of {self.objects} objects were posed per frame")
+        if self.settings:
+            lines.append("settings timed: " + ", ".join(f"{k}={_shown(v)}" for k, v in self.settings.items())
+                         + (f"; memory format {self.memory_format}" if self.memory_format else ""))
+        if self.overrides:
+            lines.append("overrides: " + " ".join(self.overrides))
         return "\n".join(lines)
+
+
+def _shown(value: object) -> str:
+    if isinstance(value, (list, tuple)):
+        return ",".join(str(v) for v in value)
+    return str(value).lower() if isinstance(value, bool) else str(value)
 
 
 def synthetic_frame(image_size: tuple[int, int] = (480, 640), seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -156,9 +176,10 @@ def _peak_rss_mb() -> float:
 
 
 def run_benchmark(est: Estimator, *, config: str, weights: str, frames: int = 20, warmup: int = 3,
-                  objects: int = 1, image_size: tuple[int, int] = (480, 640), threads: int | None = None
-                  ) -> BenchResult:
-    """Time ``frames`` predict calls after ``warmup`` (see the module docstring)."""
+                  objects: int = 1, image_size: tuple[int, int] = (480, 640), threads: int | None = None,
+                  overrides: list[str] | None = None) -> BenchResult:
+    """Time ``frames`` predict calls after ``warmup`` (see the module docstring); ``overrides``: the
+    ``--set`` the estimator was built with, recorded beside its settings."""
     if frames < 1 or warmup < 0 or objects < 0:
         raise Mpf6dError(f"need frames ≥ 1, warmup ≥ 0, objects ≥ 0 (got {frames}, {warmup}, {objects})")
     rgb, depth, K = synthetic_frame(image_size)
@@ -206,23 +227,43 @@ def run_benchmark(est: Estimator, *, config: str, weights: str, frames: int = 20
         load_average=tuple(round(max(a, b), 2) for a, b in zip(load_before, os.getloadavg())),
         machine={"cpu": platform.processor() or platform.machine(), "python": platform.python_version(),
                  "torch": torch.__version__, "cuda": torch.cuda.get_device_name(est.device) if cuda else None},
-        mask_components=est.mask_components,
+        mask_components=est.mask_components, settings=est.settings.to_dict(), overrides=list(overrides or []),
+        memory_format=_memory_format(est),
     )
+
+
+def _memory_format(est: Estimator) -> str | None:
+    backend = est._backend
+    if est.backend != "torch":
+        return None
+    return "channels_last" if getattr(backend, "channels_last", False) else "contiguous"
 
 
 def random_weight_estimator(config_name: str, overrides: list[str] | None = None, *, backend: str = "torch",
                             device: str | None = None, refine_iters: int | None = None, objects: int = 1,
-                            threads: int | None = None, seed: int = 0, channels_last: bool | None = None
-                            ) -> tuple[Estimator, str]:
+                            threads: int | None = None, seed: int = 0, channels_last: bool | None = None,
+                            settings: InferenceSettings | None = None) -> tuple[Estimator, str]:
     """An estimator on a freshly initialised network of a shipped config (for latency only).
 
     The network knows ``len(config.objects)`` classes, or LineMOD's 13 (at least ``objects``) when the
-    config lists none. Returns the estimator and the resolved config name.
+    config lists none. ``overrides``: config overrides (any section); ``settings``: inference settings the
+    network is built with (after the overrides). Returns the estimator and the resolved config name.
     """
+    import dataclasses
+
     from mpf6d.config import config_to_dict, load_config
     from mpf6d.models import build_model
 
     cfg = load_config(config_name, overrides)
+    if settings is not None:
+        if refine_iters is not None and settings.refine_iters not in (None, refine_iters):
+            raise Mpf6dError(f"refine_iters given twice ({refine_iters} and the settings' {settings.refine_iters}): "
+                             "keep one")
+        refine_iters = settings.refine_iters if refine_iters is None else refine_iters
+        cfg = dataclasses.replace(cfg, model=settings.apply_to(cfg.model))
+    if backend != "torch" and channels_last is not None:
+        raise Mpf6dError("channels_last is a memory format of the torch backend; onnxruntime lays out its graphs "
+                         "itself: drop it, or use the torch backend (--memory-format / --backend)")
     C = len(cfg.objects) or max(LINEMOD_CLASSES, objects)
     torch.manual_seed(seed)
     model = build_model(cfg.model, C).eval()

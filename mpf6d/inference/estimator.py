@@ -20,6 +20,7 @@ An :class:`Estimator` can be shared between threads: calls are serialised by a l
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import tempfile
 import threading
@@ -44,6 +45,10 @@ from mpf6d.inference.backends import BACKENDS, OnnxBackend, TorchBackend
 from mpf6d.inference.frames import InputFrame, iter_frames
 from mpf6d.inference.inputs import PreparedFrame, prepare_frame
 from mpf6d.inference.network import load_network, model_config_of
+from mpf6d.inference.settings import FIELD_KEYS, MODEL_KEYS, InferenceSettings
+from mpf6d.inference.settings import mask_components as _mask_components
+from mpf6d.inference.settings import one_of as _one_of
+from mpf6d.inference.settings import start_margin as _start_margin
 from mpf6d.inference.stages import STAGES, Glue
 from mpf6d.models.config import ModelConfig
 from mpf6d.models.mpf6d import depth_refine
@@ -158,24 +163,6 @@ class _Checked:
         setattr(obj, self.slot, self.check(value))
 
 
-def _one_of(value: str, choices: Iterable[str], what: str) -> str:
-    if value not in choices:
-        raise Mpf6dError(f"unknown {what} {value!r}: one of {', '.join(choices)}")
-    return value
-
-
-def _start_margin(value: float) -> float:
-    if not 0.0 <= float(value) < 2.0:  # as model.icp_start_margin: the agreement ranges over [-1, 1]
-        raise Mpf6dError(f"icp_start_margin must be in [0, 2) (a share of the model points), got {value!r}")
-    return float(value)
-
-
-def _mask_components(value: int) -> int:
-    if int(value) != value or value < 1:
-        raise Mpf6dError(f"mask_components must be an integer ≥ 1 (1: the largest component), got {value!r}")
-    return int(value)
-
-
 class Estimator:
     """6D pose estimation of known objects in RGB-D frames (see the module docstring).
 
@@ -246,26 +233,32 @@ class Estimator:
     def from_model(cls, model: nn.Module, obj_ids: list[int] | None = None,
                    objects: Mapping[int, Any] | None = None, *, device: str | torch.device | None = None,
                    refine_iters: int | None = None, config: dict | None = None, channels_last: bool | None = None,
-                   ) -> "Estimator":
+                   settings: InferenceSettings | None = None) -> "Estimator":
         """An estimator on a network in memory (PyTorch backend).
 
         Args:
             model: an :class:`~mpf6d.models.MPF6D` (any architecture); moved to ``device``, eval mode.
             obj_ids: the obj_id of each class (default 1..C); objects: obj_id → anything with ``name``,
                 ``diameter``, ``points`` (metres), for names and overlays.
+            settings: inference settings to use instead of the network config's (:meth:`apply`: the
+                fields only; the network's ``model`` keys were fixed when it was built).
         """
+        settings = _with_refine_iters(settings, refine_iters)
         dev = torch.device(device or default_device())
         obj_ids = list(obj_ids) if obj_ids is not None else list(range(1, model.num_classes + 1))
         if len(obj_ids) != model.num_classes:
             raise Mpf6dError(f"{len(obj_ids)} obj_ids for a network of {model.num_classes} classes")
         backend = TorchBackend(model.to(dev).eval(), channels_last=channels_last)
-        return cls(backend, model.cfg, obj_ids, _object_infos(obj_ids, objects), config, dev, refine_iters,
-                   source="model in memory")
+        est = cls(backend, model.cfg, obj_ids, _object_infos(obj_ids, objects), config, dev, settings.refine_iters,
+                  source="model in memory")
+        est.apply(settings)
+        return est
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, *, device: str | torch.device | None = None, backend: str | None = None,
                         refine_iters: int | None = None, onnx: str | Path | None = None, threads: int | None = None,
-                        expect_config: dict | None = None, channels_last: bool | None = None) -> "Estimator":
+                        expect_config: dict | None = None, channels_last: bool | None = None,
+                        settings: InferenceSettings | None = None) -> "Estimator":
         """Load a trained checkpoint (``mpf6d train``'s ``best.pt`` / ``last.pt``).
 
         Args:
@@ -278,7 +271,12 @@ class Estimator:
             threads: onnxruntime intra-op threads (PyTorch's are the process's: ``torch.set_num_threads``).
             expect_config: a resolved config dict the checkpoint must match (differences are named).
             channels_last: channels-last memory format on the torch backend (default: on CPU only;
-                ~10 % faster there, same results within float rounding).
+                ~10 % faster there, same results within float rounding); refused with "onnxruntime".
+            settings: inference settings instead of the checkpoint's own
+                (:class:`~mpf6d.inference.settings.InferenceSettings`): the network is built with them (the
+                ONNX export of the onnxruntime backend too; a given bundle ``onnx`` must have the
+                graph settings asked, :data:`~mpf6d.inference.settings.GRAPH_KEYS`); ``refine_iters`` is
+                its ``refine_iters`` (giving both differently is refused). :attr:`settings` reports them.
 
         Raises:
             Mpf6dError / ConfigError: missing or foreign file, a newer format, a model config or weights
@@ -290,16 +288,21 @@ class Estimator:
         if onnx is not None and backend == "torch":
             raise Mpf6dError(f"the ONNX bundle {onnx} runs on the onnxruntime backend, not torch: drop the bundle "
                              "or the torch backend (--onnx / --backend)")
-        model, ckpt = load_network(path, expect_config)
+        if channels_last is not None and backend != "torch":
+            raise Mpf6dError("channels_last is a memory format of the torch backend; onnxruntime lays out its graphs "
+                             "itself: drop it, or use the torch backend (--memory-format / --backend)")
+        settings = _with_refine_iters(settings, refine_iters)
+        model, ckpt = load_network(path, expect_config, settings)
         mcfg = model.cfg
-        refine_iters = _refine_iters(refine_iters, refiner_trained(ckpt), ckpt.path)
+        refine_iters = _refine_iters(settings.refine_iters, refiner_trained(ckpt), ckpt.path)
+        config = _config_with(ckpt.config, settings)
         objects = {o: ObjectInfoLite(i.obj_id, i.name, i.diameter, np.asarray(i.points, np.float64), i.symmetric)
                    for o, i in ckpt.objects.items()}
         source = f"{ckpt.path} (config '{ckpt.config.get('name', '?')}', epoch {ckpt.epoch}, step {ckpt.step})"
         if backend == "torch":
             dev = torch.device(device or default_device())
             est = cls(TorchBackend(model.to(dev), channels_last=channels_last), mcfg, ckpt.obj_ids, objects,
-                      ckpt.config, dev, refine_iters, source)
+                      config, dev, refine_iters, source)
             return est
         tmp = None
         if onnx is None:
@@ -307,10 +310,11 @@ class Estimator:
 
             tmp = tempfile.TemporaryDirectory(prefix="mpf6d-onnx-")
             log.info("exporting %s to ONNX for onnxruntime (run `mpf6d export` once to skip this)", ckpt.path)
-            onnx = export_onnx(model, Path(tmp.name) / "model.onnx", config=ckpt.config, obj_ids=ckpt.obj_ids,
+            onnx = export_onnx(model, Path(tmp.name) / "model.onnx", config=config, obj_ids=ckpt.obj_ids,
                                objects=objects_for_manifest(ckpt.objects),
                                refiner_trained=refiner_trained(ckpt)).manifest
-        est = cls.from_onnx(onnx, device=device, refine_iters=refine_iters, threads=threads)
+        est = cls.from_onnx(onnx, device=device, threads=threads,
+                            settings=dataclasses.replace(settings, refine_iters=refine_iters))
         if est.obj_ids != ckpt.obj_ids or est.model_config != mcfg:
             raise ConfigError(f"ONNX bundle {onnx} was not exported from this checkpoint (objects or model config "
                               "differ)", ckpt.path)
@@ -320,12 +324,18 @@ class Estimator:
 
     @classmethod
     def from_onnx(cls, path: str | Path, *, device: str | torch.device | None = None, refine_iters: int | None = None,
-                  threads: int | None = None) -> "Estimator":
-        """An onnxruntime estimator from an exported bundle (``model.json`` or ``model.onnx`` of ``mpf6d export``)."""
+                  threads: int | None = None, settings: InferenceSettings | None = None) -> "Estimator":
+        """An onnxruntime estimator from an exported bundle (``model.json`` or ``model.onnx`` of ``mpf6d export``);
+        ``settings``: as :meth:`from_checkpoint`'s, less the ones in the bundle's graphs
+        (:data:`~mpf6d.inference.settings.GRAPH_KEYS`: asking for other values is refused, naming the fix)."""
         from mpf6d.inference.export import read_manifest
 
+        settings = _with_refine_iters(settings, refine_iters)
         doc = read_manifest(path)
         mcfg = model_config_of(doc["config"], doc["path"], str(doc.get("mpf6d_version", "?")))
+        settings.check_graphs(mcfg, doc["path"])
+        mcfg = settings.apply_to(mcfg)
+        refine_iters = settings.refine_iters
         objects = {int(o["obj_id"]): ObjectInfoLite(int(o["obj_id"]), str(o["name"]), float(o["diameter"]),
                                                     np.asarray(o["points"], np.float64).reshape(-1, 3),
                                                     bool(o.get("symmetric", False))) for o in doc["objects"]}
@@ -333,7 +343,8 @@ class Estimator:
         refine_iters = _refine_iters(refine_iters, bool(doc.get("refiner_trained", True)), doc["path"])
         dev = str(device or "cpu")
         backend = OnnxBackend(doc["files"], threads=threads, device=dev)
-        return cls(backend, mcfg, doc["obj_ids"], objects, doc["config"], "cpu", refine_iters, source=str(doc["path"]))
+        return cls(backend, mcfg, doc["obj_ids"], objects, _config_with(doc["config"], settings), "cpu", refine_iters,
+                   source=str(doc["path"]))
 
     def set_models(self, models: Mapping[int, Any], only_missing: bool = False) -> None:
         """Use these object models (e.g. a dataset's) for names, overlays and the depth refinement: up to
@@ -539,6 +550,30 @@ class Estimator:
                              f"with `mpf6d export --weights-only --set model.seg_test_flip={str(bool(value)).lower()}` "
                              "and export that, or use the torch backend")
 
+    @property
+    def settings(self) -> InferenceSettings:
+        """The inference settings this estimator runs with now, every one filled in (its attributes and its
+        model config's other :data:`~mpf6d.checkpoint.INFERENCE_KEYS`; ``.to_dict()`` for JSON): what a
+        figure of it was measured with."""
+        return InferenceSettings(**{f: getattr(self, f) for f in FIELD_KEYS},
+                                 model={k: getattr(self.model_config, k) for k in MODEL_KEYS})
+
+    def apply(self, settings: InferenceSettings) -> None:
+        """Use ``settings``' fields from now on (each sets the attribute of its name, checked as it is). Its
+        ``model`` keys belong to the network, fixed when it was built (:meth:`from_checkpoint` /
+        :meth:`from_onnx` take them): one that differs from :attr:`model_config`'s is refused."""
+        for key, value in settings.model.items():
+            if value != getattr(self.model_config, key):
+                raise Mpf6dError(f"model.{key} is fixed when the network is built ({getattr(self.model_config, key)!r} "
+                                 f"here): load the checkpoint with it (Estimator.from_checkpoint(settings=...), "
+                                 f"`--set model.{key}=...`), or build the network from a config that has it")
+        if settings.seg_test_flip is not None:
+            self.seg_test_flip = settings.seg_test_flip  # first: an ONNX bundle may refuse it
+        for f in FIELD_KEYS:
+            value = getattr(settings, f)
+            if value is not None and f != "seg_test_flip":
+                setattr(self, f, value)
+
     def __repr__(self) -> str:
         return (f"Estimator({self.model_config.architecture}, {len(self.obj_ids)} objects, backend={self.backend}, "
                 f"device={self.device}, refine_iters={self.refine_iters}, icp_iters={self.icp_iters}, "
@@ -566,3 +601,24 @@ def _object_infos(obj_ids: list[int], objects: Mapping[int, Any] | None) -> dict
         out[int(o)] = ObjectInfoLite(int(o), str(getattr(m, "name", default_name(o))), diameter, pts,
                                      bool(getattr(m, "symmetric", False)))
     return out
+
+
+def _with_refine_iters(settings: InferenceSettings | None, refine_iters: int | None) -> InferenceSettings:
+    """``settings`` (none: the model's own) with the ``refine_iters`` argument, which is its field."""
+    settings = settings or InferenceSettings()
+    if refine_iters is None or refine_iters == settings.refine_iters:
+        return settings
+    if settings.refine_iters is not None:
+        raise Mpf6dError(f"refine_iters given twice ({refine_iters} and the settings' {settings.refine_iters}): "
+                         "keep one")
+    return dataclasses.replace(settings, refine_iters=refine_iters)
+
+
+def _config_with(config: dict, settings: InferenceSettings) -> dict:
+    """The experiment config ``config`` with the settings in its model section (what the estimator runs)."""
+    changes = settings.model_overrides()
+    if not changes:
+        return config
+    from mpf6d.configtools import to_dict
+
+    return {**config, "model": {**config.get("model", {}), **to_dict(changes)}}

@@ -112,12 +112,9 @@ def evaluate(est: Any, dataset: Any, protocol: str, out: str | Path, *, max_fram
     metrics["dataset"] = {"path": str(dataset.path), "format": dataset.format, "split": dataset.split,
                           "frames": len(indices), "frames_in_split": len(dataset), "models": models_folder(models)}
     metrics["results"] = str(csv_path)
+    # the settings scored, as `mpf6d bench --json` names the ones it timed (Estimator.settings)
     metrics["estimator"] = {"checkpoint": checkpoint, "backend": est.backend, "device": est.network_device,
-                            "refine_iters": est.refine_iters, "icp_iters": est.icp_iters,
-                            "icp_num_points": est.icp_num_points, "icp_starts": est.icp_starts,
-                            "icp_start_margin": est.icp_start_margin, "icp_metric": est.icp_metric,
-                            "seg_test_flip": est.seg_test_flip, "mask_components": est.mask_components,
-                            "config": est.config.get("name")}
+                            **est.settings.to_dict(), "config": est.config.get("name")}
     metrics["timing"] = {"seconds_per_frame_mean": total / len(times), "seconds_per_frame_median":
                          statistics.median(times), "frames_per_s": len(times) / total if total > 0 else None}
     if unknown:

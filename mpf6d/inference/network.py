@@ -48,8 +48,11 @@ def check_weights(model: nn.Module, state: Mapping[str, Tensor], where: Path, cf
                       where)
 
 
-def load_network(path: str | Path, expect_config: dict | None = None) -> tuple[nn.Module, Any]:
+def load_network(path: str | Path, expect_config: dict | None = None, settings: Any = None) -> tuple[nn.Module, Any]:
     """The network of a checkpoint (any architecture, eval mode, CPU) and the loaded checkpoint.
+
+    ``settings``: an :class:`~mpf6d.inference.settings.InferenceSettings` the network is built with (its
+    model config is the checkpoint's with them; the checkpoint itself is returned as read).
 
     Raises :class:`ConfigError` naming what differs when the model config or the weights do not fit
     this version of mpf6d, or when ``expect_config`` differs from the checkpoint's config.
@@ -62,6 +65,8 @@ def load_network(path: str | Path, expect_config: dict | None = None) -> tuple[n
     if expect_config is not None:
         check_config(ckpt, expect_config)
     mcfg = model_config_of(ckpt.config, ckpt.path, ckpt.mpf6d_version)
+    if settings is not None:
+        mcfg = settings.apply_to(mcfg)
     if ckpt.num_classes < 1:
         raise ConfigError("checkpoint lists no objects (obj_ids is empty)", ckpt.path)
     model = build_model(mcfg, ckpt.num_classes)
