@@ -53,7 +53,9 @@ FORMAT_VERSION = 1
 _PREFIXES = ("module.", "_orig_mod.")
 #: model points a checkpoint carries per object (:meth:`ObjectInfo.from_model`): as many as the depth
 #: refinement registers to; 2,000 evenly spread points instead of 500 random vertices took
-#: linemod_synth_small up 1.3 and 1.2 points on two validation sets, 0.7 on its test (docs/models.md)
+#: linemod_synth_small up 1.3 and 1.2 points on two validation sets, 0.7 on its test (2026-12-21, commit
+#: bcc11f6; docs/benchmarks.md, "Depth refinement and inference settings"); both shipped checkpoints carry
+#: them (their cards' export step, docs/models.md#demo_small, docs/models.md#linemod_synth_small)
 OBJECT_POINTS = MAX_MODEL_POINTS
 
 
