@@ -1,7 +1,7 @@
 """Shared fixtures of the inference tests: a rendered dataset and a checkpoint trained on it, built once.
 
-``mpf6d synth`` renders a few 160×120 frames of the embedded default objects; the training engineer's
-``train`` runs two optimiser steps of a tiny ``small`` network on them and writes ``best.pt``. Both are
+``mpf6d synth`` renders a few 160×120 frames of the embedded default objects; ``train`` runs two optimiser
+steps of a tiny ``small`` network on them and writes ``best.pt``. Both are
 built once per test process (the first test that asks) in a temporary folder.
 """
 from __future__ import annotations

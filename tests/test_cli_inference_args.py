@@ -51,7 +51,7 @@ def _one_line_error(capsys, argv: list[str], message: str) -> None:
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
 
 
-def test_eval_predict_and_bench_expose_the_same_inference_flags():
+def test_eval_predict_bench_and_track_expose_the_same_inference_flags():
     shared = argparse.ArgumentParser(add_help=False)
     add_inference_args(shared)
     flags = _options(shared)
@@ -60,8 +60,7 @@ def test_eval_predict_and_bench_expose_the_same_inference_flags():
             "--threads", "--memory-format"} == set(flags)
     dests = {a.dest for a in flags.values()}
     subs = _subparsers()
-    assert "track" not in subs  # there is no tracking command to share them with
-    for name in ("eval", "predict", "bench"):
+    for name in ("eval", "predict", "bench", "track"):
         own = _options(subs[name])
         # the same option strings for the same settings, and nothing else of theirs goes to those settings
         assert {o for o, a in own.items() if a.dest in dests} == set(flags), name

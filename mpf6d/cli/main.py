@@ -14,7 +14,7 @@ import sys
 from mpf6d import __version__
 from mpf6d.errors import Mpf6dError
 
-SUBCOMMANDS = ("data", "synth", "train", "eval", "score", "predict", "bench", "export")
+SUBCOMMANDS = ("data", "synth", "train", "eval", "score", "predict", "track", "bench", "export")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -26,7 +26,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +45,7 @@ from mpf6d.inference.backends import BACKENDS, OnnxBackend, TorchBackend
 from mpf6d.inference.frames import InputFrame, iter_frames
 from mpf6d.inference.inputs import PreparedFrame, prepare_frame
 from mpf6d.inference.network import load_network, model_config_of
+from mpf6d.inference.poses import ObjectPose
 from mpf6d.inference.settings import FIELD_KEYS, MODEL_KEYS, InferenceSettings
 from mpf6d.inference.settings import mask_components as _mask_components
 from mpf6d.inference.settings import one_of as _one_of
@@ -54,41 +55,6 @@ from mpf6d.models.config import ModelConfig
 from mpf6d.models.mpf6d import depth_refine
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class ObjectPose:
-    """One object found in a frame, with its estimated pose.
-
-    Attributes:
-        obj_id: the dataset's object id; name: its name (from the checkpoint).
-        R: ``(3, 3)`` float64 rotation model → camera.
-        t: ``(3,)`` float64 translation model → camera, **metres**.
-        confidence: the network's confidence of the chosen point, in (0, 1).
-        mask: ``(H, W)`` bool post-processed predicted mask at the frame's resolution.
-        box: the mask's box ``(x, y, w, h)`` in pixels.
-    """
-
-    obj_id: int
-    name: str
-    R: np.ndarray
-    t: np.ndarray
-    confidence: float
-    mask: np.ndarray = field(repr=False)
-    box: tuple[int, int, int, int] = (0, 0, 0, 0)
-
-    @property
-    def pose(self) -> np.ndarray:
-        """Homogeneous ``(4, 4)`` pose model → camera (translation in metres)."""
-        from mpf6d.geometry.numpy import pose_to_matrix
-
-        return pose_to_matrix(self.R, self.t)
-
-    def to_dict(self) -> dict:
-        """JSON-ready: obj_id, name, confidence, R (row-major 3×3), t (m), pose (4×4), box, mask pixels."""
-        return {"obj_id": int(self.obj_id), "name": self.name, "confidence": float(self.confidence),
-                "R": self.R.tolist(), "t": self.t.tolist(), "pose": self.pose.tolist(),
-                "box_xywh": [int(v) for v in self.box], "mask_pixels": int(self.mask.sum())}
 
 
 @dataclass
@@ -412,6 +378,19 @@ class Estimator:
             poses, prepared = self.predict_prepared(f.rgb, f.depth, k, scale)
             yield prepared, poses
 
+    def track(self, source: Iterable[Any], K: Any = None, depth_scale: float | None = None,
+              settings: Any = None) -> Iterator[list[ObjectPose]]:
+        """The poses of each frame of a stream, in order: the first frame (and every object that appears
+        or comes back) by the full pipeline, the others followed from last frame's pose through the depth
+        (:class:`~mpf6d.inference.tracker.Tracker`, ``settings`` a
+        :class:`~mpf6d.inference.tracker.TrackSettings`). ``source``, ``K``, ``depth_scale``: as
+        :meth:`stream`'s. Yields lists of :class:`~mpf6d.inference.tracker.TrackedPose` (an
+        :class:`ObjectPose` with its ``state``: ``detected``, ``redetected`` or ``tracked``)."""
+        from mpf6d.inference.tracker import Tracker
+
+        for _, poses in Tracker(self, settings).track(source, K, depth_scale):
+            yield poses
+
     def draw(self, frame: PreparedFrame | InputFrame, poses: list[ObjectPose], **kwargs: Any) -> np.ndarray:
         """The frame's RGB with the poses drawn (:func:`~mpf6d.inference.visualize.draw_poses`)."""
         from mpf6d.inference.inputs import prepare_K, prepare_rgb
@@ -439,20 +418,30 @@ class Estimator:
 
     def _run_locked(self, frames: list[PreparedFrame], timer: StageTimer | _NoTimer,
                     label_override: Tensor | None) -> list[list[ObjectPose]]:
-        B = len(frames)
-        H, W = frames[0].rgb.shape[:2]
-        be = self._backend
         rgb, depth, K = self._tensors(frames)
         timer.start()
-        label_prob = None
-        if self.mask_components > 1:  # mask hypotheses: their class mass needs the probabilities
-            label, label_prob = (x.to(self.device) for x in be.segment_with_prob(rgb))
-        else:
-            label = be.segment(rgb).to(self.device)
+        label, label_prob = self._segment(rgb)
         if label_override is not None:
             label = label_override.to(self.device)
             label_prob = None if label_prob is None else torch.ones(label.shape, device=self.device)
         timer.lap("segmentation")
+        return self._poses_from_labels(frames, rgb, depth, K, label, label_prob, timer)
+
+    def _segment(self, rgb: Tensor) -> tuple[Tensor, Tensor | None]:
+        """The label map ``(B, h, w)`` of the segmentation stage, and the label's probability where mask
+        hypotheses need it (``mask_components`` > 1; else None)."""
+        if self.mask_components > 1:  # mask hypotheses: their class mass needs the probabilities
+            label, prob = (x.to(self.device) for x in self._backend.segment_with_prob(rgb))
+            return label, prob
+        return self._backend.segment(rgb).to(self.device), None
+
+    def _poses_from_labels(self, frames: list[PreparedFrame], rgb: Tensor, depth: Tensor, K: Tensor, label: Tensor,
+                           label_prob: Tensor | None, timer: StageTimer | _NoTimer) -> list[list[ObjectPose]]:
+        """Every stage after the segmentation, for the classes of ``label`` ``(B, h, w)`` (a class left out of
+        it is not posed: the tracker poses only the objects it does not track)."""
+        B = len(frames)
+        H, W = frames[0].rgb.shape[:2]
+        be = self._backend
         generator = torch.Generator(device=self.device).manual_seed(self.model_config.sample_seed)
         props = self._glue.propose_and_crop(label, rgb, depth, K, generator, label_prob, self.mask_components)
         props = props.select(props.valid)  # no depth under the mask: not posed (DenseFusion's "lost")

@@ -1,0 +1,146 @@
+"""Tracking through a stream (mpf6d.inference.tracker, ``Estimator.track``, ``mpf6d track``).
+
+The shipped ``demo_small`` tracks frames of the embedded default objects rendered here (seed 7, which no
+training set of it used): the first frame is detected by the full pipeline, the next ones followed from
+last frame's pose through the depth; a frame without depth loses every object, and the next detection
+frame finds them again.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from inference_data import one_torch_thread  # noqa: F401 (fixture)
+from mpf6d.cli.main import main
+from mpf6d.data import open_dataset
+from mpf6d.errors import ConfigError, Mpf6dError
+from mpf6d.inference.tracker import TrackSettings, Tracker, predicted_pose
+
+REPO = Path(__file__).resolve().parents[1]
+DEMO_SMALL = REPO / "checkpoints" / "demo_small.pt"
+#: a followed pose stays this close (mean model-point distance, metres) to the ground truth on a still
+#: stream; the detection itself is within a few millimetres on these frames
+MAX_STILL_ERROR = 0.01
+
+
+@pytest.fixture(scope="module")
+def still(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("still") / "data"
+    assert main(["synth", "--models", "default", "--out", str(out), "--train-frames", "0", "--test-frames", "1",
+                 "--objects-per-frame", "3", "--seed", "7", "--workers", "1", "--no-progress"]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def estimator():
+    from mpf6d import Estimator
+
+    return Estimator.from_checkpoint(DEMO_SMALL, device="cpu")
+
+
+def _error(est, pose, gt) -> float:
+    pts = est.objects[pose.obj_id].points
+    return float(np.linalg.norm(pts @ pose.R.T + pose.t - (pts @ gt.R.T + gt.t), axis=1).mean())
+
+
+def test_the_motion_model_carries_last_frames_motion_forward():
+    def pose(angle_deg: float, x: float) -> np.ndarray:
+        a = np.radians(angle_deg)
+        T = np.eye(4)
+        T[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+        T[:3, 3] = [x, 0.0, 0.8]
+        return T
+
+    prev, now = pose(0.0, 0.00), pose(2.0, 0.01)
+    # constant velocity: the same motion again (D · now, D = now · prev⁻¹)
+    np.testing.assert_allclose(predicted_pose(now, prev, 1.0), now @ np.linalg.inv(prev) @ now, atol=1e-12)
+    np.testing.assert_allclose(predicted_pose(now, None, 1.0), now)  # one frame seen: stay
+    np.testing.assert_allclose(predicted_pose(now, prev, 0.0), now)
+    half = predicted_pose(now, prev, 0.5)  # half the rotation angle and half the translation of the motion
+    D = now @ np.linalg.inv(prev)
+    angle = np.degrees(np.arccos((np.trace((half @ np.linalg.inv(now))[:3, :3]) - 1) / 2))
+    assert angle == pytest.approx(1.0, abs=1e-9)
+    np.testing.assert_allclose((half @ np.linalg.inv(now))[:3, 3], D[:3, 3] / 2, atol=1e-12)
+
+
+def test_bad_settings_are_refused_with_what_to_set():
+    with pytest.raises(ConfigError, match="detect_every must be ≥ 1"):
+        TrackSettings(detect_every=0).validate()
+    with pytest.raises(ConfigError, match="motion_damping must be in"):
+        TrackSettings(motion_damping=1.5).validate()
+
+
+def test_a_still_stream_is_detected_once_then_followed_and_a_lost_object_found_again(still, estimator):
+    ds = open_dataset(still, "test")
+    f = ds[0]
+    gt = {i.obj_id: i for i in f.instances}
+    tracker = Tracker(estimator, TrackSettings(detect_every=3))
+    first = tracker.step(f.rgb, f.depth, f.K)
+    assert {p.state for p in first} == {"detected"} and {p.obj_id for p in first} == set(gt)
+    assert all(_error(estimator, p, gt[p.obj_id]) < MAX_STILL_ERROR for p in first)
+    for _ in range(4):  # followed, not detected again (a detection frame segments, poses no tracked object)
+        poses = tracker.step(f.rgb, f.depth, f.K)
+        assert {p.state for p in poses} == {"tracked"} and {p.obj_id for p in poses} == set(gt)
+        assert all(_error(estimator, p, gt[p.obj_id]) < MAX_STILL_ERROR for p in poses)
+        assert tracker.timings["detect_poses"] == 0.0  # the network's pose branch did not run
+    with pytest.warns(UserWarning):
+        assert tracker.step(f.rgb, np.zeros_like(f.depth), f.K) == []  # no depth: every object lost
+    assert tracker.tracks == {}
+    found = []
+    for _ in range(3):  # the next detection frame (every 3rd) finds them again
+        found += tracker.step(f.rgb, f.depth, f.K)
+    assert {p.state for p in found} >= {"redetected"}
+    assert {p.obj_id for p in found if p.state == "redetected"} == set(gt)
+
+
+def test_estimator_track_takes_a_generator_of_frames(still, estimator):
+    ds = open_dataset(still, "test")
+
+    def camera():  # a camera: frames come one at a time
+        f = ds[0]
+        for _ in range(3):
+            yield f.rgb, f.depth, f.K
+
+    out = list(estimator.track(camera()))
+    assert len(out) == 3
+    assert [sorted({p.state for p in poses}) for poses in out] == [["detected"], ["tracked"], ["tracked"]]
+    assert json.dumps(out[1][0].to_dict())  # JSON-ready, with its state
+    assert out[1][0].to_dict()["state"] == "tracked"
+
+
+def test_track_needs_model_points(estimator):
+    from mpf6d.inference.estimator import ObjectInfoLite
+
+    saved = dict(estimator.objects)
+    try:
+        o = next(iter(estimator.objects))
+        estimator.objects[o] = ObjectInfoLite(o, "x", 0.1, None)
+        with pytest.raises(Mpf6dError, match="model points"):
+            Tracker(estimator)
+    finally:
+        estimator.objects.clear()
+        estimator.objects.update(saved)
+
+
+def test_mpf6d_track_on_a_folder_writes_poses_per_frame_and_the_video(still, tmp_path, capsys):
+    scene = still / "test" / "000000"  # a BOP scene folder is a folder of RGB-D pairs (rgb/, depth/)
+    out = tmp_path / "out"
+    assert main(["track", "--checkpoint", str(DEMO_SMALL), "--frames", str(scene), "--camera",
+                 str(still / "camera.json"), "--out", str(out), "--video", "overlay.gif", "--device", "cpu"]) == 0
+    lines = (out / "poses.jsonl").read_text().splitlines()
+    assert len(lines) == 1
+    rec = json.loads(lines[0])
+    assert rec["frame"] == "000000" and {p["state"] for p in rec["poses"]} == {"detected"}
+    assert (out / "overlay.gif").stat().st_size > 0
+    assert "1 frames" in capsys.readouterr().out
+    # bad input: the errors of mpf6d predict
+    assert main(["track", "--checkpoint", str(DEMO_SMALL), "--frames", str(scene), "--out", str(out)]) == 2
+    assert "needs the intrinsics" in capsys.readouterr().err
+    assert main(["track", "--checkpoint", str(DEMO_SMALL), "--frames", str(tmp_path / "nope"), "--K",
+                 "572,573,325,242", "--out", str(out)]) == 2
+    assert "frames folder not found" in capsys.readouterr().err
+    assert main(["track", "--checkpoint", str(DEMO_SMALL), "--out", str(out)]) == 2
+    assert "give the stream" in capsys.readouterr().err
