@@ -3,7 +3,10 @@ from __future__ import annotations
 
 import argparse
 
+from mpf6d.errors import ConfigError
 from mpf6d.render.config import Camera, DepthNoise, SynthConfig, parse_range
+
+DEFAULT_TEST_FRAMES = 100
 
 
 def register(subparsers) -> None:
@@ -16,7 +19,14 @@ def register(subparsers) -> None:
                         "or 'default' for the embedded default objects")
     p.add_argument("--out", required=True, help="output dataset folder (created; an existing one is completed)")
     p.add_argument("--train-frames", type=int, default=1000, help="frames of the train split (default 1000)")
-    p.add_argument("--test-frames", type=int, default=100, help="frames of the test split (default 100)")
+    p.add_argument("--test-frames", type=int, default=None,
+                   help="still frames of the test split (default 100; not with --sequences)")
+    p.add_argument("--sequences", type=int, default=0,
+                   help="make the test split N sequences for tracking instead of still frames: scene k = sequence "
+                        "k, a moving camera around one scene, moving objects, an occluder passing, objects "
+                        "leaving the view and coming back (default 0: still frames)")
+    p.add_argument("--sequence-length", type=int, default=100,
+                   help="frames per sequence, in time order (default 100)")
     p.add_argument("--seed", type=int, default=0, help="master seed (default 0)")
     p.add_argument("--objects-per-frame", default="3-6", help="annotated objects per frame, min-max (default 3-6)")
     p.add_argument("--distractors", default="2-5", help="unannotated clutter shapes per frame (default 2-5)")
@@ -55,8 +65,13 @@ def register(subparsers) -> None:
 def config_from_args(args: argparse.Namespace) -> SynthConfig:
     """The :class:`SynthConfig` of parsed ``mpf6d synth`` arguments."""
     elevation = args.elevation or ("15:80" if args.layout == "table" else "-90:90")
+    sequences = getattr(args, "sequences", 0) or 0
+    if sequences and args.test_frames is not None:
+        raise ConfigError(f"--test-frames {args.test_frames} with --sequences {sequences}: the test split holds the "
+                          f"sequences ({sequences} × --sequence-length frames); leave out --test-frames")
+    test_frames = 0 if sequences else (DEFAULT_TEST_FRAMES if args.test_frames is None else args.test_frames)
     return SynthConfig(
-        camera=Camera.parse(args.camera), train_frames=args.train_frames, test_frames=args.test_frames,
+        camera=Camera.parse(args.camera), train_frames=args.train_frames, test_frames=test_frames,
         seed=args.seed, objects_per_frame=parse_range(args.objects_per_frame, int, "--objects-per-frame"),
         distractors=parse_range(args.distractors, int, "--distractors"),
         distance=parse_range(args.distance, float, "--distance"),
@@ -64,7 +79,8 @@ def config_from_args(args: argparse.Namespace) -> SynthConfig:
         occluder_prob=args.occluders, depth_noise=DepthNoise.parse(args.depth_noise, args.dark_dropout, args.specular_dropout),
         depth_scale=args.depth_scale, frames_per_scene=args.frames_per_scene, backgrounds=args.backgrounds,
         background_photo_share=args.photo_share,
-        png_compression=args.png_compression)
+        png_compression=args.png_compression, sequences=sequences,
+        sequence_length=getattr(args, "sequence_length", 100))
 
 
 def run(args: argparse.Namespace) -> int:

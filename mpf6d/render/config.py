@@ -103,6 +103,99 @@ class DepthNoise:
 
 
 @dataclass
+class SequenceMotion:
+    """How the camera, the objects and the events of a sequence (``mpf6d synth --sequences``) move, per
+    frame of a 30 frames/s stream (see :mod:`mpf6d.render.sequence`). Ranges ``(min, max)`` are drawn once
+    per sequence (or per event cycle); the ``*_max`` values cap the per-frame change. Lengths in metres,
+    angles in degrees, periods in frames.
+
+    Camera: the eye orbits the scene centre (azimuth advancing in the ``table`` layout, swinging back and
+    forth in ``float``, whose backdrop must stay behind the objects), elevation, distance and roll vary as
+    sinusoids of random phase, and the orbit centre wanders. Per frame the eye moves at most
+    ``wander_step_max + distance_step_max + orbit_step_max`` (:attr:`camera_step_bound`, 2 cm) and the
+    view turns at most ``azimuth_rate_max + elevation_rate_max + roll_rate_max + pan_rate_max``
+    (:attr:`camera_turn_bound`, 3°).
+
+    Attributes:
+        orbit_speed: speed of the eye along the orbit, m/frame.
+        orbit_step_max: cap of the eye's per-frame move from azimuth and elevation together, m.
+        azimuth_rate_max: cap of the per-frame azimuth change, degrees.
+        float_azimuth_swing: amplitude of the azimuth swing in the ``float`` layout, degrees.
+        elevation_swing, elevation_rate_max: amplitude of the elevation sinusoid, its per-frame cap.
+        distance_swing, distance_step_max: amplitude of the distance sinusoid (a fraction of the
+            distance), its per-frame cap in metres.
+        roll_swing, roll_rate_max: amplitude of the roll sinusoid, its per-frame cap.
+        wander, wander_step_max: amplitude of the orbit centre's wander per axis (m), its per-frame cap.
+        period: periods of the sinusoids, frames.
+        moving_objects: how many objects move (as many as fit without touching another object).
+        object_amplitude: how far a moving object strays from its place, m.
+        object_step_max, object_turn_max: per-frame caps of a moving object's move (m) and turn (degrees).
+        pan_rate_max: per-frame cap of the pan that takes an object out of the view, degrees.
+        pan_max: the largest such pan, degrees.
+        pan_hold: frames the object stays out of the view.
+        occluder_half: half the frames an occluder's pass takes (it rests in front of its object for
+            ``occluder_rest`` of them).
+        occluder_rest: the share of the pass the occluder rests in front of its object.
+        occluder_depth: where the occluder passes, as a fraction of its object's depth.
+        quiet: frames without an event at the end of each event cycle.
+    """
+
+    orbit_speed: tuple[float, float] = (0.003, 0.010)
+    orbit_step_max: float = 0.015
+    azimuth_rate_max: float = 0.4
+    float_azimuth_swing: tuple[float, float] = (15.0, 35.0)
+    elevation_swing: tuple[float, float] = (3.0, 10.0)
+    elevation_rate_max: float = 0.2
+    distance_swing: tuple[float, float] = (0.03, 0.10)
+    distance_step_max: float = 0.004
+    roll_swing: tuple[float, float] = (2.0, 6.0)
+    roll_rate_max: float = 0.2
+    wander: float = 0.01
+    wander_step_max: float = 0.001
+    period: tuple[float, float] = (90.0, 240.0)
+    moving_objects: tuple[int, int] = (1, 2)
+    object_amplitude: tuple[float, float] = (0.02, 0.05)
+    object_step_max: float = 0.006
+    object_turn_max: float = 1.5
+    pan_rate_max: float = 2.2
+    pan_max: float = 50.0
+    pan_hold: tuple[int, int] = (4, 8)
+    occluder_half: tuple[int, int] = (8, 10)
+    occluder_rest: float = 0.35
+    occluder_depth: tuple[float, float] = (0.25, 0.4)
+    quiet: tuple[int, int] = (5, 20)
+
+    @property
+    def camera_step_bound(self) -> float:
+        """The most the eye moves in one frame, m."""
+        return self.wander_step_max + self.distance_step_max + self.orbit_step_max
+
+    @property
+    def camera_turn_bound(self) -> float:
+        """The most the view turns in one frame, degrees."""
+        return self.azimuth_rate_max + self.elevation_rate_max + self.roll_rate_max + self.pan_rate_max
+
+    def validate(self) -> None:
+        for name in ("orbit_speed", "float_azimuth_swing", "elevation_swing", "distance_swing", "roll_swing",
+                     "period", "moving_objects", "object_amplitude", "pan_hold", "occluder_half",
+                     "occluder_depth", "quiet"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi:
+                raise ConfigError(f"sequence motion {name} {lo}-{hi}: need 0 <= min <= max")
+        if self.period[0] <= 0 or self.occluder_half[0] < 2 or not 0 < self.occluder_depth[1] < 1:
+            raise ConfigError("sequence motion: periods > 0, occluder_half >= 2 frames, occluder_depth in (0, 1)")
+        if not 0 <= self.occluder_rest < 1 or self.distance_swing[1] >= 0.5:
+            raise ConfigError("sequence motion: occluder_rest in [0, 1), distance_swing below 0.5")
+        for name in ("orbit_step_max", "azimuth_rate_max", "elevation_rate_max", "distance_step_max",
+                     "roll_rate_max", "wander", "wander_step_max", "object_step_max", "object_turn_max",
+                     "pan_rate_max", "pan_max"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"sequence motion {name} {getattr(self, name)}: must be >= 0")
+        if self.pan_rate_max <= 0:
+            raise ConfigError("sequence motion pan_rate_max: must be > 0")
+
+
+@dataclass
 class SynthConfig:
     """What to render.
 
@@ -127,6 +220,11 @@ class SynthConfig:
         background_photo_share: with ``backgrounds``, the probability that a background is one of its
             images rather than a procedural texture.
         png_compression: zlib level of the written PNGs (low is fast; the files are larger).
+        sequences: 0 for a test split of still frames (``test_frames`` of them); N > 0 makes the test split
+            N sequences (BOP scene k = sequence k) of ``sequence_length`` frames each, in time order, and
+            then ``test_frames`` must be 0 (see :mod:`mpf6d.render.sequence`).
+        sequence_length: frames per sequence.
+        motion: how a sequence moves (:class:`SequenceMotion`).
     """
 
     camera: Camera = field(default_factory=lambda: Camera(*CAMERA_PRESETS["linemod"]))
@@ -146,10 +244,24 @@ class SynthConfig:
     backgrounds: str | None = None
     background_photo_share: float = 1.0
     png_compression: int = 1
+    sequences: int = 0
+    sequence_length: int = 100
+    motion: SequenceMotion = field(default_factory=SequenceMotion)
 
     def validate(self) -> None:
         """Raise ConfigError on impossible settings."""
-        if self.train_frames < 0 or self.test_frames < 0 or self.train_frames + self.test_frames == 0:
+        if int(self.sequences) != self.sequences or self.sequences < 0:
+            raise ConfigError(f"--sequences {self.sequences}: must be a whole number >= 0")
+        if self.sequences and (int(self.sequence_length) != self.sequence_length or self.sequence_length < 1):
+            raise ConfigError(f"--sequence-length {self.sequence_length}: must be a whole number >= 1")
+        if self.sequences and self.test_frames:
+            raise ConfigError(f"--test-frames {self.test_frames} with --sequences {self.sequences}: with sequences "
+                              "the test split holds them (sequences × sequence length frames); leave out "
+                              "--test-frames (in Python: test_frames=0)")
+        if self.sequences:
+            self.motion.validate()
+        if self.train_frames < 0 or self.test_frames < 0 or (
+                self.train_frames + self.test_frames == 0 and not self.sequences):
             raise ConfigError(f"nothing to render: --train-frames {self.train_frames} --test-frames "
                               f"{self.test_frames} (need at least one frame)")
         lo, hi = self.objects_per_frame
@@ -184,13 +296,19 @@ class SynthConfig:
             raise ConfigError(f"--seed {self.seed}: must be a whole number >= 0")
 
     def identity(self) -> dict:
-        """Settings that define the dataset's content (frame counts excluded: a dataset may grow)."""
+        """Settings that define the dataset's content (frame and sequence counts excluded: a dataset may
+        grow). A dataset whose test split holds sequences has ``sequence_length`` and ``motion`` in it, so
+        a rerun with other sequence settings, or with still test frames, is refused."""
         d = asdict(self)
         d.pop("train_frames")
         d.pop("test_frames")
         d.pop("png_compression")  # same pixels, other file sizes
         if self.backgrounds is None:  # no images to share: datasets rendered before the field keep their identity
             d.pop("background_photo_share")
+        d.pop("sequences")  # a count, like the frame counts: more sequences extend the dataset
+        if not self.sequences:  # still frames: the identity they had before sequences existed
+            d.pop("sequence_length")
+            d.pop("motion")
         return d
 
 

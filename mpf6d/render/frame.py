@@ -101,6 +101,22 @@ def distractor_pool(seed: int) -> list[RenderMesh]:
     return pool
 
 
+OCCLUDER_PANELS = 4
+
+
+def occluder_panels(seed: int) -> list[RenderMesh]:
+    """Patterned square panels (1 × 1 × 0.02, scaled when drawn) that pass in front of objects in
+    sequences, from ``seed``."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 17]))
+    panels = []
+    for k in range(OCCLUDER_PANELS):
+        a, b = (tuple(float(x) for x in rng.uniform(0.1, 1.0, 3)) for _ in range(2))
+        color = [P.solid(a), P.stripes(a, b, int(rng.integers(2)), float(rng.uniform(0.1, 0.4))),
+                 P.checker(a, b, float(rng.uniform(0.08, 0.25))), P.dots(a, b, float(rng.uniform(0.12, 0.25)), 0.04)][k]
+        panels.append(RenderMesh.from_part(P.box((1.0, 1.0, 0.02), color=color, step=0.05), f"occluder_{k}"))
+    return panels
+
+
 def _backdrop_quad() -> RenderMesh:
     v = np.array([[-0.5, -0.5, 0], [0.5, -0.5, 0], [0.5, 0.5, 0], [-0.5, 0.5, 0]], np.float32)
     n = np.tile(np.array([0, 0, 1], np.float32), (4, 1))
@@ -134,6 +150,8 @@ class FrameRenderer:
                                             photo_share=cfg.background_photo_share)
         self.rgb_noise = NoiseField(cam.height, cam.width, 3, cfg.seed, as_bytes=True)
         self.depth_noise = NoiseField(cam.height, cam.width, 1, cfg.seed)
+        self.panel_handles: list[int] = []  # occluder panels, uploaded with the first sequence frame
+        self._plans: dict[int, object] = {}
 
     def _project_bbox(self, vertices: np.ndarray, pose: np.ndarray) -> np.ndarray:
         """Conservative pixel box (u0, v0, u1, v1) of a mesh under ``pose`` (all vertices in front)."""
@@ -145,18 +163,57 @@ class FrameRenderer:
         return np.array([u.min(), v.min(), u.max(), v.max()])
 
     def render(self, split: str, index: int) -> FrameResult:
-        """Render frame ``index`` of ``split`` with its ground truth."""
+        """Render frame ``index`` of ``split`` (still frames) with its ground truth."""
         cfg, cam = self.cfg, self.cfg.camera
-        W, H = cam.width, cam.height
         t0 = time.process_time()
         rng = frame_rng(cfg.seed, split, index)
         scene: Scene = sample_scene(rng, cfg, self.geometry, self.pool_geometry)
         backdrop_img = self.backgrounds.sample(rng)
         far_img = self.backgrounds.sample(rng)
+
+        def far(empty: np.ndarray) -> np.ndarray:
+            import cv2
+
+            return cv2.resize(far_img, (cam.width, cam.height), interpolation=cv2.INTER_LINEAR)
+
+        return self._draw(scene, backdrop_img, far, rng, t0)
+
+    def sequence_plan(self, k: int):
+        """The :class:`~mpf6d.render.sequence.SequencePlan` of sequence ``k`` (cached: frames of a
+        sequence are rendered one after another)."""
+        from mpf6d.render.sequence import SequencePlan
+
+        if k not in self._plans:
+            if len(self._plans) >= 4:
+                self._plans.pop(next(iter(self._plans)))
+            self._plans[k] = SequencePlan(self.cfg, k, self.geometry, self.pool_geometry, self.backgrounds,
+                                          OCCLUDER_PANELS)
+        return self._plans[k]
+
+    def render_sequence(self, k: int, frame: int) -> FrameResult:
+        """Render frame ``frame`` of sequence ``k`` with its ground truth: a pure function of (seed, k,
+        frame) and the settings."""
+        from mpf6d.render.sequence import frame_noise_rng
+
+        t0 = time.process_time()
+        if not self.panel_handles:
+            self.panel_handles = [self.renderer.add_mesh(m) for m in occluder_panels(self.cfg.seed)]
+        plan = self.sequence_plan(k)
+        state = plan.frame(frame)
+        rng = frame_noise_rng(self.cfg.seed, k, frame)
+        return self._draw(state.scene, plan.backdrop_img,
+                          lambda empty: plan.far_background(state.scene.cam_R_w2c, empty), rng, t0)
+
+    def _draw(self, scene: Scene, backdrop_img: np.ndarray, far, rng: np.random.Generator, t0: float) -> FrameResult:
+        """Render ``scene``: ``far(empty)`` gives the far background ``(H, W, 3)`` (used where ``empty``),
+        ``rng`` draws the sensor noise."""
+        cfg, cam = self.cfg, self.cfg.camera
+        W, H = cam.width, cam.height
         t1 = time.process_time()
 
         items = [DrawItem(self.handles[o.index], o.pose, k + 1) for k, o in enumerate(scene.objects)]
         items += [DrawItem(self.pool_handles[d.index], d.pose, DISTRACTOR_INST_ID, d.tint) for d in scene.distractors]
+        items += [DrawItem(self.panel_handles[o.index], o.pose, DISTRACTOR_INST_ID, o.tint) for o in scene.occluders]
         if scene.backdrop is not None:
             self.renderer.replace_texture(self.backdrop_tex, backdrop_img, flip=False)
             items.append(DrawItem(self.backdrop, scene.backdrop, 0, texture=self.backdrop_tex,
@@ -199,13 +256,10 @@ class FrameRenderer:
         t2 = time.process_time()
 
         # Composite the far background where nothing was drawn.
-        import cv2
-
         rgb = res.rgb
         empty = res.depth == 0
         if empty.any():
-            far = cv2.resize(far_img, (W, H), interpolation=cv2.INTER_LINEAR)
-            rgb = np.where(empty[:, :, None], far, rgb)
+            rgb = np.where(empty[:, :, None], far(empty), rgb)
         rgb = apply_rgb_noise(rgb, cfg.rgb_noise, rng, self.rgb_noise)
         depth = apply_depth_noise(res.depth, rgb, cfg.depth_noise, rng, self.depth_noise)
         t3 = time.process_time()

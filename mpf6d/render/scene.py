@@ -59,6 +59,8 @@ class Scene:
         backdrop_uv_scale: texture repeats across the quad.
         cam_R_w2c, cam_t_w2c: the camera pose in the world (table) frame, metres.
         lighting: the light, camera frame.
+        occluders: occluder panels of a sequence (``index`` into the renderer's panel meshes), scaled
+            camera-frame poses; empty for still frames.
     """
 
     objects: list[Placed]
@@ -68,6 +70,7 @@ class Scene:
     cam_R_w2c: np.ndarray
     cam_t_w2c: np.ndarray
     lighting: Lighting = field(default_factory=Lighting)
+    occluders: list[Placed] = field(default_factory=list)
 
 
 def _rz(angle: float) -> np.ndarray:

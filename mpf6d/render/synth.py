@@ -1,9 +1,11 @@
 """The synthetic dataset generator behind ``mpf6d synth``: models in, a BOP dataset out.
 
 Frames are rendered by worker processes (one per core; each a single-threaded llvmpipe context, which
-scales almost linearly), each frame from a seed derived from (seed, split, index), so the bytes written
-do not depend on the number of workers or on interruptions. Re-running into the same folder skips the
-finished frames; a folder that holds another dataset (other models or settings) is refused.
+scales almost linearly), each frame from a seed derived from (seed, split, index) — or, for the
+sequences of a test split made with ``cfg.sequences``, from (seed, sequence, frame) (see
+:mod:`mpf6d.render.sequence`) — so the bytes written do not depend on the number of workers or on
+interruptions. Re-running into the same folder skips the finished frames; a folder that holds another
+dataset (other models or settings) is refused.
 """
 from __future__ import annotations
 
@@ -32,6 +34,7 @@ log = logging.getLogger(__name__)
 MANIFEST = "mpf6d_synth.json"
 MANIFEST_FORMAT = "mpf6d-synth/1"
 SPLITS = ("train", "test")
+SEQUENCE_SPLIT = "test"  # the split that --sequences fills
 # Frames handed to a worker at a time: small enough for a smooth progress bar and little lost work.
 CHUNK_FRAMES = 4
 
@@ -233,6 +236,16 @@ def _init_pool_worker(meshes: list[RenderMesh], obj_ids: list[int], cfg: SynthCo
         _WORKER["init_error"] = e
 
 
+def holds_sequences(cfg: SynthConfig, split: str) -> bool:
+    """Whether ``split`` holds sequences (the test split with ``cfg.sequences``) rather than still frames."""
+    return bool(cfg.sequences) and split == SEQUENCE_SPLIT
+
+
+def frames_per_scene(cfg: SynthConfig, split: str) -> int:
+    """Frames per BOP scene folder of ``split``: a sequence's length, or ``cfg.frames_per_scene``."""
+    return cfg.sequence_length if holds_sequences(cfg, split) else cfg.frames_per_scene
+
+
 def _render_chunk(tasks: list[tuple[str, int]]) -> list[tuple[str, int, dict[str, float]]]:
     if "init_error" in _WORKER:
         raise _WORKER["init_error"]
@@ -240,8 +253,9 @@ def _render_chunk(tasks: list[tuple[str, int]]) -> list[tuple[str, int, dict[str
     cfg: SynthConfig = _WORKER["cfg"]
     done = []
     for split, index in tasks:
-        frame = fr.render(split, index)
-        scene_id, im_id = divmod(index, cfg.frames_per_scene)
+        scene_id, im_id = divmod(index, frames_per_scene(cfg, split))
+        # frame index of a sequence split: sequence × length + frame
+        frame = fr.render_sequence(scene_id, im_id) if holds_sequences(cfg, split) else fr.render(split, index)
         t = dict(frame.timings)
         t.update(write_frame(_WORKER["out"], split, scene_id, im_id, frame, cfg.camera.K, cfg.depth_scale,
                              cfg.png_compression))
@@ -297,10 +311,17 @@ def synthesize(models: str | Path, out: str | Path, cfg: SynthConfig, units: str
                                                 "fx": cam.fx, "fy": cam.fy, "height": cam.height,
                                                 "width": cam.width}, indent=2))
     counts = {"train": cfg.train_frames, "test": cfg.test_frames}
-    if manifest is not None:  # a dataset only grows: keep frames an earlier run rendered
+    n_seq = cfg.sequences
+    if manifest is not None:  # a dataset only grows: keep frames (and sequences) an earlier run rendered
         counts = {s: max(counts[s], int(manifest.get("frames", {}).get(s, 0))) for s in SPLITS}
+        if n_seq:
+            n_seq = max(n_seq, int(manifest.get("sequences", {}).get("count", 0)))
+    if n_seq:
+        counts[SEQUENCE_SPLIT] = n_seq * cfg.sequence_length
     man = {"format": MANIFEST_FORMAT, **identity, "frames": counts,
            "objects": {str(i): n for i, n in zip(model_set.obj_ids, model_set.names)}}
+    if n_seq:  # (absent for still test frames: their manifests stay as they were)
+        man["sequences"] = {"split": SEQUENCE_SPLIT, "count": n_seq, "length": cfg.sequence_length}
     update_text(out / MANIFEST, json.dumps(man, indent=2))
 
     # what is left to do
@@ -309,9 +330,10 @@ def synthesize(models: str | Path, out: str | Path, cfg: SynthConfig, units: str
     skipped = 0
     for split in SPLITS:
         n = counts[split]
-        for scene_id in range((n + cfg.frames_per_scene - 1) // cfg.frames_per_scene):
-            first = scene_id * cfg.frames_per_scene
-            ids = set(range(first, min(n, first + cfg.frames_per_scene)))
+        per_scene = frames_per_scene(cfg, split)
+        for scene_id in range((n + per_scene - 1) // per_scene):
+            first = scene_id * per_scene
+            ids = set(range(first, min(n, first + per_scene)))
             prepare_scene_dirs(out, split, scene_id)
             done = {first + i for i in finished_frames(out, split, scene_id)}
             skipped += len(ids & done)
@@ -342,7 +364,7 @@ def synthesize(models: str | Path, out: str | Path, cfg: SynthConfig, units: str
                 rendered += 1
                 for k, v in t.items():
                     stage[k] = stage.get(k, 0.0) + v
-                key = (split, index // cfg.frames_per_scene)
+                key = (split, index // frames_per_scene(cfg, split))
                 scenes[key].discard(index)
                 if not scenes[key]:
                     merge_scene(out, split, key[1])
