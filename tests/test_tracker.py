@@ -87,13 +87,25 @@ def test_a_still_stream_is_detected_once_then_followed_and_a_lost_object_found_a
         assert all(_error(estimator, p, gt[p.obj_id]) < MAX_STILL_ERROR for p in poses)
         assert tracker.timings["detect_poses"] == 0.0  # the network's pose branch did not run
     with pytest.warns(UserWarning):
-        assert tracker.step(f.rgb, np.zeros_like(f.depth), f.K) == []  # no depth: every object lost
+        assert tracker.step(f.rgb, np.zeros_like(f.depth), f.K) == []  # no depth: nothing said
+    assert all(t.coasting == 1 for t in tracker.tracks.values())  # kept, unconfirmed
+    back = tracker.step(f.rgb, f.depth, f.K)  # the depth confirms them again where they were
+    assert {p.state for p in back} == {"redetected"} and {p.obj_id for p in back} == set(gt)
+    assert all(_error(estimator, p, gt[p.obj_id]) < MAX_STILL_ERROR for p in back)
+
+
+def test_a_dropped_track_is_found_again_by_the_next_detection_frame(still, estimator):
+    ds = open_dataset(still, "test")
+    f = ds[0]
+    tracker = Tracker(estimator, TrackSettings(detect_every=3, max_coast=0))  # no coasting: dropped at once
+    assert {p.state for p in tracker.step(f.rgb, f.depth, f.K)} == {"detected"}
+    with pytest.warns(UserWarning):
+        assert tracker.step(f.rgb, np.zeros_like(f.depth), f.K) == []
     assert tracker.tracks == {}
-    found = []
-    for _ in range(3):  # the next detection frame (every 3rd) finds them again
-        found += tracker.step(f.rgb, f.depth, f.K)
-    assert {p.state for p in found} >= {"redetected"}
-    assert {p.obj_id for p in found if p.state == "redetected"} == set(gt)
+    assert tracker.step(f.rgb, f.depth, f.K) == []  # frame 2: not a detection frame, nothing tracked
+    found = tracker.step(f.rgb, f.depth, f.K)  # frame 3: segmented whole, posed by the full pipeline
+    assert {p.state for p in found} == {"redetected"} and len(found) == len(f.instances)
+    assert tracker.timings["detect_poses"] > 0.0
 
 
 def test_estimator_track_takes_a_generator_of_frames(still, estimator):
@@ -144,3 +156,40 @@ def test_mpf6d_track_on_a_folder_writes_poses_per_frame_and_the_video(still, tmp
     assert "frames folder not found" in capsys.readouterr().err
     assert main(["track", "--checkpoint", str(DEMO_SMALL), "--out", str(out)]) == 2
     assert "give the stream" in capsys.readouterr().err
+
+
+#: a followed pose on a moving sequence stays this close (mean model-point distance, ADD-S for the symmetric
+#: objects, metres) to the ground truth while the object is in plain view (visib ≥ 0.5); 0.1 d of the
+#: default objects is 8-17 mm
+MAX_MOVING_ERROR = 0.01
+
+
+def test_objects_on_a_moving_sequence_are_followed_within_a_centimetre(tmp_path, estimator):
+    from scipy.spatial import cKDTree
+
+    from mpf6d.data import sequences
+
+    data = tmp_path / "seq"
+    assert main(["synth", "--models", "default", "--out", str(data), "--train-frames", "0", "--sequences", "1",
+                 "--sequence-length", "8", "--objects-per-frame", "2", "--seed", "7", "--workers", "1",
+                 "--no-progress"]) == 0
+    ds = open_dataset(data, "test")
+    frames = [ds[i] for i in sequences(ds)[0]]
+    moved = np.linalg.norm(frames[-1].instances[0].t - frames[0].instances[0].t)
+    assert moved > 0.01  # the camera moved the objects by more than the error allowed
+    states, errors = [], []
+    for f, poses in zip(frames, estimator.track((f.rgb, f.depth, f.K) for f in frames)):
+        by_id = {p.obj_id: p for p in poses}
+        for g in f.instances:
+            if g.visib_fract < 0.5:
+                continue
+            p = by_id.get(g.obj_id)
+            assert p is not None, (f.im_id, g.obj_id)
+            states.append(p.state)
+            pts = estimator.objects[g.obj_id].points
+            est_pts, gt_pts = pts @ p.R.T + p.t, pts @ g.R.T + g.t
+            sym = ds.models[g.obj_id].symmetric
+            errors.append(cKDTree(est_pts).query(gt_pts)[0].mean() if sym
+                          else np.linalg.norm(est_pts - gt_pts, axis=1).mean())
+    assert states.count("tracked") >= len(states) - 2 * 2  # detections: frames 0 and 4
+    assert max(errors) < MAX_MOVING_ERROR, errors

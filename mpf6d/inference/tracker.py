@@ -41,6 +41,12 @@ from mpf6d.inference.poses import ObjectPose
 
 #: the states of a :class:`TrackedPose`
 STATES = ("detected", "tracked", "redetected")
+#: pixels around the projected model where the image shift is measured, and the phase correlation's
+#: response under which the shift is not trusted (a flat or occluded window)
+SHIFT_MARGIN = 24
+SHIFT_MIN_RESPONSE = 0.05
+#: the most detection frames a class the depth keeps refuting is skipped for
+MAX_BACKOFF = 7
 #: the stages a frame's time is split into (:attr:`Tracker.timings`), milliseconds
 TRACK_STAGES = ("detect_segmentation", "detect_poses", "associate", "icp", "check")
 
@@ -57,32 +63,46 @@ class TrackSettings:
             the start is last frame's pose).
         association_distance: a depth point within this of the model surface at the predicted pose is
             the object's, metres.
-        window_margin: pixels added around the projected model points' box where depth is read.
         num_points: observed points registered per object (drawn from the associated ones).
         min_points: fewer associated depth points than this loses the track (occluded, out of view).
-        min_agreement: the depth agreement of the tracked pose below this loses the track (share of model
+        min_agreement: the depth agreement of a tracked or detected pose below this loses the track (share of model
             points confirmed less contradicted, :func:`~mpf6d.geometry.multi_start_icp.depth_agreement`).
         max_misses: detection frames in a row whose segmentation does not find a tracked object before
             it is lost.
         motion_damping: the share of last frame's motion (rotation angle and translation) carried forward
             into the predicted pose; 0: the last pose itself.
         depth_stride: every this many pixels of the window are read (2: a quarter of them).
+        splat: pixels (odd) each projected model point covers in the model's depth buffer.
+        icp_metric: ``point`` or ``plane`` (None: the estimator's, the shipped models' point to plane).
+        max_coast: frames a track the depth does not confirm is kept (not said) at its last pose, looked
+            for there and by the detection frames, before it is dropped.
+        regain_frames, regain_agreement: a track unconfirmed for at most this many frames is taken up
+            again by the depth alone when its agreement reaches ``regain_agreement``; after a longer gap
+            only a detection frame finds the object again.
+        image_shift: move the predicted pose by the image shift of the object's window since last frame
+            (phase correlation of the grey images), so that a fast pan or a first followed frame (no
+            velocity yet) starts where the object now is.
     """
 
     detect_every: int = 4
-    icp_iters: int = 10
+    icp_iters: int = 5
     icp_max_distance: tuple[float, float] = (0.02, 0.005)
     association_distance: float = 0.02
-    window_margin: int = 12
     num_points: int = 500
     min_points: int = 60
     min_agreement: float = 0.1
     max_misses: int = 2
     motion_damping: float = 1.0
     depth_stride: int = 2
+    splat: int = 5
+    icp_metric: str | None = None
+    image_shift: bool = True
+    max_coast: int = 30
+    regain_frames: int = 30
+    regain_agreement: float = 0.1
 
     def validate(self) -> None:
-        for name in ("detect_every", "num_points", "min_points", "max_misses", "depth_stride"):
+        for name in ("detect_every", "num_points", "min_points", "max_misses", "depth_stride", "splat"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"tracking: {name} must be ≥ 1, got {getattr(self, name)}")
         if self.icp_iters < 0:
@@ -114,6 +134,8 @@ class _Track:
     prev: np.ndarray | None = None
     misses: int = 0
     confidence: float = 0.0
+    followed: int = 0  # frames followed since the (re)detection: the motion model needs two followed poses
+    coasting: int = 0  # frames in a row the depth did not find it (occluded, out of view): kept, not said
 
 
 @dataclass
@@ -154,13 +176,18 @@ class Tracker:
             raise Mpf6dError(f"tracking needs every object's model points; objects {missing} have none "
                              "(a checkpoint carries them; Estimator.set_models gives them to another estimator)")
         self._trees: dict[int, cKDTree] = {}
+        # class → (refutations in a row, detection frames left to skip it): a segmentation that keeps seeing
+        # an object that is not there would otherwise cost the full pipeline at every detection frame
+        self._refuted: dict[int, list[int]] = {}
         self.tracks: dict[int, _Track] = {}
         self._seen = _Seen()
         self.frame_index = 0
         self.timings: dict[str, float] = {}  # ms per stage of the last frame (TRACK_STAGES)
+        self._grey: np.ndarray | None = None  # last frame's grey image (the image shift)
 
     def reset(self) -> None:
         """Forget every track (a new stream, a cut in the video)."""
+        self._grey = None
         self.tracks.clear()
         self._seen = _Seen()
         self.frame_index = 0
@@ -178,9 +205,10 @@ class Tracker:
             poses: list[TrackedPose] = []
             if self.tracks:
                 poses += self._follow(frame)
-            if self.frame_index % self.settings.detect_every == 0 or not self.tracks:
+            if self.frame_index % self.settings.detect_every == 0:
                 poses += self._detect(frame, {p.obj_id for p in poses})
         self.frame_index += 1
+        self._grey = self._grey_of(frame) if self.settings.image_shift else None
         poses.sort(key=lambda p: -p.confidence)
         return poses
 
@@ -205,10 +233,16 @@ class Tracker:
         self.timings["detect_segmentation"] += (time.perf_counter() - t0) * 1000.0
         present = set(torch.unique(label).tolist()) - {0}
         for obj_id, tr in list(self.tracks.items()):
+            if tr.coasting:
+                continue  # not seen by the depth either: the detection below may find it again
             tr.misses = 0 if tr.cls in present else tr.misses + 1
             if tr.misses >= self.settings.max_misses:
                 del self.tracks[obj_id]
-        tracked_cls = torch.tensor([tr.cls for tr in self.tracks.values()] + [0], device=label.device)
+        backed_off = [c for c, (_, wait) in self._refuted.items() if wait > 0]
+        for c in backed_off:
+            self._refuted[c][1] -= 1
+        skip = [tr.cls for tr in self.tracks.values() if not tr.coasting] + backed_off
+        tracked_cls = torch.tensor(skip + [0], device=label.device)
         keep = ~torch.isin(label, tracked_cls)  # the classes not tracked (and not background)
         if not bool(keep.any()):
             return []
@@ -217,21 +251,59 @@ class Tracker:
                                        label_prob, _NoTimer())[0]
         out = []
         for p in found:
-            if p.obj_id in followed or p.obj_id in self.tracks:
+            if p.obj_id in followed or (p.obj_id in self.tracks and not self.tracks[p.obj_id].coasting):
                 continue
             cls = est.obj_ids.index(p.obj_id) + 1
             agreement = float(self._agreement(depth, K, [cls], p.R[None], p.t[None])[0])
+            if agreement < self.settings.min_agreement:  # the depth refutes it: neither said nor tracked
+                n = self._refuted.get(cls, [0, 0])[0] + 1
+                self._refuted[cls] = [n, min(2 ** (n - 1) - 1, MAX_BACKOFF)]  # skip 0, 1, 3, 7 detections
+                continue
+            self._refuted.pop(cls, None)
             state = "redetected" if p.obj_id in self._seen.ever else "detected"
             out.append(TrackedPose(p.obj_id, p.name, p.R, p.t, p.confidence, p.mask, p.box, state, agreement))
-            if agreement >= self.settings.min_agreement:  # a pose the depth refutes starts no track
-                pose = np.eye(4)
-                pose[:3, :3], pose[:3, 3] = p.R, p.t
-                self.tracks[p.obj_id] = _Track(p.obj_id, cls, pose, None, 0, p.confidence)
-                self._seen.ever.add(p.obj_id)
+            pose = np.eye(4)
+            pose[:3, :3], pose[:3, 3] = p.R, p.t
+            self.tracks[p.obj_id] = _Track(p.obj_id, cls, pose, None, 0, p.confidence)
+            self._seen.ever.add(p.obj_id)
         self.timings["detect_poses"] += (time.perf_counter() - t1) * 1000.0
         return out
 
     # ------------------------------------------------------------------------------------ following
+    @staticmethod
+    def _grey_of(frame: PreparedFrame) -> np.ndarray:
+        import cv2
+
+        return cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
+
+    def _shifted(self, grey: np.ndarray, pose: np.ndarray, K: np.ndarray, obj_id: int) -> np.ndarray:
+        """``pose`` moved by the image shift of the object's window from last frame to this one (phase
+        correlation), as a translation at the object's depth; ``pose`` itself when the shift is unsure."""
+        import cv2
+
+        pts = np.asarray(self.est.objects[obj_id].points, dtype=np.float64)
+        cam = pts @ pose[:3, :3].T + pose[:3, 3]
+        cam = cam[cam[:, 2] > 1e-3]
+        if len(cam) == 0 or self._grey is None:
+            return pose
+        uv = cam[:, :2] / cam[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+        H, W = grey.shape
+        m = SHIFT_MARGIN
+        u0, v0 = np.floor(uv.min(0)).astype(int) - m
+        u1, v1 = np.ceil(uv.max(0)).astype(int) + m
+        u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, W), min(v1, H)
+        if u1 - u0 < 16 or v1 - v0 < 16:
+            return pose
+        a, b = self._grey[v0:v1, u0:u1], grey[v0:v1, u0:u1]
+        win = cv2.createHanningWindow((u1 - u0, v1 - v0), cv2.CV_32F)
+        (du, dv), response = cv2.phaseCorrelate(a, b, win)
+        if response < SHIFT_MIN_RESPONSE:
+            return pose
+        z = float(np.median(cam[:, 2]))
+        out = pose.copy()
+        out[:3, 3] += [du * z / K[0, 0], dv * z / K[1, 1], 0.0]
+        return out
+
     def _tree(self, obj_id: int) -> cKDTree:
         if obj_id not in self._trees:
             self._trees[obj_id] = cKDTree(np.asarray(self.est.objects[obj_id].points, dtype=np.float64))
@@ -240,26 +312,39 @@ class Tracker:
     def _associate(self, frame: PreparedFrame, obj_id: int, pose: np.ndarray,
                    rng: np.random.Generator) -> tuple[np.ndarray | None, np.ndarray]:
         """``(num_points, 3)`` camera-frame depth points (metres) of the object at ``pose``, or None when
-        fewer than ``min_points`` fit; and the ``(H, W)`` bool mask of the pixels they came from."""
+        fewer than ``min_points`` fit; and the ``(H, W)`` bool mask of the pixels they came from.
+
+        A pixel is the object's when the model at ``pose`` covers it (its points splatted into a depth
+        buffer, holes closed by a local minimum over ``splat`` pixels), the observed depth there is within
+        ``association_distance`` of the model's front surface, and its 3-D point within that of the model
+        surface: the support under an object and an occluder in front of it fail one of the two."""
+        import cv2
+
         s = self.settings
         H, W = frame.depth.shape
         mask = np.zeros((H, W), dtype=bool)
         pts = np.asarray(self.est.objects[obj_id].points, dtype=np.float64)
         cam = pts @ pose[:3, :3].T + pose[:3, 3]
-        front = cam[:, 2] > 1e-3
-        if not front.any():
+        cam = cam[cam[:, 2] > 1e-3]
+        if len(cam) == 0:
             return None, mask
         K = frame.K.astype(np.float64)
-        uv = cam[front, :2] / cam[front, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
-        u0, v0 = np.floor(uv.min(0)).astype(int) - s.window_margin
-        u1, v1 = np.ceil(uv.max(0)).astype(int) + s.window_margin
-        u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, W - 1), min(v1, H - 1)
+        u = np.round(cam[:, 0] / cam[:, 2] * K[0, 0] + K[0, 2]).astype(int)
+        v = np.round(cam[:, 1] / cam[:, 2] * K[1, 1] + K[1, 2]).astype(int)
+        r = s.splat // 2 + 1
+        u0, v0 = max(int(u.min()) - r, 0), max(int(v.min()) - r, 0)
+        u1, v1 = min(int(u.max()) + r, W - 1), min(int(v.max()) + r, H - 1)
         if u1 <= u0 or v1 <= v0:
             return None, mask  # out of view
+        inside = (u >= u0) & (u <= u1) & (v >= v0) & (v <= v1)
+        zbuf = np.full((v1 - v0 + 1, u1 - u0 + 1), np.inf, dtype=np.float32)
+        np.minimum.at(zbuf, (v[inside] - v0, u[inside] - u0), cam[inside, 2].astype(np.float32))
+        zbuf = cv2.erode(zbuf, np.ones((s.splat, s.splat), np.uint8))  # a local minimum: the front surface
         st = s.depth_stride
+        zb = zbuf[::st, ::st]
         vv, uu = np.mgrid[v0:v1 + 1:st, u0:u1 + 1:st]
         z = frame.depth[vv, uu].astype(np.float64)
-        ok = z > 0
+        ok = (z > 0) & np.isfinite(zb) & (np.abs(z - zb) <= s.association_distance)
         if int(ok.sum()) < s.min_points:
             return None, mask
         uu, vv, z = uu[ok], vv[ok], z[ok]
@@ -284,17 +369,33 @@ class Tracker:
         tol = self.est.model_config.icp_verify_distance
         return depth_agreement(depth, K, frame, points[cls], Rt, tt, tol).cpu().numpy()
 
+    def _coast(self, tr: _Track) -> None:
+        """A track the depth did not confirm this frame: kept at its last pose for up to ``max_coast``
+        frames (an occlusion, a look away), its velocity forgotten; then dropped."""
+        tr.coasting += 1
+        tr.followed, tr.prev = 0, None
+        if tr.coasting > self.settings.max_coast:
+            del self.tracks[tr.obj_id]
+
     def _follow(self, frame: PreparedFrame) -> list[TrackedPose]:
         """Each track moved to this frame: predicted pose, its depth points, ICP, the check."""
         s, est = self.settings, self.est
         t0 = time.perf_counter()
         rng = np.random.default_rng(est.model_config.sample_seed + self.frame_index)
+        grey = self._grey_of(frame) if s.image_shift and self._grey is not None else None
         items = []
         for obj_id, tr in list(self.tracks.items()):
-            pred = predicted_pose(tr.pose, tr.prev, s.motion_damping)
+            if tr.coasting:  # unseen: looked for where it was last
+                pred = tr.pose
+            elif grey is not None:  # where the image says the object went (a pan, a first followed frame)
+                pred = self._shifted(grey, tr.pose, frame.K.astype(np.float64), obj_id)
+            else:
+                # a detection's pose is off by its own error: the motion from it to the first followed pose
+                # is mostly that correction, not the camera's motion
+                pred = predicted_pose(tr.pose, tr.prev if tr.followed >= 2 else None, s.motion_damping)
             P, mask = self._associate(frame, obj_id, pred, rng)
             if P is None:
-                del self.tracks[obj_id]  # occluded or out of view: lost
+                self._coast(tr)  # occluded or out of view: not said, looked for where it was
                 continue
             items.append((tr, pred, P, mask))
         t1 = time.perf_counter()
@@ -307,7 +408,8 @@ class Tracker:
         obs = torch.as_tensor(np.stack([P for _, _, P, _ in items]), dtype=torch.float32, device=dev)
         R0 = torch.as_tensor(np.stack([p[:3, :3] for _, p, _, _ in items]), dtype=torch.float32, device=dev)
         t0_ = torch.as_tensor(np.stack([p[:3, 3] for _, p, _, _ in items]), dtype=torch.float32, device=dev)
-        normals = est._model_normals()[cls] if est.icp_metric == "plane" else None
+        metric = s.icp_metric or est.icp_metric
+        normals = est._model_normals()[cls] if metric == "plane" else None
         R, t = icp_refine(obs, points[cls], R0, t0_, s.icp_iters, tuple(s.icp_max_distance),
                           est.model_config.icp_trim, None, normals)
         t2 = time.perf_counter()
@@ -317,17 +419,23 @@ class Tracker:
         agreement = self._agreement(depth, K, cls.tolist(), R_np, t_np)
         out = []
         for i, (tr, _, _, mask) in enumerate(items):
-            if agreement[i] < s.min_agreement:
-                del self.tracks[tr.obj_id]  # the depth no longer agrees with it: lost
+            regained = tr.coasting > 0
+            # regained by the depth alone only after a short gap and with a clear agreement: after a long
+            # one something else may stand there (a distractor of its shape); the detections find it then
+            need = s.regain_agreement if regained else s.min_agreement
+            if agreement[i] < need or tr.coasting > s.regain_frames:
+                self._coast(tr)  # the depth does not confirm it: not said
                 continue
+            tr.coasting = 0
             pose = np.eye(4)
             pose[:3, :3], pose[:3, 3] = R_np[i], t_np[i]
             tr.prev, tr.pose = tr.pose, pose
+            tr.followed += 1
             info = est.objects[tr.obj_id]
             ys, xs = np.nonzero(mask)
             box = (int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1))
-            out.append(TrackedPose(tr.obj_id, info.name, R_np[i], t_np[i], tr.confidence, mask, box, "tracked",
-                                   float(agreement[i])))
+            out.append(TrackedPose(tr.obj_id, info.name, R_np[i], t_np[i], tr.confidence, mask, box,
+                                   "redetected" if regained else "tracked", float(agreement[i])))
         self.timings["check"] += (time.perf_counter() - t2) * 1000.0
         return out
 
