@@ -111,6 +111,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-frames", type=int, default=None, help="the first N frames of each sequence")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--detect-every", type=int, default=None)
+    p.add_argument("--track-settings", default="{}", metavar="JSON",
+                   help='other TrackSettings fields, e.g. \'{"regain_frames": 3}\'')
     p.add_argument("--skip-detection", action="store_true", help="tracking only (per-frame detection is slow)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -130,7 +132,8 @@ def main(argv: list[str] | None = None) -> int:
     est = Estimator.from_checkpoint(args.checkpoint, device="cpu")
     est.set_models(dataset.models, only_missing=True)
     scenes = sequence_indices(dataset)
-    settings = TrackSettings(**({"detect_every": args.detect_every} if args.detect_every else {}))
+    settings = TrackSettings(**({"detect_every": args.detect_every} if args.detect_every else {}),
+                             **json.loads(args.track_settings))
     load0 = os.getloadavg()[0]
     ways = {}
     t0 = time.perf_counter()

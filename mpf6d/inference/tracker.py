@@ -5,16 +5,20 @@ multi-start depth refinement on every frame. In a stream, last frame's pose move
 far better start than any set of rotations, so :class:`Tracker` runs per frame:
 
 1. **Detection frames** (the first, and every ``detect_every``-th after it): the segmentation on the whole
-   frame. Classes it finds that are not tracked are posed by the estimator's full pipeline (network,
-   refiner, multi-start depth refinement) and start a track (state ``detected``, or ``redetected`` for an
-   object tracked before); tracked classes it does not find count a miss (two in a row: lost).
-2. **Every frame, for each track**: the predicted pose (constant velocity, ``motion_damping`` of last
-   frame's motion carried forward); the depth pixels in the window of the object's projected model points
-   whose 3-D points lie within ``association_distance`` of the model surface at the predicted pose (an
-   occluder in front, or the table behind, is farther than that); trimmed ICP of those points to the model
-   from the predicted pose (point to plane as the checkpoint's ``icp_metric``); and a check: fewer than
-   ``min_points`` associated points (fully occluded, out of view) or a depth agreement
-   (:func:`~mpf6d.geometry.multi_start_icp.depth_agreement`) under ``min_agreement`` loses the track.
+   frame. Classes it finds that are not tracked (or whose track is unconfirmed) are posed by the
+   estimator's full pipeline (network, refiner, multi-start depth refinement) and start a track (state
+   ``detected``, or ``redetected`` for an object tracked before); a detection the depth refutes (agreement
+   under ``min_agreement``) is not said, and a class refuted again and again is skipped for a few
+   detection frames; a tracked class the segmentation misses (its class not inside its projected box) is dropped.
+2. **Every frame, for each track**: the predicted pose (last pose moved by the image shift of the object's
+   window since last frame, or by a constant velocity); the depth pixels the model covers at that pose
+   (its points splatted into a depth buffer) whose depth is within ``association_distance`` of the model's
+   front surface and whose 3-D points are within it of the model surface (the support under an object
+   and an occluder in front of it fail one of the two); ``icp_iters`` iterations of trimmed ICP of those
+   points to the model from the predicted pose; and a check: too few points (occluded, out of view) or a
+   depth agreement (:func:`~mpf6d.geometry.multi_start_icp.depth_agreement`) under ``min_agreement``
+   leaves the track unconfirmed: not said, kept at its last pose for up to ``max_coast`` frames, taken up
+   again there when the depth confirms it (state ``redetected``) or by a detection frame.
 
 No segmentation or network runs on the frames between detections; the depth keeps each pose registered to
 what the camera sees, so a pose does not drift as an integrated motion would. Poses are
@@ -91,7 +95,7 @@ class TrackSettings:
     num_points: int = 500
     min_points: int = 60
     min_agreement: float = 0.1
-    max_misses: int = 2
+    max_misses: int = 1
     motion_damping: float = 1.0
     depth_stride: int = 2
     splat: int = 5
@@ -231,11 +235,12 @@ class Tracker:
         rgb, depth, K = est._tensors([frame])
         label, label_prob = est._segment(rgb)
         self.timings["detect_segmentation"] += (time.perf_counter() - t0) * 1000.0
-        present = set(torch.unique(label).tolist()) - {0}
         for obj_id, tr in list(self.tracks.items()):
             if tr.coasting:
                 continue  # not seen by the depth either: the detection below may find it again
-            tr.misses = 0 if tr.cls in present else tr.misses + 1
+            # seen where it is tracked: its class covers pixels inside its projected box (a track that
+            # went onto something else, which the depth alone cannot tell, is dropped so)
+            tr.misses = 0 if self._segmented_at(label[0], tr, frame) else tr.misses + 1
             if tr.misses >= self.settings.max_misses:
                 del self.tracks[obj_id]
         backed_off = [c for c, (_, wait) in self._refuted.items() if wait > 0]
@@ -369,6 +374,26 @@ class Tracker:
         tol = self.est.model_config.icp_verify_distance
         return depth_agreement(depth, K, frame, points[cls], Rt, tt, tol).cpu().numpy()
 
+    def _segmented_at(self, label: torch.Tensor, tr: _Track, frame: PreparedFrame) -> bool:
+        """Whether the label map ``(h, w)`` has ``mask_min_pixels`` (full-resolution) of the track's class
+        inside the box of its model projected at its pose."""
+        pts = np.asarray(self.est.objects[tr.obj_id].points, dtype=np.float64)
+        cam = pts @ tr.pose[:3, :3].T + tr.pose[:3, 3]
+        cam = cam[cam[:, 2] > 1e-3]
+        if len(cam) == 0:
+            return False
+        K = frame.K.astype(np.float64)
+        uv = cam[:, :2] / cam[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+        s = self.est.model_config.seg_input_downsample
+        h, w = label.shape
+        u0, v0 = (np.floor(uv.min(0)) / s).astype(int)
+        u1, v1 = (np.ceil(uv.max(0)) / s).astype(int)
+        u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1 + 1, w), min(v1 + 1, h)
+        if u1 <= u0 or v1 <= v0:
+            return False
+        pixels = int((label[v0:v1, u0:u1] == tr.cls).sum()) * s * s
+        return pixels >= self.est.model_config.mask_min_pixels
+
     def _coast(self, tr: _Track) -> None:
         """A track the depth did not confirm this frame: kept at its last pose for up to ``max_coast``
         frames (an occlusion, a look away), its velocity forgotten; then dropped."""
@@ -420,6 +445,8 @@ class Tracker:
         out = []
         for i, (tr, _, _, mask) in enumerate(items):
             regained = tr.coasting > 0
+            if regained:
+                tr.misses = max(tr.misses, self.settings.max_misses - 1)  # the next detection must see it
             # regained by the depth alone only after a short gap and with a clear agreement: after a long
             # one something else may stand there (a distractor of its shape); the detections find it then
             need = s.regain_agreement if regained else s.min_agreement
