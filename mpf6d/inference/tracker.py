@@ -78,6 +78,8 @@ class TrackSettings:
         depth_stride: every this many pixels of the window are read (2: a quarter of them).
         splat: pixels (odd) each projected model point covers in the model's depth buffer.
         icp_metric: ``point`` or ``plane`` (None: the estimator's, the shipped models' point to plane).
+        search_every: while a track is unconfirmed, the whole frame is segmented every this many frames
+            (0: only every ``detect_every``-th).
         max_coast: frames a track the depth does not confirm is kept (not said) at its last pose, looked
             for there and by the detection frames, before it is dropped.
         regain_frames, regain_agreement: a track unconfirmed for at most this many frames is taken up
@@ -102,6 +104,7 @@ class TrackSettings:
     icp_metric: str | None = None
     image_shift: bool = True
     max_coast: int = 30
+    search_every: int = 0
     regain_frames: int = 30
     regain_agreement: float = 0.1
 
@@ -209,12 +212,21 @@ class Tracker:
             poses: list[TrackedPose] = []
             if self.tracks:
                 poses += self._follow(frame)
-            if self.frame_index % self.settings.detect_every == 0:
+            if self._detection_frame():
                 poses += self._detect(frame, {p.obj_id for p in poses})
         self.frame_index += 1
         self._grey = self._grey_of(frame) if self.settings.image_shift else None
         poses.sort(key=lambda p: -p.confidence)
         return poses
+
+    def _detection_frame(self) -> bool:
+        """Every ``detect_every``-th frame; while a track is unconfirmed, every ``search_every``-th too (an
+        object coming back is looked for sooner)."""
+        s = self.settings
+        if self.frame_index % s.detect_every == 0:
+            return True
+        return s.search_every > 0 and self.frame_index % s.search_every == 0 and any(
+            t.coasting for t in self.tracks.values())
 
     def track(self, source: Iterable[Any], K: Any = None, depth_scale: float | None = None
               ) -> Iterator[tuple[PreparedFrame, list[TrackedPose]]]:
