@@ -23,12 +23,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     src.add_argument("--data", help="dataset root (BOP, LineMOD or YCB-Video layout): uses its cameras and depth units")
     src.add_argument("--split", help="split of --data (default: the only one)")
     src.add_argument("--max-frames", type=int, default=None, metavar="N", help="stop after N frames")
-    cam = p.add_argument_group("camera (for --rgb/--frames)")
-    cam.add_argument("--camera", help="BOP camera.json (fx, fy, cx, cy; its depth_scale is mm per unit)")
-    cam.add_argument("--K", help="intrinsics fx,fy,cx,cy in pixels")
-    cam.add_argument("--depth-scale", type=float, default=None, metavar="S",
-                     help="metres per depth unit (0.001 for millimetre PNGs); overrides camera.json's, whose "
-                     "scale applies to integer images only (a float TIFF / EXR is read as metres unless this is given)")
+    add_camera_args(p, "--rgb/--frames")
     p.add_argument("--out", required=True, help="output folder")
     add_inference_args(p)
     p.add_argument("--no-overlay", action="store_true", help="do not write overlay PNGs")
@@ -38,6 +33,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "unit) is reported on one line and left out instead of stopping the run; exit status 1 "
                    "when any was")
     p.set_defaults(func=run)
+
+
+def add_camera_args(p: argparse.ArgumentParser, applies_to: str) -> None:
+    """The camera flags of image input (``--camera``, ``--K``, ``--depth-scale``), for predict and track."""
+    cam = p.add_argument_group(f"camera (for {applies_to})")
+    cam.add_argument("--camera", help="BOP camera.json (fx, fy, cx, cy; its depth_scale is mm per unit)")
+    cam.add_argument("--K", help="intrinsics fx,fy,cx,cy in pixels")
+    cam.add_argument("--depth-scale", type=float, default=None, metavar="S",
+                     help="metres per depth unit (0.001 for millimetre PNGs); overrides camera.json's, whose "
+                     "scale applies to integer images only (a float TIFF / EXR is read as metres unless this is given)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 
 from mpf6d.cli.inference_args import add_inference_args, estimator_from_args
+from mpf6d.cli.predict import add_camera_args
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -26,11 +27,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     src.add_argument("--sequence", type=int, action="append", default=None, metavar="K",
                      help="with --data: only scene K (repeatable; default: every scene of the split)")
     src.add_argument("--max-frames", type=int, default=None, metavar="N", help="stop each sequence after N frames")
-    cam = p.add_argument_group("camera (for --frames)")
-    cam.add_argument("--camera", help="BOP camera.json (fx, fy, cx, cy; its depth_scale is mm per unit)")
-    cam.add_argument("--K", help="intrinsics fx,fy,cx,cy in pixels")
-    cam.add_argument("--depth-scale", type=float, default=None, metavar="S",
-                     help="metres per depth unit (0.001 for millimetre PNGs), as mpf6d predict")
+    add_camera_args(p, "--frames")
     p.add_argument("--out", required=True, help="output folder")
     add_inference_args(p)
     t = p.add_argument_group("tracking (mpf6d.inference.tracker.TrackSettings)")

@@ -436,9 +436,11 @@ class Estimator:
         return self._backend.segment(rgb).to(self.device), None
 
     def _poses_from_labels(self, frames: list[PreparedFrame], rgb: Tensor, depth: Tensor, K: Tensor, label: Tensor,
-                           label_prob: Tensor | None, timer: StageTimer | _NoTimer) -> list[list[ObjectPose]]:
+                           label_prob: Tensor | None, timer: StageTimer | _NoTimer | None = None
+                           ) -> list[list[ObjectPose]]:
         """Every stage after the segmentation, for the classes of ``label`` ``(B, h, w)`` (a class left out of
         it is not posed: the tracker poses only the objects it does not track)."""
+        timer = timer or _NoTimer()
         B = len(frames)
         H, W = frames[0].rgb.shape[:2]
         be = self._backend

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -145,13 +145,6 @@ class _Track:
     coasting: int = 0  # frames in a row the depth did not find it (occluded, out of view): kept, not said
 
 
-@dataclass
-class _Seen:
-    """What the tracker has seen of a stream: objects tracked once (a later detection is a re-detection)."""
-
-    ever: set[int] = field(default_factory=set)
-
-
 def predicted_pose(pose: np.ndarray, prev: np.ndarray | None, damping: float) -> np.ndarray:
     """Constant velocity: ``pose`` ``(4, 4)`` (metres) moved again by last frame's motion D = pose · prev⁻¹
     (camera frame), scaled by ``damping`` (its rotation angle and its translation; 1: D itself, 0: none)."""
@@ -187,7 +180,7 @@ class Tracker:
         # an object that is not there would otherwise cost the full pipeline at every detection frame
         self._refuted: dict[int, list[int]] = {}
         self.tracks: dict[int, _Track] = {}
-        self._seen = _Seen()
+        self._tracked_once: set[int] = set()  # a later detection of these is a re-detection
         self.frame_index = 0
         self.timings: dict[str, float] = {}  # ms per stage of the last frame (TRACK_STAGES)
         self._grey: np.ndarray | None = None  # last frame's grey image (the image shift)
@@ -196,7 +189,7 @@ class Tracker:
         """Forget every track (a new stream, a cut in the video)."""
         self._grey = None
         self.tracks.clear()
-        self._seen = _Seen()
+        self._tracked_once: set[int] = set()  # a later detection of these is a re-detection
         self.frame_index = 0
 
     # ------------------------------------------------------------------------------------------ API
@@ -209,13 +202,14 @@ class Tracker:
         self.timings = {k: 0.0 for k in TRACK_STAGES}
         est = self.est
         with est._lock, torch.inference_mode():
+            grey = self._grey_of(frame) if self.settings.image_shift else None
             poses: list[TrackedPose] = []
             if self.tracks:
-                poses += self._follow(frame)
+                poses += self._follow(frame, grey)
             if self._detection_frame():
                 poses += self._detect(frame, {p.obj_id for p in poses})
         self.frame_index += 1
-        self._grey = self._grey_of(frame) if self.settings.image_shift else None
+        self._grey = grey
         poses.sort(key=lambda p: -p.confidence)
         return poses
 
@@ -265,7 +259,7 @@ class Tracker:
             return []
         t1 = time.perf_counter()
         found = est._poses_from_labels([frame], rgb, depth, K, torch.where(keep, label, torch.zeros_like(label)),
-                                       label_prob, _NoTimer())[0]
+                                       label_prob)[0]
         out = []
         for p in found:
             if p.obj_id in followed or (p.obj_id in self.tracks and not self.tracks[p.obj_id].coasting):
@@ -277,12 +271,12 @@ class Tracker:
                 self._refuted[cls] = [n, min(2 ** (n - 1) - 1, MAX_BACKOFF)]  # skip 0, 1, 3, 7 detections
                 continue
             self._refuted.pop(cls, None)
-            state = "redetected" if p.obj_id in self._seen.ever else "detected"
+            state = "redetected" if p.obj_id in self._tracked_once else "detected"
             out.append(TrackedPose(p.obj_id, p.name, p.R, p.t, p.confidence, p.mask, p.box, state, agreement))
             pose = np.eye(4)
             pose[:3, :3], pose[:3, 3] = p.R, p.t
             self.tracks[p.obj_id] = _Track(p.obj_id, cls, pose, None, 0, p.confidence)
-            self._seen.ever.add(p.obj_id)
+            self._tracked_once.add(p.obj_id)
         self.timings["detect_poses"] += (time.perf_counter() - t1) * 1000.0
         return out
 
@@ -293,17 +287,24 @@ class Tracker:
 
         return cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
 
+    def _project(self, obj_id: int, pose: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The object's model points at ``pose`` ``(4, 4)`` in front of the camera: camera frame ``(P, 3)``
+        metres, and their pixels ``(P, 2)`` (float, u v) under intrinsics ``K``."""
+        pts = np.asarray(self.est.objects[obj_id].points, dtype=np.float64)
+        cam = pts @ pose[:3, :3].T + pose[:3, 3]
+        cam = cam[cam[:, 2] > 1e-3]
+        K = np.asarray(K, dtype=np.float64)
+        uv = cam[:, :2] / cam[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+        return cam, uv
+
     def _shifted(self, grey: np.ndarray, pose: np.ndarray, K: np.ndarray, obj_id: int) -> np.ndarray:
         """``pose`` moved by the image shift of the object's window from last frame to this one (phase
         correlation), as a translation at the object's depth; ``pose`` itself when the shift is unsure."""
         import cv2
 
-        pts = np.asarray(self.est.objects[obj_id].points, dtype=np.float64)
-        cam = pts @ pose[:3, :3].T + pose[:3, 3]
-        cam = cam[cam[:, 2] > 1e-3]
+        cam, uv = self._project(obj_id, pose, K)
         if len(cam) == 0 or self._grey is None:
             return pose
-        uv = cam[:, :2] / cam[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
         H, W = grey.shape
         m = SHIFT_MARGIN
         u0, v0 = np.floor(uv.min(0)).astype(int) - m
@@ -340,14 +341,11 @@ class Tracker:
         s = self.settings
         H, W = frame.depth.shape
         mask = np.zeros((H, W), dtype=bool)
-        pts = np.asarray(self.est.objects[obj_id].points, dtype=np.float64)
-        cam = pts @ pose[:3, :3].T + pose[:3, 3]
-        cam = cam[cam[:, 2] > 1e-3]
+        K = frame.K.astype(np.float64)
+        cam, uv = self._project(obj_id, pose, K)
         if len(cam) == 0:
             return None, mask
-        K = frame.K.astype(np.float64)
-        u = np.round(cam[:, 0] / cam[:, 2] * K[0, 0] + K[0, 2]).astype(int)
-        v = np.round(cam[:, 1] / cam[:, 2] * K[1, 1] + K[1, 2]).astype(int)
+        u, v = np.round(uv).astype(int).T
         r = s.splat // 2 + 1
         u0, v0 = max(int(u.min()) - r, 0), max(int(v.min()) - r, 0)
         u1, v1 = min(int(u.max()) + r, W - 1), min(int(v.max()) + r, H - 1)
@@ -389,13 +387,9 @@ class Tracker:
     def _segmented_at(self, label: torch.Tensor, tr: _Track, frame: PreparedFrame) -> bool:
         """Whether the label map ``(h, w)`` has ``mask_min_pixels`` (full-resolution) of the track's class
         inside the box of its model projected at its pose."""
-        pts = np.asarray(self.est.objects[tr.obj_id].points, dtype=np.float64)
-        cam = pts @ tr.pose[:3, :3].T + tr.pose[:3, 3]
-        cam = cam[cam[:, 2] > 1e-3]
+        cam, uv = self._project(tr.obj_id, tr.pose, frame.K)
         if len(cam) == 0:
             return False
-        K = frame.K.astype(np.float64)
-        uv = cam[:, :2] / cam[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
         s = self.est.model_config.seg_input_downsample
         h, w = label.shape
         u0, v0 = (np.floor(uv.min(0)) / s).astype(int)
@@ -414,12 +408,13 @@ class Tracker:
         if tr.coasting > self.settings.max_coast:
             del self.tracks[tr.obj_id]
 
-    def _follow(self, frame: PreparedFrame) -> list[TrackedPose]:
-        """Each track moved to this frame: predicted pose, its depth points, ICP, the check."""
+    def _follow(self, frame: PreparedFrame, grey: np.ndarray | None) -> list[TrackedPose]:
+        """Each track moved to this frame (``grey``: its grey image, for the image shift): predicted pose,
+        its depth points, ICP, the check."""
         s, est = self.settings, self.est
         t0 = time.perf_counter()
         rng = np.random.default_rng(est.model_config.sample_seed + self.frame_index)
-        grey = self._grey_of(frame) if s.image_shift and self._grey is not None else None
+        grey = grey if self._grey is not None else None  # no shift on a stream's first followed frame
         items = []
         for obj_id, tr in list(self.tracks.items()):
             if tr.coasting:  # unseen: looked for where it was last
@@ -452,7 +447,9 @@ class Tracker:
         t2 = time.perf_counter()
         self.timings["icp"] += (t2 - t1) * 1000.0
         R_np, t_np = R.double().cpu().numpy(), t.double().cpu().numpy()
-        _, depth, K = est._tensors([frame])
+        # the depth and K alone (the RGB's conversion is the detection's)
+        depth = torch.from_numpy(frame.depth)[None].to(dev)
+        K = torch.from_numpy(frame.K.astype(np.float32))[None].to(dev)
         agreement = self._agreement(depth, K, cls.tolist(), R_np, t_np)
         out = []
         for i, (tr, _, _, mask) in enumerate(items):
@@ -477,13 +474,3 @@ class Tracker:
                                    "redetected" if regained else "tracked", float(agreement[i])))
         self.timings["check"] += (time.perf_counter() - t2) * 1000.0
         return out
-
-
-class _NoTimer:
-    """The estimator's stage timer, not kept (the tracker times its own stages)."""
-
-    def start(self) -> None:
-        pass
-
-    def lap(self, stage: str) -> None:
-        pass

@@ -45,8 +45,8 @@ from mpf6d.training.sampler import ShardedBatchSampler
 from mpf6d.training.schedule import Schedule, ScheduleEvent, TrainClock
 from mpf6d.training.step import TrainStep, keep_first_instances, split_frames
 from mpf6d.training.train_state import rank_stream_seed, restore_rng, rng_record, rng_state
-from mpf6d.training.validation import (MASK_GAP, VAL_MODEL_POINTS, Validator, mask_gap_counts, object_table,
-                                       object_tag)
+from mpf6d.training.validation import (MASK_GAP, VAL_MODEL_POINTS, Validator, class_names, mask_gap_counts,
+                                       object_table)
 from mpf6d.training.warm_start import load_init_weights
 from mpf6d.training.warmup import MaskWarmup
 from mpf6d.training.weight_average import WeightAverage
@@ -135,7 +135,7 @@ class Trainer:
         models = plan.train_ds.models
         self.table = object_table(self.cfg, models, self.obj_ids, self.device)
         self.object_infos = [ObjectInfo.from_model(models[o]) for o in self.obj_ids]
-        self.class_names = [f"{o:02d}_{object_tag(models[o].name)}" for o in self.obj_ids]
+        self.class_names = class_names(models, self.obj_ids)
 
         torch.manual_seed(t.seed)  # same initial weights on every rank (DDP also broadcasts them)
         self.module: nn.Module = build_model(self.cfg.model, num_classes=len(self.obj_ids)).to(self.device)

@@ -52,6 +52,11 @@ def object_tag(name: str) -> str:
     return "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
 
 
+def class_names(models: dict, obj_ids: list[int]) -> list[str]:
+    """The per-object metric keys of the classes 1..C: ``<obj_id:02d>_<tag>`` (``val/acc/01_ape``)."""
+    return [f"{o:02d}_{object_tag(models[o].name)}" for o in obj_ids]
+
+
 def object_table(cfg: ExperimentConfig, models: dict, obj_ids: list[int], device: torch.device) -> ObjectTable:
     """The per-object model points, symmetries and diameters that the losses and validation share."""
     t = cfg.train
@@ -109,7 +114,7 @@ class Validator:
                                   cache_frames=cfg.train.cache_frames)
         return cls(cfg, val_set, plan.val_indices, object_table(cfg, models, obj_ids, ctx.device),
                    [ObjectInfo.from_model(models[o]) for o in obj_ids],
-                   [f"{o:02d}_{object_tag(models[o].name)}" for o in obj_ids], ctx)
+                   class_names(models, obj_ids), ctx)
 
     def close(self) -> None:
         """Stop the loader's persistent workers (a later call starts new ones)."""
