@@ -72,8 +72,7 @@ def per_frame_detection(est, dataset, scenes: dict[int, list[int]], max_frames: 
             t2 = time.perf_counter()
             tracked = [TrackedPose(p.obj_id, p.name, p.R, p.t, p.confidence, p.mask, p.box, "detected", 0.0)
                        for p in poses]
-            s.records.append(FrameRecord(f.name, f.scene_id, f.im_id, t2 - t1, t1 - t0, tracked,
-                                         {"predict": 1000.0 * (t2 - t1)}))
+            s.add(FrameRecord(f.name, f.scene_id, f.im_id, t2 - t1, t1 - t0, tracked, {"predict": 1000.0 * (t2 - t1)}))
         out[k] = s
     return out
 

@@ -17,8 +17,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from mpf6d.errors import Mpf6dError
 from mpf6d.inference.frames import BadFrame, Camera, InputFrame, file_depth_scale
 from mpf6d.inference.inputs import prepare_frame
@@ -44,15 +42,15 @@ class TrackSummary:
 
     records: list[FrameRecord] = field(default_factory=list)
     video: Path | None = None
+    seconds: float = 0.0  # wall seconds of tracking, frames read from disk included (end to end)
+
+    def add(self, rec: FrameRecord) -> None:
+        self.records.append(rec)
+        self.seconds += rec.seconds + rec.read_seconds
 
     @property
     def frames(self) -> int:
         return len(self.records)
-
-    @property
-    def seconds(self) -> float:
-        """Wall seconds of tracking, frames read from disk included (end to end)."""
-        return sum(r.seconds + r.read_seconds for r in self.records)
 
     @property
     def fps(self) -> float:
@@ -120,7 +118,7 @@ def track_to_folder(est: Any, source: Iterable[InputFrame | BadFrame], out: Path
                 t2 = time.perf_counter()
                 rec = FrameRecord(frame.name, frame.scene_id, frame.im_id, t2 - t1, t1 - t0, poses,
                                   dict(tracker.timings))
-                summary.records.append(rec)
+                summary.add(rec)
                 f.write(json.dumps(record_to_json(rec)) + "\n")
                 now = {p.obj_id for p in poses}
                 if report is not None:
@@ -159,5 +157,5 @@ def stack_stage_means(summaries: list[TrackSummary]) -> dict[str, float]:
     frames = sum(s.frames for s in summaries)
     if frames == 0:
         return {}
-    keys = ["read", *TRACK_STAGES]
-    return {k: float(np.sum([s.stage_ms()[k] * s.frames for s in summaries]) / frames) for k in keys}
+    means = [(s.stage_ms(), s.frames) for s in summaries]
+    return {k: sum(m[k] * n for m, n in means) / frames for k in ("read", *TRACK_STAGES)}
