@@ -124,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     from mpf6d.inference.frames import frames_from_dataset
     from mpf6d.inference.track_folder import sequence_indices, stack_stage_means, track_to_folder
     from mpf6d.inference.track_score import tracked_sequences
-    from mpf6d.inference.tracker import TrackSettings
+    from mpf6d.inference.track_settings import TrackSettings
 
     data = Path(args.data) if args.data else render(args, out)
     dataset = open_dataset(data, args.split)

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from mpf6d.errors import Mpf6dError
-from mpf6d.inference.frames import as_input_frame, find_pairs, frames_from_folder, parse_K, read_camera
+from mpf6d.inference.frames import as_input_frame, find_pairs, frames_from_folder, parse_K, prefetch, read_camera
 from mpf6d.inference.inputs import InputWarning, prepare_depth, prepare_frame, prepare_K, prepare_rgb
 from mpf6d.inference.visualize import BOX_EDGES, GREEN, box_corners, draw_poses
 
@@ -230,3 +230,25 @@ def test_a_datasets_unreadable_frame_is_skipped_on_request(tmp_path):
 
     with pytest.raises(Mpf6dError, match="RGB image"):  # Estimator.stream on such a source: the frame's own error
         list(iter_frames(frames_from_dataset(ds, skip_bad=True)))
+
+
+def test_prefetch_keeps_the_order_raises_where_the_source_failed_and_stops_its_thread():
+    import threading
+
+    assert list(prefetch(iter(range(50)), ahead=3)) == list(range(50))
+    assert list(prefetch(range(5), ahead=0)) == list(range(5))  # no thread
+
+    def failing():
+        yield from range(3)
+        raise Mpf6dError("frame 3: cannot read depth")
+
+    got = []
+    with pytest.raises(Mpf6dError, match="frame 3"):
+        for x in prefetch(failing(), ahead=2):
+            got.append(x)
+    assert got == [0, 1, 2]  # every frame before the bad one, then its error
+
+    it = prefetch(iter(range(10 ** 6)), ahead=2)
+    assert next(it) == 0
+    it.close()  # a consumer that stops early (max_frames) ends the reading thread
+    assert not any(t.name == "mpf6d-prefetch" for t in threading.enumerate())

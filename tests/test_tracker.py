@@ -17,7 +17,8 @@ from inference_data import one_torch_thread  # noqa: F401 (fixture)
 from mpf6d.cli.main import main
 from mpf6d.data import open_dataset
 from mpf6d.errors import ConfigError, Mpf6dError
-from mpf6d.inference.tracker import TrackSettings, Tracker, predicted_pose
+from mpf6d.inference.track_settings import TrackSettings
+from mpf6d.inference.tracker import Tracker, predicted_pose
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO_SMALL = REPO / "checkpoints" / "demo_small.pt"
@@ -191,5 +192,56 @@ def test_objects_on_a_moving_sequence_are_followed_within_a_centimetre(tmp_path,
             sym = ds.models[g.obj_id].symmetric
             errors.append(cKDTree(est_pts).query(gt_pts)[0].mean() if sym
                           else np.linalg.norm(est_pts - gt_pts, axis=1).mean())
-    assert states.count("tracked") >= len(states) - 2 * 2  # detections: frames 0 and 4
+    assert states.count("tracked") >= len(states) - 3 * 2  # detection frames 0, 3 and 6 may re-pose them
     assert max(errors) < MAX_MOVING_ERROR, errors
+
+
+def test_a_track_that_went_wrong_is_refreshed_by_the_next_detection_frame(still, estimator):
+    from scipy.spatial.transform import Rotation
+
+    ds = open_dataset(still, "test")
+    f = ds[0]
+    gt = {i.obj_id: i for i in f.instances}
+    # every confirmed track is posed again on a detection frame, and the new pose kept only where the depth
+    # agrees with it better; no ICP on followed frames, so that the wrong pose below stays as it is
+    tracker = Tracker(estimator, TrackSettings(detect_every=3, refresh_agreement=1.0, icp_iters=0))
+    tracker.step(f.rgb, f.depth, f.K)
+    o = next(iter(tracker.tracks))
+    tr = tracker.tracks[o]
+    wrong = tr.pose.copy()  # 15° about the object's own z axis, and 8 mm off: still on the object
+    wrong[:3, :3] = tr.pose[:3, :3] @ Rotation.from_euler("z", 15, degrees=True).as_matrix()
+    wrong[:3, 3] += [0.008, 0.0, 0.0]
+    tr.pose, tr.prev = wrong, None
+    assert _error(estimator, _as_pose(o, wrong), gt[o]) > MAX_STILL_ERROR
+    tracker.frame_index = 3  # the next frame is a detection frame
+    poses = {p.obj_id: p for p in tracker.step(f.rgb, f.depth, f.K)}
+    assert poses[o].state == "detected"  # refreshed: the full pipeline's pose replaced the followed one
+    assert _error(estimator, poses[o], gt[o]) < MAX_STILL_ERROR
+    others = [p for k, p in poses.items() if k != o]
+    assert others and {p.state for p in others} == {"tracked"}  # right tracks keep their poses
+    assert all(_error(estimator, p, gt[p.obj_id]) < MAX_STILL_ERROR for p in others)
+
+
+def _as_pose(obj_id: int, pose: np.ndarray):
+    from mpf6d.inference.poses import ObjectPose
+
+    return ObjectPose(obj_id, "", pose[:3, :3], pose[:3, 3], 1.0, None, None)
+
+
+def test_small_and_unsure_regions_are_not_posed_as_new_objects(estimator):
+    import torch
+
+    tracker = Tracker(estimator, TrackSettings(detect_min_prob=0.6, detect_min_pixels=500))
+    s = estimator.model_config.seg_input_downsample
+    label = torch.zeros(1, 60, 80, dtype=torch.int64)
+    prob = torch.full((1, 60, 80), 0.9)
+    label[0, 5:25, 5:25] = 1  # 400 label pixels, sure: kept
+    label[0, 5:25, 40:60] = 2  # as large, unsure: dropped
+    prob[0, 5:25, 40:60] = 0.5
+    side = int(np.ceil(np.sqrt(500 / s ** 2))) - 1  # just under 500 full-frame pixels, sure: dropped
+    label[0, 40:40 + side, 5:5 + side] = 1
+    out = tracker._confident(label, prob)
+    assert int((out == 1).sum()) == 400 and int((out == 2).sum()) == 0
+    assert bool((out[0, 5:25, 5:25] == 1).all())
+    everything = Tracker(estimator, TrackSettings(detect_min_prob=0.0, detect_min_pixels=0))
+    assert torch.equal(everything._confident(label, prob), label)

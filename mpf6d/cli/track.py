@@ -5,6 +5,7 @@ import argparse
 
 from mpf6d.cli.inference_args import add_inference_args, estimator_from_args
 from mpf6d.cli.predict import add_camera_args
+from mpf6d.inference.track_settings import TrackSettings
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -30,18 +31,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_camera_args(p, "--frames")
     p.add_argument("--out", required=True, help="output folder")
     add_inference_args(p)
-    t = p.add_argument_group("tracking (mpf6d.inference.tracker.TrackSettings)")
+    t = p.add_argument_group("tracking (mpf6d.inference.track_settings.TrackSettings)")
+    d = TrackSettings()
     t.add_argument("--detect-every", type=int, default=None, metavar="N",
                    help="the whole frame is segmented every N frames: new objects, objects coming back "
-                        "(default 4)")
+                        f"(default {d.detect_every})")
     t.add_argument("--track-icp-iters", type=int, default=None, metavar="N",
-                   help="ICP iterations per frame from the predicted pose (default 10)")
+                   help=f"ICP iterations per frame from the predicted pose (default {d.icp_iters})")
     t.add_argument("--association-distance", type=float, default=None, metavar="M",
                    help="depth points within M metres of the model surface at the predicted pose are the "
-                        "object's (default 0.02)")
+                        f"object's (default {d.association_distance})")
     t.add_argument("--min-agreement", type=float, default=None, metavar="A",
-                   help="a tracked pose the depth agrees with less than this (share of model points) is lost "
-                        "(default 0.1)")
+                   help="a detection the depth agrees with less than this (share of model points) is not said "
+                        f"(default {d.min_agreement})")
+    t.add_argument("--follow-agreement", type=float, default=None, metavar="A",
+                   help="a followed pose the depth agrees with less than this leaves its track unconfirmed "
+                        f"(default {d.follow_agreement})")
     p.add_argument("--video", default="overlay.mp4",
                    help="overlay video file name in OUT (.mp4 or .gif; 'none': no video; default overlay.mp4)")
     p.add_argument("--video-fps", type=float, default=15.0, help="frames/s of the video (default 15)")
@@ -50,13 +55,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def track_settings(args: argparse.Namespace):
-    """The :class:`~mpf6d.inference.tracker.TrackSettings` of the tracking flags (the others: defaults)."""
+    """The :class:`~mpf6d.inference.track_settings.TrackSettings` of the tracking flags (the others: defaults)."""
     import dataclasses
 
-    from mpf6d.inference.tracker import TrackSettings
-
     given = {"detect_every": args.detect_every, "icp_iters": args.track_icp_iters,
-             "association_distance": args.association_distance, "min_agreement": args.min_agreement}
+             "association_distance": args.association_distance, "min_agreement": args.min_agreement,
+             "follow_agreement": args.follow_agreement}
     settings = dataclasses.replace(TrackSettings(), **{k: v for k, v in given.items() if v is not None})
     settings.validate()
     return settings

@@ -383,7 +383,7 @@ class Estimator:
         """The poses of each frame of a stream, in order: the first frame (and every object that appears
         or comes back) by the full pipeline, the others followed from last frame's pose through the depth
         (:class:`~mpf6d.inference.tracker.Tracker`, ``settings`` a
-        :class:`~mpf6d.inference.tracker.TrackSettings`). ``source``, ``K``, ``depth_scale``: as
+        :class:`~mpf6d.inference.track_settings.TrackSettings`). ``source``, ``K``, ``depth_scale``: as
         :meth:`stream`'s. Yields lists of :class:`~mpf6d.inference.tracker.TrackedPose` (an
         :class:`ObjectPose` with its ``state``: ``detected``, ``redetected`` or ``tracked``)."""
         from mpf6d.inference.tracker import Tracker

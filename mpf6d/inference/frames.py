@@ -281,3 +281,51 @@ def iter_frames(source: Iterable[Any]) -> Iterator[InputFrame]:
         if isinstance(item, BadFrame):
             raise item.error
         yield as_input_frame(item, i)
+
+
+def prefetch(source: Iterable[Any], ahead: int = 2) -> Iterator[Any]:
+    """``source``'s items in order, read up to ``ahead`` items in advance by a background thread, so that
+    reading a stream from disk (PNG decoding releases the GIL) overlaps with posing the frame before;
+    ``ahead`` < 1: no thread. An error of the source is raised here, at the item where it occurred."""
+    if ahead < 1:
+        yield from source
+        return
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue(maxsize=ahead)
+    stop = threading.Event()
+    done = object()
+
+    def put(item: Any) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def read() -> None:
+        try:
+            for item in source:
+                if not put((item, None)):
+                    return
+        except BaseException as e:  # handed to the consumer, raised where the item was due
+            put((done, e))
+            return
+        put((done, None))
+
+    thread = threading.Thread(target=read, name="mpf6d-prefetch", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item, error = q.get()
+            if item is done:
+                if error is not None:
+                    raise error
+                return
+            yield item
+    finally:
+        stop.set()
+        thread.join(timeout=5.0)

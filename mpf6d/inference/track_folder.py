@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from mpf6d.errors import Mpf6dError
-from mpf6d.inference.frames import BadFrame, Camera, InputFrame, file_depth_scale
+from mpf6d.inference.frames import BadFrame, Camera, InputFrame, file_depth_scale, prefetch
 from mpf6d.inference.inputs import prepare_frame
 from mpf6d.inference.tracker import TRACK_STAGES, TrackedPose, Tracker
 
@@ -73,14 +73,16 @@ def record_to_json(rec: FrameRecord) -> dict:
 def track_to_folder(est: Any, source: Iterable[InputFrame | BadFrame], out: Path, settings: Any = None,
                     camera: Camera | None = None, video: str | None = "overlay.mp4", video_fps: float = 15.0,
                     max_frames: int | None = None, report: Callable[[str], None] | None = None,
-                    progress: bool = False) -> TrackSummary:
+                    progress: bool = False, read_ahead: int = 2) -> TrackSummary:
     """Track ``source``'s frames in order (one stream) and write ``out`` (see the module docstring).
 
     Args:
-        est: the estimator; settings: a :class:`~mpf6d.inference.tracker.TrackSettings` (None: defaults).
+        est: the estimator; settings: a :class:`~mpf6d.inference.track_settings.TrackSettings` (None: defaults).
         camera: default camera of frames without their own K / depth scale (as ``mpf6d predict``).
         video: file name of the overlay video in ``out`` (``.mp4`` or ``.gif``); None: none.
         max_frames: stop after this many frames.
+        read_ahead: frames read from ``source`` in advance by a background thread, as a camera driver
+            delivers them while the last one is posed (:func:`~mpf6d.inference.frames.prefetch`; 0: none).
         report: called with a line for each pose whose state is not ``tracked`` (detections) and for each
             object lost.
     """
@@ -97,7 +99,7 @@ def track_to_folder(est: Any, source: Iterable[InputFrame | BadFrame], out: Path
 
         bar = tqdm(unit="frame", desc="track", dynamic_ncols=True, disable=None)
     previous: set[int] = set()
-    it = iter(source)
+    it = prefetch(source, read_ahead)
     try:
         with open(out / "poses.jsonl", "w") as f:
             while max_frames is None or summary.frames < max_frames:
@@ -134,6 +136,7 @@ def track_to_folder(est: Any, source: Iterable[InputFrame | BadFrame], out: Path
                     bar.update(1)
                     bar.set_postfix(objects=len(poses), fps=f"{summary.fps:.1f}")
     finally:
+        it.close()  # stops the reading thread
         if bar is not None:
             bar.close()
         if writer is not None:

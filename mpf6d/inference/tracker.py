@@ -5,18 +5,22 @@ multi-start depth refinement on every frame. In a stream, last frame's pose move
 far better start than any set of rotations, so :class:`Tracker` runs per frame:
 
 1. **Detection frames** (the first, and every ``detect_every``-th after it): the segmentation on the whole
-   frame. Classes it finds that are not tracked (or whose track is unconfirmed) are posed by the
-   estimator's full pipeline (network, refiner, multi-start depth refinement) and start a track (state
-   ``detected``, or ``redetected`` for an object tracked before); a detection the depth refutes (agreement
-   under ``min_agreement``) is not said, and a class refuted again and again is skipped for a few
-   detection frames; a tracked class the segmentation misses (its class not inside its projected box) is dropped.
+   frame. Its regions (connected components of one class) of classes not tracked (or whose track is
+   unconfirmed) are posed by the estimator's full pipeline (network, refiner, multi-start depth refinement)
+   when they are large and sure enough (``detect_min_pixels``, ``detect_min_prob``: most regions the
+   segmentation invents are neither), and start a track (state ``detected``, or ``redetected`` for an
+   object tracked before); a detection the depth refutes (agreement under ``min_agreement``) is not said,
+   and a class refuted again and again is skipped for a few detection frames. A tracked class the
+   segmentation misses (its class not inside its projected box) is dropped; a tracked object the depth
+   agrees with only weakly (under ``refresh_agreement``) is posed again, and the new pose replaces the
+   track's when the depth agrees with it better (a track on a wrong surface or a wrong turn).
 2. **Every frame, for each track**: the predicted pose (last pose moved by the image shift of the object's
    window since last frame, or by a constant velocity); the depth pixels the model covers at that pose
    (its points splatted into a depth buffer) whose depth is within ``association_distance`` of the model's
    front surface and whose 3-D points are within it of the model surface (the support under an object
    and an occluder in front of it fail one of the two); ``icp_iters`` iterations of trimmed ICP of those
    points to the model from the predicted pose; and a check: too few points (occluded, out of view) or a
-   depth agreement (:func:`~mpf6d.geometry.multi_start_icp.depth_agreement`) under ``min_agreement``
+   depth agreement (:func:`~mpf6d.geometry.multi_start_icp.depth_agreement`) under ``follow_agreement``
    leaves the track unconfirmed: not said, kept at its last pose for up to ``max_coast`` frames, taken up
    again there when the depth confirms it (state ``redetected``) or by a detection frame.
 
@@ -26,8 +30,10 @@ what the camera sees, so a pose does not drift as an integrated motion would. Po
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -36,12 +42,13 @@ import torch
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from mpf6d.errors import ConfigError, Mpf6dError
+from mpf6d.errors import Mpf6dError
 from mpf6d.geometry.icp import icp_refine
 from mpf6d.geometry.multi_start_icp import depth_agreement
 from mpf6d.inference.frames import iter_frames
 from mpf6d.inference.inputs import PreparedFrame, prepare_frame
 from mpf6d.inference.poses import ObjectPose
+from mpf6d.inference.track_settings import TrackSettings
 
 #: the states of a :class:`TrackedPose`
 STATES = ("detected", "tracked", "redetected")
@@ -53,71 +60,6 @@ SHIFT_MIN_RESPONSE = 0.05
 MAX_BACKOFF = 7
 #: the stages a frame's time is split into (:attr:`Tracker.timings`), milliseconds
 TRACK_STAGES = ("detect_segmentation", "detect_poses", "associate", "icp", "check")
-
-
-@dataclass
-class TrackSettings:
-    """How :class:`Tracker` follows objects (lengths in metres, counts per frame).
-
-    Attributes:
-        detect_every: the segmentation of the whole frame runs on every this many frames (new objects,
-            objects coming back, misses of tracked ones); 1: every frame.
-        icp_iters: ICP iterations per frame from the predicted pose.
-        icp_max_distance: (first, last) iteration's pair threshold, metres (tighter than a detection's:
-            the start is last frame's pose).
-        association_distance: a depth point within this of the model surface at the predicted pose is
-            the object's, metres.
-        num_points: observed points registered per object (drawn from the associated ones).
-        min_points: fewer associated depth points than this loses the track (occluded, out of view).
-        min_agreement: the depth agreement of a tracked or detected pose below this loses the track (share of model
-            points confirmed less contradicted, :func:`~mpf6d.geometry.multi_start_icp.depth_agreement`).
-        max_misses: detection frames in a row whose segmentation does not find a tracked object before
-            it is lost.
-        motion_damping: the share of last frame's motion (rotation angle and translation) carried forward
-            into the predicted pose; 0: the last pose itself.
-        depth_stride: every this many pixels of the window are read (2: a quarter of them).
-        splat: pixels (odd) each projected model point covers in the model's depth buffer.
-        icp_metric: ``point`` or ``plane`` (None: the estimator's, the shipped models' point to plane).
-        search_every: while a track is unconfirmed, the whole frame is segmented every this many frames
-            (0: only every ``detect_every``-th).
-        max_coast: frames a track the depth does not confirm is kept (not said) at its last pose, looked
-            for there and by the detection frames, before it is dropped.
-        regain_frames, regain_agreement: a track unconfirmed for at most this many frames is taken up
-            again by the depth alone when its agreement reaches ``regain_agreement``; after a longer gap
-            only a detection frame finds the object again.
-        image_shift: move the predicted pose by the image shift of the object's window since last frame
-            (phase correlation of the grey images), so that a fast pan or a first followed frame (no
-            velocity yet) starts where the object now is.
-    """
-
-    detect_every: int = 4
-    icp_iters: int = 5
-    icp_max_distance: tuple[float, float] = (0.02, 0.005)
-    association_distance: float = 0.02
-    num_points: int = 500
-    min_points: int = 60
-    min_agreement: float = 0.1
-    max_misses: int = 1
-    motion_damping: float = 1.0
-    depth_stride: int = 2
-    splat: int = 5
-    icp_metric: str | None = None
-    image_shift: bool = True
-    max_coast: int = 30
-    search_every: int = 0
-    regain_frames: int = 30
-    regain_agreement: float = 0.1
-
-    def validate(self) -> None:
-        for name in ("detect_every", "num_points", "min_points", "max_misses", "depth_stride", "splat"):
-            if int(getattr(self, name)) < 1:
-                raise ConfigError(f"tracking: {name} must be ≥ 1, got {getattr(self, name)}")
-        if self.icp_iters < 0:
-            raise ConfigError(f"tracking: icp_iters must be ≥ 0, got {self.icp_iters}")
-        if not self.association_distance > 0:
-            raise ConfigError(f"tracking: association_distance must be > 0 m, got {self.association_distance}")
-        if not 0.0 <= self.motion_damping <= 1.0:
-            raise ConfigError(f"tracking: motion_damping must be in [0, 1], got {self.motion_damping}")
 
 
 @dataclass
@@ -143,6 +85,29 @@ class _Track:
     confidence: float = 0.0
     followed: int = 0  # frames followed since the (re)detection: the motion model needs two followed poses
     coasting: int = 0  # frames in a row the depth did not find it (occluded, out of view): kept, not said
+    agreement: float = 0.0  # the depth agreement of its last confirmed pose
+
+
+@contextmanager
+def _depth_refinement(est: Any, starts: str | None, search_iters: int | None = None) -> Iterator[None]:
+    """The estimator's depth refinement from the start set ``starts`` (None: its own), every start run
+    for ``search_iters`` of its iterations before only the best go on (None: its model's), inside the block."""
+    # the tracker holds the estimator's lock while it runs: no other call sees the swapped settings
+    before = est.icp_starts, est.model_config
+    if starts is not None:
+        est.icp_starts = starts
+    if search_iters is not None:
+        est.model_config = dataclasses.replace(est.model_config, icp_start_search_iters=int(search_iters))
+    try:
+        yield
+    finally:
+        est.icp_starts, est.model_config = before
+
+
+def _pose_matrix(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = R, t
+    return pose
 
 
 def predicted_pose(pose: np.ndarray, prev: np.ndarray | None, damping: float) -> np.ndarray:
@@ -207,7 +172,9 @@ class Tracker:
             if self.tracks:
                 poses += self._follow(frame, grey)
             if self._detection_frame():
-                poses += self._detect(frame, {p.obj_id for p in poses})
+                found = self._detect(frame, {p.obj_id for p in poses})
+                renewed = {p.obj_id for p in found}  # a refreshed track's new pose replaces its followed one
+                poses = [p for p in poses if p.obj_id not in renewed] + found
         self.frame_index += 1
         self._grey = grey
         poses.sort(key=lambda p: -p.confidence)
@@ -240,6 +207,8 @@ class Tracker:
         t0 = time.perf_counter()
         rgb, depth, K = est._tensors([frame])
         label, label_prob = est._segment(rgb)
+        if label_prob is None and self.settings.detect_min_prob > 0:
+            label, label_prob = (x.to(est.device) for x in est._backend.segment_with_prob(rgb))
         self.timings["detect_segmentation"] += (time.perf_counter() - t0) * 1000.0
         for obj_id, tr in list(self.tracks.items()):
             if tr.coasting:
@@ -252,19 +221,34 @@ class Tracker:
         backed_off = [c for c, (_, wait) in self._refuted.items() if wait > 0]
         for c in backed_off:
             self._refuted[c][1] -= 1
-        skip = [tr.cls for tr in self.tracks.values() if not tr.coasting] + backed_off
-        tracked_cls = torch.tensor(skip + [0], device=label.device)
-        keep = ~torch.isin(label, tracked_cls)  # the classes not tracked (and not background)
-        if not bool(keep.any()):
+        # tracks the depth agrees with only weakly are posed again (kept unless the new pose agrees better)
+        refresh = {tr.obj_id for tr in self.tracks.values()
+                   if not tr.coasting and tr.agreement < self.settings.refresh_agreement}
+        tracked = [tr.cls for tr in self.tracks.values() if not tr.coasting]
+        with _depth_refinement(est, self.settings.detect_starts, self.settings.detect_search_iters):
+            found = self._pose_classes(frame, rgb, depth, K, label, label_prob, exclude=tracked + backed_off,
+                                       confident=True)
+        if refresh:
+            classes = [self.tracks[o].cls for o in refresh]
+            with _depth_refinement(est, self.settings.refresh_starts, self.settings.detect_search_iters):
+                found += self._pose_classes(frame, rgb, depth, K, label, label_prob, only=classes)
+        if not found:
             return []
         t1 = time.perf_counter()
-        found = est._poses_from_labels([frame], rgb, depth, K, torch.where(keep, label, torch.zeros_like(label)),
-                                       label_prob)[0]
         out = []
         for p in found:
+            cls = est.obj_ids.index(p.obj_id) + 1
+            if p.obj_id in refresh:
+                tr = self.tracks[p.obj_id]
+                agreement = float(self._agreement(depth, K, [cls], p.R[None], p.t[None])[0])
+                if agreement > tr.agreement + self.settings.refresh_margin:
+                    out.append(TrackedPose(p.obj_id, p.name, p.R, p.t, p.confidence, p.mask, p.box, "detected",
+                                           agreement))
+                    self.tracks[p.obj_id] = _Track(p.obj_id, cls, _pose_matrix(p.R, p.t), None, 0, p.confidence,
+                                                   agreement=agreement)
+                continue
             if p.obj_id in followed or (p.obj_id in self.tracks and not self.tracks[p.obj_id].coasting):
                 continue
-            cls = est.obj_ids.index(p.obj_id) + 1
             agreement = float(self._agreement(depth, K, [cls], p.R[None], p.t[None])[0])
             if agreement < self.settings.min_agreement:  # the depth refutes it: neither said nor tracked
                 n = self._refuted.get(cls, [0, 0])[0] + 1
@@ -273,12 +257,62 @@ class Tracker:
             self._refuted.pop(cls, None)
             state = "redetected" if p.obj_id in self._tracked_once else "detected"
             out.append(TrackedPose(p.obj_id, p.name, p.R, p.t, p.confidence, p.mask, p.box, state, agreement))
-            pose = np.eye(4)
-            pose[:3, :3], pose[:3, 3] = p.R, p.t
-            self.tracks[p.obj_id] = _Track(p.obj_id, cls, pose, None, 0, p.confidence)
+            self.tracks[p.obj_id] = _Track(p.obj_id, cls, _pose_matrix(p.R, p.t), None, 0, p.confidence,
+                                           agreement=agreement)
             self._tracked_once.add(p.obj_id)
         self.timings["detect_poses"] += (time.perf_counter() - t1) * 1000.0
         return out
+
+    def _confident(self, label: torch.Tensor, prob: torch.Tensor | None) -> torch.Tensor:
+        """``label`` ``(1, h, w)`` less its regions (connected components of one class) that are too small or
+        too unsure to be posed as new objects (``detect_min_pixels``, ``detect_min_prob``)."""
+        import cv2
+
+        s = self.settings
+        if s.detect_min_pixels <= 0 and (prob is None or s.detect_min_prob <= 0):
+            return label
+        scale = self.est.model_config.seg_input_downsample ** 2  # full-frame pixels per label pixel
+        lab = label[0].cpu().numpy()
+        pr = None if prob is None else prob[0].float().cpu().numpy()
+        drop = np.zeros(lab.shape, dtype=bool)
+        for c in np.unique(lab):
+            if c == 0:
+                continue
+            n, comp, stats, _ = cv2.connectedComponentsWithStats((lab == c).astype(np.uint8), connectivity=8)
+            for k in range(1, n):
+                region = comp == k
+                small = stats[k, cv2.CC_STAT_AREA] * scale < s.detect_min_pixels
+                unsure = pr is not None and float(pr[region].mean()) < s.detect_min_prob
+                if small or unsure:
+                    drop |= region
+        if not drop.any():
+            return label
+        out = label.clone()
+        out[0][torch.from_numpy(drop).to(label.device)] = 0
+        return out
+
+    def _pose_classes(self, frame: PreparedFrame, rgb: torch.Tensor, depth: torch.Tensor, K: torch.Tensor,
+                      label: torch.Tensor, label_prob: torch.Tensor | None, exclude: list[int] | None = None,
+                      only: list[int] | None = None, confident: bool = False) -> list[ObjectPose]:
+        """The full pipeline after the segmentation for the classes of ``label`` ``(1, h, w)`` in ``only``
+        (all when None) less those in ``exclude`` (the background never); ``confident``: only their regions
+        :meth:`_confident` keeps."""
+        keep = label > 0
+        if only is not None:
+            keep &= torch.isin(label, torch.tensor(only, device=label.device))
+        if exclude:
+            keep &= ~torch.isin(label, torch.tensor(exclude, device=label.device))
+        if not bool(keep.any()):
+            return []
+        label = torch.where(keep, label, torch.zeros_like(label))
+        if confident:
+            label = self._confident(label, label_prob)
+            if not bool((label > 0).any()):
+                return []
+        t0 = time.perf_counter()
+        poses = self.est._poses_from_labels([frame], rgb, depth, K, label, label_prob)[0]
+        self.timings["detect_poses"] += (time.perf_counter() - t0) * 1000.0
+        return poses
 
     # ------------------------------------------------------------------------------------ following
     @staticmethod
@@ -458,14 +492,13 @@ class Tracker:
                 tr.misses = max(tr.misses, self.settings.max_misses - 1)  # the next detection must see it
             # regained by the depth alone only after a short gap and with a clear agreement: after a long
             # one something else may stand there (a distractor of its shape); the detections find it then
-            need = s.regain_agreement if regained else s.min_agreement
+            need = s.regain_agreement if regained else s.follow_agreement
             if agreement[i] < need or tr.coasting > s.regain_frames:
                 self._coast(tr)  # the depth does not confirm it: not said
                 continue
             tr.coasting = 0
-            pose = np.eye(4)
-            pose[:3, :3], pose[:3, 3] = R_np[i], t_np[i]
-            tr.prev, tr.pose = tr.pose, pose
+            tr.prev, tr.pose = tr.pose, _pose_matrix(R_np[i], t_np[i])
+            tr.agreement = float(agreement[i])
             tr.followed += 1
             info = est.objects[tr.obj_id]
             ys, xs = np.nonzero(mask)
