@@ -234,6 +234,7 @@ def test_a_datasets_unreadable_frame_is_skipped_on_request(tmp_path):
 
 def test_prefetch_keeps_the_order_raises_where_the_source_failed_and_stops_its_thread():
     import threading
+    import time
 
     assert list(prefetch(iter(range(50)), ahead=3)) == list(range(50))
     assert list(prefetch(range(5), ahead=0)) == list(range(5))  # no thread
@@ -248,7 +249,19 @@ def test_prefetch_keeps_the_order_raises_where_the_source_failed_and_stops_its_t
             got.append(x)
     assert got == [0, 1, 2]  # every frame before the bad one, then its error
 
-    it = prefetch(iter(range(10 ** 6)), ahead=2)
+    read = []
+
+    def counted():
+        for i in range(10 ** 6):
+            read.append(i)
+            yield i
+
+    it = prefetch(counted(), ahead=2)
     assert next(it) == 0
+    deadline = time.monotonic() + 5.0
+    while len(read) < 4 and time.monotonic() < deadline:  # the thread reads on while the consumer works
+        time.sleep(0.01)
+    assert any(t.name == "mpf6d-prefetch" for t in threading.enumerate())
+    assert 4 <= len(read) <= 4 + 1  # the first, two queued, one in hand: bounded
     it.close()  # a consumer that stops early (max_frames) ends the reading thread
     assert not any(t.name == "mpf6d-prefetch" for t in threading.enumerate())

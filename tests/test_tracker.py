@@ -157,6 +157,9 @@ def test_mpf6d_track_on_a_folder_writes_poses_per_frame_and_the_video(still, tmp
     assert "frames folder not found" in capsys.readouterr().err
     assert main(["track", "--checkpoint", str(DEMO_SMALL), "--out", str(out)]) == 2
     assert "give the stream" in capsys.readouterr().err
+    assert main(["track", "--checkpoint", str(DEMO_SMALL), "--frames", str(scene), "--camera",
+                 str(still / "camera.json"), "--out", str(out), "--track-settings", '{"refresh_every": 2}']) == 2
+    assert "unknown fields ['refresh_every']" in capsys.readouterr().err
 
 
 #: a followed pose on a moving sequence stays this close (mean model-point distance, ADD-S for the symmetric
@@ -179,20 +182,22 @@ def test_objects_on_a_moving_sequence_are_followed_within_a_centimetre(tmp_path,
     moved = np.linalg.norm(frames[-1].instances[0].t - frames[0].instances[0].t)
     assert moved > 0.01  # the camera moved the objects by more than the error allowed
     states, errors = [], []
-    for f, poses in zip(frames, estimator.track((f.rgb, f.depth, f.K) for f in frames)):
+    for k, (f, poses) in enumerate(zip(frames, estimator.track((f.rgb, f.depth, f.K) for f in frames))):
         by_id = {p.obj_id: p for p in poses}
         for g in f.instances:
             if g.visib_fract < 0.5:
                 continue
             p = by_id.get(g.obj_id)
             assert p is not None, (f.im_id, g.obj_id)
-            states.append(p.state)
+            states.append((k, p.state))
             pts = estimator.objects[g.obj_id].points
             est_pts, gt_pts = pts @ p.R.T + p.t, pts @ g.R.T + g.t
             sym = ds.models[g.obj_id].symmetric
             errors.append(cKDTree(est_pts).query(gt_pts)[0].mean() if sym
                           else np.linalg.norm(est_pts - gt_pts, axis=1).mean())
-    assert states.count("tracked") >= len(states) - 3 * 2  # detection frames 0, 3 and 6 may re-pose them
+    # followed on every frame but the detection frames (0, 3, 6: detected, or refreshed by the full pipeline)
+    assert all(state == "tracked" for k, state in states if k % 3), states
+    assert {state for k, state in states if k == 0} == {"detected"}
     assert max(errors) < MAX_MOVING_ERROR, errors
 
 
@@ -233,15 +238,35 @@ def test_small_and_unsure_regions_are_not_posed_as_new_objects(estimator):
 
     tracker = Tracker(estimator, TrackSettings(detect_min_prob=0.6, detect_min_pixels=500))
     s = estimator.model_config.seg_input_downsample
-    label = torch.zeros(1, 60, 80, dtype=torch.int64)
-    prob = torch.full((1, 60, 80), 0.9)
-    label[0, 5:25, 5:25] = 1  # 400 label pixels, sure: kept
-    label[0, 5:25, 40:60] = 2  # as large, unsure: dropped
-    prob[0, 5:25, 40:60] = 0.5
-    side = int(np.ceil(np.sqrt(500 / s ** 2))) - 1  # just under 500 full-frame pixels, sure: dropped
-    label[0, 40:40 + side, 5:5 + side] = 1
+    big = int(np.ceil(np.sqrt(2 * 500 / s ** 2)))  # twice the 500 full-frame pixels
+    small = int(np.ceil(np.sqrt(500 / s ** 2))) - 1  # just under them
+    label = torch.zeros(1, 3 * big, 3 * big, dtype=torch.int64)
+    prob = torch.full(label.shape, 0.9)
+    label[0, :big, :big] = 1  # large and sure: kept
+    label[0, :big, 2 * big:] = 2  # as large, unsure: dropped
+    prob[0, :big, 2 * big:] = 0.5
+    label[0, 2 * big:2 * big + small, :small] = 1  # sure, too small: dropped
     out = tracker._confident(label, prob)
-    assert int((out == 1).sum()) == 400 and int((out == 2).sum()) == 0
-    assert bool((out[0, 5:25, 5:25] == 1).all())
+    assert int((out == 1).sum()) == big * big and int((out == 2).sum()) == 0
+    assert bool((out[0, :big, :big] == 1).all())
     everything = Tracker(estimator, TrackSettings(detect_min_prob=0.0, detect_min_pixels=0))
     assert torch.equal(everything._confident(label, prob), label)
+
+
+def test_a_step_leaves_the_estimators_settings_as_they_were(still, estimator):
+    ds = open_dataset(still, "test")
+    f = ds[0]
+    before = estimator.icp_starts, estimator.model_config
+    tracker = Tracker(estimator, TrackSettings(detect_every=1, detect_search_iters=3, refresh_agreement=1.0))
+    for _ in range(2):  # detections with the tracker's own start search, then refreshes from one start
+        tracker.step(f.rgb, f.depth, f.K)
+    assert (estimator.icp_starts, estimator.model_config) == before
+    tracker.reset()
+    assert tracker.tracks == {} and tracker._refuted == {}
+
+
+def test_track_settings_refuse_shares_out_of_range():
+    with pytest.raises(ConfigError, match="follow_agreement must be in"):
+        TrackSettings(follow_agreement=5).validate()
+    with pytest.raises(ConfigError, match="refresh_starts must be None or one of"):
+        TrackSettings(refresh_starts="many").validate()

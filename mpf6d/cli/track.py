@@ -5,6 +5,7 @@ import argparse
 
 from mpf6d.cli.inference_args import add_inference_args, estimator_from_args
 from mpf6d.cli.predict import add_camera_args
+from mpf6d.errors import ConfigError
 from mpf6d.inference.track_settings import TrackSettings
 
 
@@ -44,6 +45,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--min-agreement", type=float, default=None, metavar="A",
                    help="a detection the depth agrees with less than this (share of model points) is not said "
                         f"(default {d.min_agreement})")
+    t.add_argument("--track-settings", default=None, metavar="JSON",
+                   help='any other TrackSettings fields, e.g. \'{"refresh_agreement": 0, "detect_min_prob": 0}\' '
+                        "(docs/api.md, A stream: tracking)")
     t.add_argument("--follow-agreement", type=float, default=None, metavar="A",
                    help="a followed pose the depth agrees with less than this leaves its track unconfirmed "
                         f"(default {d.follow_agreement})")
@@ -61,7 +65,20 @@ def track_settings(args: argparse.Namespace):
     given = {"detect_every": args.detect_every, "icp_iters": args.track_icp_iters,
              "association_distance": args.association_distance, "min_agreement": args.min_agreement,
              "follow_agreement": args.follow_agreement}
-    settings = dataclasses.replace(TrackSettings(), **{k: v for k, v in given.items() if v is not None})
+    extra = {}
+    if args.track_settings:
+        import json
+
+        try:
+            extra = json.loads(args.track_settings)
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"--track-settings: not JSON ({e}): give e.g. '{{\"detect_every\": 4}}'") from e
+        fields = {f.name for f in dataclasses.fields(TrackSettings)}
+        unknown = sorted(set(extra) - fields) if isinstance(extra, dict) else None
+        if unknown is None or unknown:
+            raise ConfigError(f"--track-settings: unknown fields {unknown} (TrackSettings has {', '.join(sorted(fields))})"
+                              if unknown else "--track-settings: give a JSON object of TrackSettings fields")
+    settings = dataclasses.replace(TrackSettings(), **{**extra, **{k: v for k, v in given.items() if v is not None}})
     settings.validate()
     return settings
 

@@ -284,9 +284,10 @@ def iter_frames(source: Iterable[Any]) -> Iterator[InputFrame]:
 
 
 def prefetch(source: Iterable[Any], ahead: int = 2) -> Iterator[Any]:
-    """``source``'s items in order, read up to ``ahead`` items in advance by a background thread, so that
-    reading a stream from disk (PNG decoding releases the GIL) overlaps with posing the frame before;
-    ``ahead`` < 1: no thread. An error of the source is raised here, at the item where it occurred."""
+    """``source``'s items in order, read in advance by a background thread (``ahead`` items queued and one
+    more in hand), so that reading a stream from disk (PNG decoding releases the GIL) overlaps with posing
+    the frame before; ``ahead`` < 1: no thread. An error of the source is raised here, at the item where
+    it occurred; closing this generator (or leaving a loop over it) stops the thread and closes ``source``."""
     if ahead < 1:
         yield from source
         return
@@ -314,6 +315,10 @@ def prefetch(source: Iterable[Any], ahead: int = 2) -> Iterator[Any]:
         except BaseException as e:  # handed to the consumer, raised where the item was due
             put((done, e))
             return
+        finally:
+            close = getattr(source, "close", None)  # a generator's own clean-up, in the thread that ran it
+            if close is not None:
+                close()
         put((done, None))
 
     thread = threading.Thread(target=read, name="mpf6d-prefetch", daemon=True)

@@ -81,8 +81,9 @@ def track_to_folder(est: Any, source: Iterable[InputFrame | BadFrame], out: Path
         camera: default camera of frames without their own K / depth scale (as ``mpf6d predict``).
         video: file name of the overlay video in ``out`` (``.mp4`` or ``.gif``); None: none.
         max_frames: stop after this many frames.
-        read_ahead: frames read from ``source`` in advance by a background thread, as a camera driver
-            delivers them while the last one is posed (:func:`~mpf6d.inference.frames.prefetch`; 0: none).
+        read_ahead: frames queued from ``source`` by a background thread, as a camera driver delivers them
+            while the last one is posed (:func:`~mpf6d.inference.frames.prefetch`; 0: none); a record's
+            ``read_s`` is then the wait for the next frame, not its reading.
         report: called with a line for each pose whose state is not ``tracked`` (detections) and for each
             object lost.
     """

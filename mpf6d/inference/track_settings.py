@@ -10,7 +10,7 @@ from mpf6d.errors import ConfigError
 
 @dataclass
 class TrackSettings:
-    """How :class:`Tracker` follows objects (lengths in metres, counts per frame).
+    """How :class:`~mpf6d.inference.tracker.Tracker` follows objects (lengths in metres, counts per frame).
 
     Attributes:
         detect_every: the segmentation of the whole frame runs on every this many frames (new objects,
@@ -38,18 +38,19 @@ class TrackSettings:
         refresh_agreement, refresh_margin: on a detection frame, a tracked object whose depth agreement is
             under ``refresh_agreement`` is posed again by the full pipeline, and that pose replaces the
             track's when its agreement is higher by more than ``refresh_margin`` (a track that latched
-            onto a wrong surface or a wrong turn of the object; 0: never).
+            onto a wrong surface or a wrong turn of the object); ``refresh_agreement`` 0: no refreshes.
         refresh_starts: the start set of a refresh's depth refinement (``model.icp_starts``' names;
             None: the estimator's); ``none``: from the network's pose only, the track's pose being the other
             candidate.
         detect_starts, detect_search_iters: the start set of a new detection's depth refinement, and the
-            iterations every start runs before only the network's and the best other go on
-            (``model.icp_start_search_iters``); None: the estimator's.
+            iterations every start runs before only the network's and the best other go on (for refreshes
+            too; ``model.icp_start_search_iters``, which this replaces); None: the estimator's.
         detect_min_prob, detect_min_pixels: a segmented region (a connected component of one class) is
             posed as a new object only when the segmentation's mean probability of its class over it
-            reaches ``detect_min_prob`` and it covers ``detect_min_pixels`` pixels of the full frame: most
-            regions the segmentation invents (an object that is not there) are smaller and less sure, and
-            each would cost the full pipeline (0, 0: every region).
+            reaches ``detect_min_prob`` and it covers ``detect_min_pixels`` pixels of the full frame (a
+            count: scale it with the image; an object coming back partly hidden waits until it shows that
+            much): most regions the segmentation invents (an object that is not there) are smaller and
+            less sure, and each would cost the full pipeline (0, 0: every region).
         max_coast: frames a track the depth does not confirm is kept (not said) at its last pose, looked
             for there and by the detection frames, before it is dropped.
         regain_frames, regain_agreement: a track unconfirmed for at most this many frames is taken up
@@ -100,6 +101,10 @@ class TrackSettings:
             raise ConfigError(f"tracking: detect_min_prob must be in [0, 1], got {self.detect_min_prob}")
         if self.detect_min_pixels < 0:
             raise ConfigError(f"tracking: detect_min_pixels must be ≥ 0, got {self.detect_min_pixels}")
+        for name in ("min_agreement", "follow_agreement", "regain_agreement", "refresh_agreement", "refresh_margin"):
+            if not 0.0 <= float(getattr(self, name)) <= 1.0:
+                raise ConfigError(f"tracking: {name} must be in [0, 1] (a share of the model points), "
+                                  f"got {getattr(self, name)}")
         if self.detect_search_iters is not None and self.detect_search_iters < 0:
             raise ConfigError(f"tracking: detect_search_iters must be ≥ 0 or None, got {self.detect_search_iters}")
         from mpf6d.geometry.multi_start_icp import START_SETS  # here: the CLI builds its flags without torch

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -65,8 +66,9 @@ TRACK_STAGES = ("detect_segmentation", "detect_poses", "associate", "icp", "chec
 @dataclass
 class TrackedPose(ObjectPose):
     """An :class:`~mpf6d.inference.poses.ObjectPose` of a stream: ``state`` is ``detected`` (the full
-    pipeline found it), ``redetected`` (found again after it was lost) or ``tracked`` (followed from last
-    frame's pose); ``agreement``: the depth agreement of the pose (share of model points)."""
+    pipeline posed it: a new object, or a tracked one whose refreshed pose replaced the followed one),
+    ``redetected`` (found again after it was lost) or ``tracked`` (followed from last frame's pose);
+    ``agreement``: the depth agreement of the pose (share of model points)."""
 
     state: str = "tracked"
     agreement: float = 0.0
@@ -92,13 +94,14 @@ class _Track:
 def _depth_refinement(est: Any, starts: str | None, search_iters: int | None = None) -> Iterator[None]:
     """The estimator's depth refinement from the start set ``starts`` (None: its own), every start run
     for ``search_iters`` of its iterations before only the best go on (None: its model's), inside the block."""
-    # the tracker holds the estimator's lock while it runs: no other call sees the swapped settings
+    # the tracker holds the estimator's lock while it runs, as predict does: a predict from another thread
+    # waits; what is set on the estimator meanwhile without the lock is undone at the end of the block
     before = est.icp_starts, est.model_config
-    if starts is not None:
-        est.icp_starts = starts
-    if search_iters is not None:
-        est.model_config = dataclasses.replace(est.model_config, icp_start_search_iters=int(search_iters))
     try:
+        if starts is not None:
+            est.icp_starts = starts
+        if search_iters is not None:
+            est.model_config = dataclasses.replace(est.model_config, icp_start_search_iters=int(search_iters))
         yield
     finally:
         est.icp_starts, est.model_config = before
@@ -127,7 +130,8 @@ class Tracker:
 
     Args:
         estimator: an :class:`~mpf6d.inference.estimator.Estimator` (its inference settings are the
-            detections'); its objects need model points (a checkpoint's).
+            detections', but for the ICP starts' search and the refreshes' start set, which ``settings``
+            choose); its objects need model points (a checkpoint's).
         settings: :class:`TrackSettings` (default: its defaults).
     """
 
@@ -149,11 +153,14 @@ class Tracker:
         self.frame_index = 0
         self.timings: dict[str, float] = {}  # ms per stage of the last frame (TRACK_STAGES)
         self._grey: np.ndarray | None = None  # last frame's grey image (the image shift)
+        self._no_prob = False  # the backend gives no label probability (an older ONNX bundle)
 
     def reset(self) -> None:
         """Forget every track (a new stream, a cut in the video)."""
         self._grey = None
         self.tracks.clear()
+        self._refuted.clear()
+        self.timings = {}
         self._tracked_once: set[int] = set()  # a later detection of these is a re-detection
         self.frame_index = 0
 
@@ -206,9 +213,7 @@ class Tracker:
         est = self.est
         t0 = time.perf_counter()
         rgb, depth, K = est._tensors([frame])
-        label, label_prob = est._segment(rgb)
-        if label_prob is None and self.settings.detect_min_prob > 0:
-            label, label_prob = (x.to(est.device) for x in est._backend.segment_with_prob(rgb))
+        label, label_prob = self._segment(rgb)
         self.timings["detect_segmentation"] += (time.perf_counter() - t0) * 1000.0
         for obj_id, tr in list(self.tracks.items()):
             if tr.coasting:
@@ -263,6 +268,20 @@ class Tracker:
         self.timings["detect_poses"] += (time.perf_counter() - t1) * 1000.0
         return out
 
+    def _segment(self, rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The label map and its probability (the gate's) in one pass of the segmentation; an ONNX bundle
+        exported without the probability gates by size alone (said once)."""
+        est = self.est
+        if est.mask_components > 1 or self.settings.detect_min_prob <= 0 or self._no_prob:
+            return est._segment(rgb)
+        try:
+            label, prob = est._backend.segment_with_prob(rgb)
+        except Mpf6dError as e:
+            warnings.warn(f"tracking: new regions are gated by size only ({e})", UserWarning, stacklevel=3)
+            self._no_prob = True
+            return est._segment(rgb)
+        return label.to(est.device), prob.to(est.device)
+
     def _confident(self, label: torch.Tensor, prob: torch.Tensor | None) -> torch.Tensor:
         """``label`` ``(1, h, w)`` less its regions (connected components of one class) that are too small or
         too unsure to be posed as new objects (``detect_min_pixels``, ``detect_min_prob``)."""
@@ -273,18 +292,18 @@ class Tracker:
             return label
         scale = self.est.model_config.seg_input_downsample ** 2  # full-frame pixels per label pixel
         lab = label[0].cpu().numpy()
-        pr = None if prob is None else prob[0].float().cpu().numpy()
+        pr = None if prob is None else prob[0].double().cpu().numpy()
         drop = np.zeros(lab.shape, dtype=bool)
         for c in np.unique(lab):
             if c == 0:
                 continue
             n, comp, stats, _ = cv2.connectedComponentsWithStats((lab == c).astype(np.uint8), connectivity=8)
-            for k in range(1, n):
-                region = comp == k
-                small = stats[k, cv2.CC_STAT_AREA] * scale < s.detect_min_pixels
-                unsure = pr is not None and float(pr[region].mean()) < s.detect_min_prob
-                if small or unsure:
-                    drop |= region
+            area = stats[:, cv2.CC_STAT_AREA]
+            bad = area * scale < s.detect_min_pixels
+            if pr is not None:  # each component's mean class probability
+                bad |= np.bincount(comp.ravel(), weights=pr.ravel(), minlength=n) / np.maximum(area, 1) < s.detect_min_prob
+            bad[0] = False  # the component of the other pixels
+            drop |= bad[comp]
         if not drop.any():
             return label
         out = label.clone()
@@ -490,8 +509,8 @@ class Tracker:
             regained = tr.coasting > 0
             if regained:
                 tr.misses = max(tr.misses, self.settings.max_misses - 1)  # the next detection must see it
-            # regained by the depth alone only after a short gap and with a clear agreement: after a long
-            # one something else may stand there (a distractor of its shape); the detections find it then
+            # regained by the depth alone only after a short gap (regain_frames): after a long one something
+            # else may stand there (a distractor of its shape); the detections find it then
             need = s.regain_agreement if regained else s.follow_agreement
             if agreement[i] < need or tr.coasting > s.regain_frames:
                 self._coast(tr)  # the depth does not confirm it: not said
