@@ -292,18 +292,19 @@ class Tracker:
             return label
         scale = self.est.model_config.seg_input_downsample ** 2  # full-frame pixels per label pixel
         lab = label[0].cpu().numpy()
-        pr = None if prob is None else prob[0].double().cpu().numpy()
+        pr = None if prob is None else prob[0].float().cpu().numpy()
         drop = np.zeros(lab.shape, dtype=bool)
-        for c in np.unique(lab):
-            if c == 0:
-                continue
-            n, comp, stats, _ = cv2.connectedComponentsWithStats((lab == c).astype(np.uint8), connectivity=8)
+        present = np.flatnonzero(np.bincount(lab.ravel()))  # the classes in the map (np.unique sorts: slower)
+        for c in present[present > 0]:
+            mask = lab == c
+            n, comp, stats, _ = cv2.connectedComponentsWithStats(mask.view(np.uint8), connectivity=8)
             area = stats[:, cv2.CC_STAT_AREA]
             bad = area * scale < s.detect_min_pixels
-            if pr is not None:  # each component's mean class probability
-                bad |= np.bincount(comp.ravel(), weights=pr.ravel(), minlength=n) / np.maximum(area, 1) < s.detect_min_prob
+            if pr is not None:  # each component's mean class probability, over the class's pixels only
+                bad |= np.bincount(comp[mask], weights=pr[mask], minlength=n) / np.maximum(area, 1) < s.detect_min_prob
             bad[0] = False  # the component of the other pixels
-            drop |= bad[comp]
+            if bad.any():
+                drop |= bad[comp]
         if not drop.any():
             return label
         out = label.clone()
@@ -323,12 +324,13 @@ class Tracker:
             keep &= ~torch.isin(label, torch.tensor(exclude, device=label.device))
         if not bool(keep.any()):
             return []
+        t0 = time.perf_counter()
         label = torch.where(keep, label, torch.zeros_like(label))
         if confident:
             label = self._confident(label, label_prob)
             if not bool((label > 0).any()):
+                self.timings["detect_poses"] += (time.perf_counter() - t0) * 1000.0
                 return []
-        t0 = time.perf_counter()
         poses = self.est._poses_from_labels([frame], rgb, depth, K, label, label_prob)[0]
         self.timings["detect_poses"] += (time.perf_counter() - t0) * 1000.0
         return poses
