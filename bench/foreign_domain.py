@@ -39,6 +39,8 @@ import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation
 
+from mpf6d.data.dataset import mask_bbox  # the readers' box convention (not the renderer's code)
+
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_MODELS = REPO / ".." / "shared" / "data" / "linemod_models"
 #: LineMOD's intrinsics with fy = fx (pixels), 640 × 480
@@ -319,7 +321,7 @@ def main(argv: list[str] | None = None) -> int:
                 gt[str(im)].append({"cam_R_m2c": R.reshape(-1).tolist(), "cam_t_m2c": (t * 1000.0).tolist(),
                                     "obj_id": o})
                 n_all, n_vis = int(full.sum()), int(visib.sum())
-                info[str(im)].append({"bbox_obj": _box(full), "bbox_visib": _box(visib), "px_count_all": n_all,
+                info[str(im)].append({"bbox_obj": list(mask_bbox(full)), "bbox_visib": list(mask_bbox(visib)), "px_count_all": n_all,
                                       "px_count_visib": n_vis,
                                       "px_count_valid": int((visib & (fr["depth"] > 0)).sum()),
                                       "visib_fract": n_vis / n_all if n_all else 0.0})
@@ -334,13 +336,6 @@ def main(argv: list[str] | None = None) -> int:
         "split": args.split, "frames": args.frames, "photos": [str(x) for x in photos_paths],
         "command": sys.argv}, indent=1) + "\n")
     return 0
-
-
-def _box(mask: np.ndarray) -> list[int]:
-    ys, xs = np.nonzero(mask)
-    if len(xs) == 0:
-        return [-1, -1, 0, 0]
-    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
 
 
 if __name__ == "__main__":

@@ -124,15 +124,14 @@ def main(argv: list[str] | None = None) -> int:
     from mpf6d.inference.frames import frames_from_dataset
     from mpf6d.inference.track_folder import sequence_indices, stack_stage_means, track_to_folder
     from mpf6d.inference.track_score import tracked_sequences
-    from mpf6d.inference.track_settings import TrackSettings
+    from mpf6d.inference.track_settings import track_settings_from
 
     data = Path(args.data) if args.data else render(args, out)
     dataset = open_dataset(data, args.split)
     est = Estimator.from_checkpoint(args.checkpoint, device="cpu")
     est.set_models(dataset.models, only_missing=True)
     scenes = sequence_indices(dataset)
-    settings = TrackSettings(**({"detect_every": args.detect_every} if args.detect_every else {}),
-                             **json.loads(args.track_settings))
+    settings = track_settings_from(args.track_settings, detect_every=args.detect_every)
     load0 = os.getloadavg()[0]
     ways = {}
     t0 = time.perf_counter()

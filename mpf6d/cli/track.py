@@ -5,8 +5,7 @@ import argparse
 
 from mpf6d.cli.inference_args import add_inference_args, estimator_from_args
 from mpf6d.cli.predict import add_camera_args
-from mpf6d.errors import ConfigError
-from mpf6d.inference.track_settings import TrackSettings
+from mpf6d.inference.track_settings import TrackSettings, track_settings_from
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -60,27 +59,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def track_settings(args: argparse.Namespace):
     """The :class:`~mpf6d.inference.track_settings.TrackSettings` of the tracking flags (the others: defaults)."""
-    import dataclasses
-
-    given = {"detect_every": args.detect_every, "icp_iters": args.track_icp_iters,
-             "association_distance": args.association_distance, "min_agreement": args.min_agreement,
-             "follow_agreement": args.follow_agreement}
-    extra = {}
-    if args.track_settings:
-        import json
-
-        try:
-            extra = json.loads(args.track_settings)
-        except json.JSONDecodeError as e:
-            raise ConfigError(f"--track-settings: not JSON ({e}): give e.g. '{{\"detect_every\": 4}}'") from e
-        fields = {f.name for f in dataclasses.fields(TrackSettings)}
-        unknown = sorted(set(extra) - fields) if isinstance(extra, dict) else None
-        if unknown is None or unknown:
-            raise ConfigError(f"--track-settings: unknown fields {unknown} (TrackSettings has {', '.join(sorted(fields))})"
-                              if unknown else "--track-settings: give a JSON object of TrackSettings fields")
-    settings = dataclasses.replace(TrackSettings(), **{**extra, **{k: v for k, v in given.items() if v is not None}})
-    settings.validate()
-    return settings
+    return track_settings_from(args.track_settings, detect_every=args.detect_every, icp_iters=args.track_icp_iters,
+                               association_distance=args.association_distance, min_agreement=args.min_agreement,
+                               follow_agreement=args.follow_agreement)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -436,10 +436,13 @@ class Estimator:
         return self._backend.segment(rgb).to(self.device), None
 
     def _poses_from_labels(self, frames: list[PreparedFrame], rgb: Tensor, depth: Tensor, K: Tensor, label: Tensor,
-                           label_prob: Tensor | None, timer: StageTimer | _NoTimer | None = None
+                           label_prob: Tensor | None, timer: StageTimer | _NoTimer | None = None,
+                           icp_starts: str | None = None, icp_search_iters: int | None = None
                            ) -> list[list[ObjectPose]]:
         """Every stage after the segmentation, for the classes of ``label`` ``(B, h, w)`` (a class left out of
-        it is not posed: the tracker poses only the objects it does not track)."""
+        it is not posed: the tracker poses only the objects it does not track); ``icp_starts``,
+        ``icp_search_iters``: the depth refinement's start set and start search for this call (None: the
+        estimator's; the tracker's detections and refreshes set their own)."""
         timer = timer or _NoTimer()
         B = len(frames)
         H, W = frames[0].rgb.shape[:2]
@@ -465,7 +468,8 @@ class Estimator:
         for _ in range(self.refine_iters):
             R, t = be.refine(props.points, emb, props.inst_class, R.to(self.device), t.to(self.device))
         timer.lap("refinement")
-        R, t = self._icp(props, R.to(self.device), t.to(self.device), (rgb, depth, K), generator)
+        R, t = self._icp(props, R.to(self.device), t.to(self.device), (rgb, depth, K), generator, icp_starts,
+                         icp_search_iters)
         timer.lap("icp")
         masks = _upsample_masks(props.masks, props.stride, (H, W)).cpu().numpy()
         R_np = R.double().cpu().numpy()
@@ -484,7 +488,8 @@ class Estimator:
         return results
 
     def _icp(self, props, R: Tensor, t: Tensor, frames: tuple[Tensor, Tensor, Tensor],
-             generator: torch.Generator) -> tuple[Tensor, Tensor]:
+             generator: torch.Generator, starts: str | None = None, search_iters: int | None = None
+             ) -> tuple[Tensor, Tensor]:
         """``model.icp_iters`` iterations of depth refinement of the network's poses, for the objects
         whose model points are known (the others keep the network's pose), from ``icp_starts``' rotations
         (the result the depth image agrees with kept: the network's, unless another beats it by
@@ -500,8 +505,8 @@ class Estimator:
         _, depth, K = frames
         normals = self._model_normals()[cls] if self.icp_metric == "plane" else None
         return depth_refine(self.model_config, observed, points[cls], R, t, known[cls], depth, K, props.inst_frame,
-                            iters=iters, starts=self.icp_starts, margin=self.icp_start_margin,
-                            metric=self.icp_metric, model_normals=normals)
+                            iters=iters, starts=starts or self.icp_starts, margin=self.icp_start_margin,
+                            metric=self.icp_metric, model_normals=normals, search_iters=search_iters)
 
     def _model_points(self) -> tuple[Tensor, Tensor]:
         """Model points per class ``(C+1, P, 3)`` metres and which classes have them ``(C+1,)``

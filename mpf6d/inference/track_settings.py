@@ -3,6 +3,8 @@ truth for the tracker, ``mpf6d track``'s flags and their help (a light module: t
 without loading the network's libraries)."""
 from __future__ import annotations
 
+import dataclasses
+import json
 from dataclasses import dataclass
 
 from mpf6d.errors import ConfigError
@@ -113,3 +115,23 @@ class TrackSettings:
             v = getattr(self, name)
             if v is not None and v not in START_SETS:
                 raise ConfigError(f"tracking: {name} must be None or one of {', '.join(START_SETS)}, got {v!r}")
+
+
+def track_settings_from(text: str | None = None, **given) -> TrackSettings:
+    """:class:`TrackSettings` from a JSON object of its fields (``text``; ``mpf6d track --track-settings``,
+    ``bench/tracking.py``) with ``given`` fields on top (None values ignored), checked."""
+    extra = {}
+    if text:
+        try:
+            extra = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"--track-settings: not JSON ({e}): give e.g. '{{\"detect_every\": 4}}'") from e
+        if not isinstance(extra, dict):
+            raise ConfigError("--track-settings: give a JSON object of TrackSettings fields")
+        fields = {f.name for f in dataclasses.fields(TrackSettings)}
+        unknown = sorted(set(extra) - fields)
+        if unknown:
+            raise ConfigError(f"--track-settings: unknown fields {unknown} (TrackSettings has {', '.join(sorted(fields))})")
+    settings = dataclasses.replace(TrackSettings(), **{**extra, **{k: v for k, v in given.items() if v is not None}})
+    settings.validate()
+    return settings

@@ -30,11 +30,9 @@ what the camera sees, so a pose does not drift as an integrated motion would. Po
 """
 from __future__ import annotations
 
-import dataclasses
 import time
 import warnings
 from collections.abc import Iterable, Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -88,23 +86,6 @@ class _Track:
     followed: int = 0  # frames followed since the (re)detection: the motion model needs two followed poses
     coasting: int = 0  # frames in a row the depth did not find it (occluded, out of view): kept, not said
     agreement: float = 0.0  # the depth agreement of its last confirmed pose
-
-
-@contextmanager
-def _depth_refinement(est: Any, starts: str | None, search_iters: int | None = None) -> Iterator[None]:
-    """The estimator's depth refinement from the start set ``starts`` (None: its own), every start run
-    for ``search_iters`` of its iterations before only the best go on (None: its model's), inside the block."""
-    # the tracker holds the estimator's lock while it runs, as predict does: a predict from another thread
-    # waits; what is set on the estimator meanwhile without the lock is undone at the end of the block
-    before = est.icp_starts, est.model_config
-    try:
-        if starts is not None:
-            est.icp_starts = starts
-        if search_iters is not None:
-            est.model_config = dataclasses.replace(est.model_config, icp_start_search_iters=int(search_iters))
-        yield
-    finally:
-        est.icp_starts, est.model_config = before
 
 
 def _pose_matrix(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -230,43 +211,40 @@ class Tracker:
         refresh = {tr.obj_id for tr in self.tracks.values()
                    if not tr.coasting and tr.agreement < self.settings.refresh_agreement}
         tracked = [tr.cls for tr in self.tracks.values() if not tr.coasting]
-        with _depth_refinement(est, self.settings.detect_starts, self.settings.detect_search_iters):
-            found = self._pose_classes(frame, rgb, depth, K, label, label_prob, exclude=tracked + backed_off,
-                                       confident=True)
+        found = self._pose_classes(frame, rgb, depth, K, label, label_prob, self.settings.detect_starts,
+                                   exclude=tracked + backed_off, confident=True)
         if refresh:
-            classes = [self.tracks[o].cls for o in refresh]
-            with _depth_refinement(est, self.settings.refresh_starts, self.settings.detect_search_iters):
-                found += self._pose_classes(frame, rgb, depth, K, label, label_prob, only=classes)
+            found += self._pose_classes(frame, rgb, depth, K, label, label_prob, self.settings.refresh_starts,
+                                        only=[self.tracks[o].cls for o in refresh])
         if not found:
             return []
         t1 = time.perf_counter()
+        classes = [est.obj_ids.index(p.obj_id) + 1 for p in found]
+        agreements = self._agreement(depth, K, classes, np.stack([p.R for p in found]), np.stack([p.t for p in found]))
         out = []
-        for p in found:
-            cls = est.obj_ids.index(p.obj_id) + 1
-            if p.obj_id in refresh:
-                tr = self.tracks[p.obj_id]
-                agreement = float(self._agreement(depth, K, [cls], p.R[None], p.t[None])[0])
-                if agreement > tr.agreement + self.settings.refresh_margin:
-                    out.append(TrackedPose(p.obj_id, p.name, p.R, p.t, p.confidence, p.mask, p.box, "detected",
-                                           agreement))
-                    self.tracks[p.obj_id] = _Track(p.obj_id, cls, _pose_matrix(p.R, p.t), None, 0, p.confidence,
-                                                   agreement=agreement)
+        for p, cls, agreement in zip(found, classes, agreements.tolist()):
+            if p.obj_id in refresh:  # kept only where the depth agrees better than with the followed pose
+                if agreement > self.tracks[p.obj_id].agreement + self.settings.refresh_margin:
+                    out.append(self._start_track(p, cls, agreement, "detected"))
                 continue
             if p.obj_id in followed or (p.obj_id in self.tracks and not self.tracks[p.obj_id].coasting):
                 continue
-            agreement = float(self._agreement(depth, K, [cls], p.R[None], p.t[None])[0])
             if agreement < self.settings.min_agreement:  # the depth refutes it: neither said nor tracked
                 n = self._refuted.get(cls, [0, 0])[0] + 1
                 self._refuted[cls] = [n, min(2 ** (n - 1) - 1, MAX_BACKOFF)]  # skip 0, 1, 3, 7 detections
                 continue
             self._refuted.pop(cls, None)
-            state = "redetected" if p.obj_id in self._tracked_once else "detected"
-            out.append(TrackedPose(p.obj_id, p.name, p.R, p.t, p.confidence, p.mask, p.box, state, agreement))
-            self.tracks[p.obj_id] = _Track(p.obj_id, cls, _pose_matrix(p.R, p.t), None, 0, p.confidence,
-                                           agreement=agreement)
+            out.append(self._start_track(p, cls, agreement,
+                                         "redetected" if p.obj_id in self._tracked_once else "detected"))
             self._tracked_once.add(p.obj_id)
         self.timings["detect_poses"] += (time.perf_counter() - t1) * 1000.0
         return out
+
+    def _start_track(self, p: ObjectPose, cls: int, agreement: float, state: str) -> TrackedPose:
+        """A track (new, or replacing the object's) from the full pipeline's pose ``p``, and its pose."""
+        self.tracks[p.obj_id] = _Track(p.obj_id, cls, _pose_matrix(p.R, p.t), None, 0, p.confidence,
+                                       agreement=agreement)
+        return TrackedPose(p.obj_id, p.name, p.R, p.t, p.confidence, p.mask, p.box, state, agreement)
 
     def _segment(self, rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The label map and its probability (the gate's) in one pass of the segmentation; an ONNX bundle
@@ -312,11 +290,13 @@ class Tracker:
         return out
 
     def _pose_classes(self, frame: PreparedFrame, rgb: torch.Tensor, depth: torch.Tensor, K: torch.Tensor,
-                      label: torch.Tensor, label_prob: torch.Tensor | None, exclude: list[int] | None = None,
-                      only: list[int] | None = None, confident: bool = False) -> list[ObjectPose]:
+                      label: torch.Tensor, label_prob: torch.Tensor | None, icp_starts: str | None,
+                      exclude: list[int] | None = None, only: list[int] | None = None,
+                      confident: bool = False) -> list[ObjectPose]:
         """The full pipeline after the segmentation for the classes of ``label`` ``(1, h, w)`` in ``only``
-        (all when None) less those in ``exclude`` (the background never); ``confident``: only their regions
-        :meth:`_confident` keeps."""
+        (all when None) less those in ``exclude`` (the background never), its depth refinement from
+        ``icp_starts`` (None: the estimator's) searched for ``detect_search_iters``; ``confident``: only their
+        regions :meth:`_confident` keeps."""
         keep = label > 0
         if only is not None:
             keep &= torch.isin(label, torch.tensor(only, device=label.device))
@@ -331,7 +311,8 @@ class Tracker:
             if not bool((label > 0).any()):
                 self.timings["detect_poses"] += (time.perf_counter() - t0) * 1000.0
                 return []
-        poses = self.est._poses_from_labels([frame], rgb, depth, K, label, label_prob)[0]
+        poses = self.est._poses_from_labels([frame], rgb, depth, K, label, label_prob, icp_starts=icp_starts,
+                                            icp_search_iters=self.settings.detect_search_iters)[0]
         self.timings["detect_poses"] += (time.perf_counter() - t0) * 1000.0
         return poses
 

@@ -469,15 +469,15 @@ def icp_observed_points(out: MPF6DOutput, rgb: Tensor, depth: Tensor, K: Tensor,
 def depth_refine(cfg: ModelConfig, observed: Tensor, model_points: Tensor, R: Tensor, t: Tensor,
                  active: Tensor | None, depth: Tensor, K: Tensor, inst_frame: Tensor, iters: int | None = None,
                  starts: str | None = None, margin: float | None = None, metric: str | None = None,
-                 model_normals: Tensor | None = None) -> tuple[Tensor, Tensor]:
+                 model_normals: Tensor | None = None, search_iters: int | None = None) -> tuple[Tensor, Tensor]:
     """The depth refinement as ``cfg`` sets it (``icp_*``; :func:`~mpf6d.geometry.multi_start_icp.multi_start_icp`)
     of poses R ``(I, 3, 3)``, t ``(I, 3)`` metres: the observed clouds ``(I, N, 3)`` (camera frame, metres;
     :func:`icp_observed_points`) registered to the model points ``(I, M, 3)`` (object frame, metres), from
     the rotations of the start set, the result the frames' depth ``(B, H, W)`` metres (intrinsics ``K``
     ``(B, 3, 3)``, each instance's frame ``inst_frame`` ``(I,)``) agrees with kept; ``active`` ``(I,)``:
-    the instances refined (None: all). ``iters`` / ``starts`` / ``margin`` / ``metric``: instead of
-    ``cfg.icp_iters`` / ``cfg.icp_starts`` / ``cfg.icp_start_margin`` / ``cfg.icp_metric`` (an Estimator's
-    settings of the moment). ``model_normals`` ``(I, M, 3)``: the model points' normals for point-to-plane
+    the instances refined (None: all). ``iters`` / ``starts`` / ``margin`` / ``metric`` / ``search_iters``:
+    instead of ``cfg.icp_iters`` / ``cfg.icp_starts`` / ``cfg.icp_start_margin`` / ``cfg.icp_metric`` /
+    ``cfg.icp_start_search_iters`` (an Estimator's or a tracker's settings of the moment). ``model_normals`` ``(I, M, 3)``: the model points' normals for point-to-plane
     (:func:`~mpf6d.geometry.icp.class_normal_table`, computed once per class); None: estimated here from
     the rows of ``model_points`` as given (each call, I·M² work; a row repeated to a class table's length
     gets rougher normals than its own points would). Returns float32 R, t."""
@@ -489,7 +489,8 @@ def depth_refine(cfg: ModelConfig, observed: Tensor, model_points: Tensor, R: Te
                            active, starts=start_rotations(cfg.icp_starts if starts is None else starts), depth=depth,
                            K=K, frame=inst_frame, tolerance=cfg.icp_verify_distance,
                            margin=cfg.icp_start_margin if margin is None else margin,
-                           search_iters=cfg.icp_start_search_iters, model_normals=normals)
+                           search_iters=cfg.icp_start_search_iters if search_iters is None else search_iters,
+                           model_normals=normals)
 
 
 def instance_mask_iou(masks: Tensor, stride: int, gt_masks: Tensor) -> Tensor:
