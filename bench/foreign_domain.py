@@ -46,6 +46,9 @@ DEFAULT_MODELS = REPO / ".." / "shared" / "data" / "linemod_models"
 #: LineMOD's intrinsics with fy = fx (pixels), 640 × 480
 FX, CX, CY, WIDTH, HEIGHT = 572.4114, 325.2611, 242.04899, 640, 480
 DEPTH_SCALE_MM = 0.1  # depth PNG unit, millimetres (BOP's depth_scale)
+# Mitsuba's perspective camera starts its rays on the near-clip plane: the depth pass's distances are
+# counted from there, so this is added back to the optical-axis depth (metres)
+NEAR_CLIP_M = 0.01
 
 
 def shipped_photos() -> list[Path]:
@@ -113,7 +116,7 @@ def sensor(spp: int) -> dict:
     import mitsuba as mi
 
     fov = float(np.degrees(2 * np.arctan(WIDTH / 2 / FX)))
-    return {"type": "perspective", "fov": fov, "fov_axis": "x",
+    return {"type": "perspective", "fov": fov, "fov_axis": "x", "near_clip": NEAR_CLIP_M,
             # Mitsuba's pixel i spans [i, i + 1]; OpenCV's is centred on i: the principal point half a pixel on
             "principal_point_offset_x": -(CX + 0.5 - WIDTH / 2) / WIDTH,
             "principal_point_offset_y": -(CY + 0.5 - HEIGHT / 2) / HEIGHT,
@@ -206,9 +209,11 @@ def scene_dict(meshes: dict, poses, plane, wall: Path, table: Path | None, wall_
 
 
 def ray_z(dist: np.ndarray) -> np.ndarray:
-    """Distance along each pixel's ray (metres) → depth along the optical axis (metres)."""
+    """Mitsuba's depth pass (the distance along each pixel's ray from the near-clip plane, metres; 0: no
+    surface) → depth along the optical axis from the camera's centre (metres; 0 stays 0)."""
     v, u = np.mgrid[0:HEIGHT, 0:WIDTH]
-    return dist / np.sqrt(((u - CX) / FX) ** 2 + ((v - CY) / FX) ** 2 + 1.0)
+    z = dist / np.sqrt(((u - CX) / FX) ** 2 + ((v - CY) / FX) ** 2 + 1.0)
+    return np.where(dist > 0, z + NEAR_CLIP_M, 0.0)
 
 
 def kinect_noise(z: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -45,6 +45,21 @@ def _silhouette(mesh: trimesh.Trimesh, R: np.ndarray, t: np.ndarray, K: np.ndarr
     return sil > 0
 
 
+def _depth_offset(depth: np.ndarray, visible: np.ndarray, points: np.ndarray, R: np.ndarray, t: np.ndarray,
+                  K: np.ndarray) -> float | None:
+    """Median of observed depth − the nearest surface point's z (``points`` ``(N, 3)`` metres, dense on the
+    mesh's surface) over the visible mask's pixels that they project to (metres; None with under 200). Pixels whose depth is more than 5 cm
+    off (the wall behind an edge) are left out; the depth noise (1–2 mm) averages out."""
+    P = points @ R.T + t
+    uv = np.round(P[:, :2] / P[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]).astype(int)
+    H, W = depth.shape
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+    front = np.full((H, W), np.inf)
+    np.minimum.at(front, (uv[inside, 1], uv[inside, 0]), P[inside, 2])
+    near = visible & np.isfinite(front) & (depth > 0) & (np.abs(depth - front) < 0.05)
+    return float(np.median(depth[near] - front[near])) if near.sum() >= 200 else None
+
+
 def test_foreign_frames_are_a_bop_set_whose_masks_fit_the_poses(foreign):
     ds = open_dataset(foreign, "test")
     assert len(ds) == 2
@@ -66,11 +81,10 @@ def test_foreign_frames_are_a_bop_set_whose_masks_fit_the_poses(foreign):
             ys, xs = np.nonzero(full)
             ys2, xs2 = np.nonzero(sil)
             assert abs(xs.mean() - xs2.mean()) < 0.6 and abs(ys.mean() - ys2.mean()) < 0.6  # no half-pixel shift
-            seen = g.mask & (f.depth > 0)
-            if seen.sum() > 200:  # the depth lies on the object: within its radius of the centre
-                z = f.depth[seen]
-                radius = 0.5 * float(ds.models[g.obj_id].diameter)
-                assert np.median(np.abs(z - g.t[2])) < radius
+            surface = trimesh.sample.sample_surface(mesh, 200_000, seed=0)[0] * 0.001  # mm → m
+            offset = _depth_offset(f.depth, g.mask, surface, g.R, g.t, f.K)
+            if offset is not None:  # the depth is the surface the pose puts there, not one shifted along z
+                assert abs(offset) < 0.002, offset
             checked += 1
     assert checked >= 2
 
