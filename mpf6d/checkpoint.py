@@ -179,7 +179,7 @@ WEIGHTS_ONLY_STATE = ("refining", "refiner_steps", "elapsed_s", "history")
 INFERENCE_KEYS = ("translation_vote", "seg_background_logit_bias", "mask_median_kernel", "mask_dilate_kernel",
                   "mask_min_pixels", "mask_components", "refine_iters_eval", "icp_iters", "icp_max_distance",
                   "icp_trim", "icp_num_points", "icp_starts", "icp_verify_distance", "icp_start_margin",
-                  "icp_start_search_iters", "icp_metric", "seg_test_flip")
+                  "icp_start_search_iters", "icp_metric", "seg_test_flip", "mask_min_prob", "min_depth_agreement")
 
 
 def save_weights_only(src: str | Path, dest: str | Path, inference: dict[str, Any] | None = None,

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Rebuilds checkpoints/linemod_synth_small.pt from nothing: data, every training stage, export, evaluation
-# (docs/models.md, "linemod_synth_small"). On 2 CPU cores about six hours of training, with demo_small's
-# first 20 epochs (its warm start) about eight.
+# (docs/models.md, "linemod_synth_small"). On 2 CPU cores about six and a half hours of training, with demo_small's
+# first 20 epochs (its warm start) about eight and a half.
 #
 #   bash recipes/linemod_synth_small.sh [RUN_DIR]    # default RUN_DIR: runs/recipe_linemod_synth_small
 #
@@ -19,6 +19,8 @@
 #   seg_fullres   stage 6: the segmentation alone on the full-resolution frame, one epoch (seed 1)
 #   seg_fullres2  stage 6, second epoch: a new cosine from its end (seed 2, mask dilation 5)
 #   seg_fullres3  stage 6, third epoch: a new cosine from its end (seed 3)
+#   seg_transfer  stage 7: the segmentation alone with the strong photometric augmentation and photographs
+#                 behind the objects, 2 epochs (for frames of another renderer, issue #49)
 #   export        the weights-only copy with the inference settings chosen on validation
 #   eval          mpf6d eval on the 500 test frames (seed 301) and the 200 harder ones (seed 302), then
 #                 the card's figures beside them
@@ -77,11 +79,11 @@ EVAL_ARGS=(--split test --protocol linemod --overlays 0)
 EVAL_SETS=(test:lm_ship_test harder:lm_ship_test_hard)   # RUN_DIR/eval/NAME: data set
 
 EXPECTED=$(cat <<'EOF'
-The card's figures (docs/models.md, linemod_synth_small; 2026-12-21, d1ff661 and 2549794):
-  test, 500 frames of seed 301: ADD(-S) < 0.1 d 93.3 % class mean, 93.2 % pooled; ape 89.7, can 95.7,
-  driller 97.5, eggbox 93.5, glue 93.6, holepuncher 89.3 %; not found 22 of 2,228; mean ADD(-S) 13.9 mm.
-  harder, 200 frames of seed 302: 90.0 % class mean, 89.9 % pooled; ape 79.3, can 96.6, driller 92.0,
-  eggbox 93.7, glue 89.5, holepuncher 88.6 %; not found 8 of 878; mean ADD(-S) 23.4 mm.
+The card's figures (docs/models.md, linemod_synth_small; 2026-12-25):
+  test, 500 frames of seed 301: ADD(-S) < 0.1 d 91.5 % class mean, 91.4 % pooled; ape 89.9, can 92.4,
+  driller 94.2, eggbox 92.2, glue 91.6, holepuncher 88.6 %; not found 28 of 2,228; mean ADD(-S) 17.5 mm.
+  harder, 200 frames of seed 302: 87.7 % class mean, 87.6 % pooled; ape 75.3, can 95.9, driller 87.7,
+  eggbox 93.0, glue 86.9, holepuncher 87.2 %; not found 9 of 878; mean ADD(-S) 28.2 mm.
 A rerun trains on today's code, fixed since in ways that change the bits (stage 1's epochs 9-14 ran the
 frame segmentation in train mode; until 52846cd the data workers repeated the augmentation of
 the first epoch of each part of a run), so expect figures near these, not the same ones.
@@ -91,7 +93,8 @@ EOF
 # ---- machinery: recipes/lib.sh --------------------------------------------------------------------
 # the stages in order (stage NAME runs do_NAME below); lib.sh reads the environment, then defines
 # run, stage (the .done markers), synth_set, train_stage (a resumed run) and the rest
-STAGES=(data warm_start joint anneal anneal2 seg_stride4 seg_instance seg_fullres seg_fullres2 seg_fullres3 export eval)
+STAGES=(data warm_start joint anneal anneal2 seg_stride4 seg_instance seg_fullres seg_fullres2 seg_fullres3 seg_transfer
+        export eval)
 # shellcheck source=SCRIPTDIR/lib.sh
 source "$HERE/lib.sh"
 
@@ -154,8 +157,13 @@ do_seg_fullres3() {  # stage 6, epoch 3
     --val-split heldout --init "$TRAIN/seg_fullres2/last.pt"
 }
 
+do_seg_transfer() {  # stage 7
+  train_stage "$TRAIN/seg_transfer" "$CONFIGS/seg_transfer.yaml" "" --data "$DATA/lm_ship_data" \
+    --val-split heldout --init "$TRAIN/seg_fullres3/last.pt"
+}
+
 do_export() {
-  run "$MPF6D" export --checkpoint "$TRAIN/seg_fullres3/last.pt" --out "$RUN_DIR/linemod_synth_small.pt" \
+  run "$MPF6D" export --checkpoint "$TRAIN/seg_transfer/last.pt" --out "$RUN_DIR/linemod_synth_small.pt" \
     --weights-only --set "${EXPORT_SET[@]}" --objects-from "$DATA/$EXPORT_OBJECTS_FROM"
 }
 

@@ -1,13 +1,14 @@
 """TrainingDataset samples, augmentation, collate_frames → FrameBatch, and make_loader sharding."""
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 import torch
 
 from mpf6d.data import FrameBatch, TrainingDataset, collate_frames, make_loader, open_dataset
 from mpf6d.data.augment import ColorJitter, procedural_texture
-from mpf6d.errors import DataError
+from mpf6d.errors import ConfigError, DataError
 from test_data_fixtures import SMALL_K, render, write_bop
 
 
@@ -56,6 +57,27 @@ def test_background_pasting_changes_only_empty_background(bop):
     real = TrainingDataset(ds, [1, 2], augment=True, synthetic=False, jitter=None)[0]
     torch.testing.assert_close(real["rgb"], plain["rgb"])  # real frames: no pasting
 
+
+
+def test_background_replacement_puts_the_objects_in_front_of_a_photograph(bop, tmp_path):
+    ds, _ = bop
+    photo = tmp_path / "wall.png"
+    cv2.imwrite(str(photo), np.full((300, 400, 3), (30, 200, 10), np.uint8))  # BGR: RGB (10, 200, 30)
+    plain = TrainingDataset(ds, [1, 2])[0]
+    aug = TrainingDataset(ds, [1, 2], augment=True, synthetic=True, jitter=None, occluder_prob=0.0,
+                          background_images=[photo], background_replace=1.0)[0]
+    objects = plain["label"].numpy() > 0
+    assert (aug["rgb"] == plain["rgb"]).all(0).numpy()[objects].all()  # object pixels untouched
+    wall = torch.tensor([10, 200, 30]) / 255.0
+    assert torch.isclose(aug["rgb"].permute(1, 2, 0)[~torch.from_numpy(objects)], wall, atol=1e-6).all()
+    assert (aug["depth"][~torch.from_numpy(objects)] == 0).all()  # no depth behind the objects
+    torch.testing.assert_close(aug["depth"][torch.from_numpy(objects)], plain["depth"][torch.from_numpy(objects)])
+    assert (aug["label"] == plain["label"]).all()
+    real = TrainingDataset(ds, [1, 2], augment=True, synthetic=False, jitter=None, background_images=[photo],
+                           background_replace=1.0)[0]
+    torch.testing.assert_close(real["rgb"], plain["rgb"])  # real frames keep their scene
+    with pytest.raises(ConfigError):
+        TrainingDataset(ds, [1, 2], background_replace=1.5)
 
 def test_occluder_pasting_updates_masks_labels_and_depth(bop):
     ds, _ = bop
@@ -232,6 +254,62 @@ def test_sensor_noise_in_the_training_frames(bop):
     assert (noisy["depth"][~valid] == 0).all()
     assert 0 < float((noisy["depth"] - plain["depth"])[valid].abs().mean()) < 0.01  # m
     assert float((noisy["rgb"] - plain["rgb"]).abs().mean()) > 0
+
+
+
+def test_photometric_augmentation_is_reproducible_strong_and_off_draws_nothing():
+    from mpf6d.data.augment import PhotometricAugment
+
+    rgb = np.random.default_rng(0).integers(40, 215, (120, 160, 3), dtype=np.uint8)
+    aug = PhotometricAugment(1.0)
+    outs = [aug(rgb, np.random.default_rng(s)) for s in range(100)]
+    assert all(o.shape == rgb.shape and o.dtype == np.uint8 for o in outs)
+    assert (aug(rgb, np.random.default_rng(3)) == outs[3]).all()  # the frame's stream decides
+    changed = [float(np.abs(o.astype(np.int16) - rgb).mean()) for o in outs]
+    # strong: nearly every chosen frame moves by more than 5 levels a pixel (each op its own seed: with the
+    # one seed albumentations' Compose.set_random_seed hands to all, the ops fired together or not at
+    # all, and 40 of these 100 frames stayed as they were)
+    assert sum(c > 5 for c in changed) >= 90
+    rng = np.random.default_rng(1)
+    state = rng.bit_generator.state
+    assert PhotometricAugment(0.0)(rgb, rng) is rgb and rng.bit_generator.state == state
+    half = PhotometricAugment(0.5)
+    kept = sum(half(rgb, np.random.default_rng(s)) is rgb for s in range(200))
+    assert 70 < kept < 130  # the frame's probability
+    with pytest.raises(ValueError):
+        PhotometricAugment(1.5)
+
+
+def test_object_colour_changes_only_the_instances_pixels_and_keeps_their_hue():
+    import cv2
+
+    from mpf6d.data.augment import ObjectColour
+
+    rgb = np.zeros((100, 100, 3), np.uint8)
+    rgb[:] = (40, 160, 60)  # green
+    mask = np.zeros((100, 100), bool)
+    mask[20:60, 30:70] = True
+    out = ObjectColour(1.0)(rgb, [mask], np.random.default_rng(5))
+    assert (out[~mask] == rgb[~mask]).all() and (out[mask] != rgb[mask]).any()
+    hue = lambda img: float(cv2.cvtColor(img[None, None], cv2.COLOR_RGB2HSV)[0, 0, 0])  # 0-180
+    for s in range(20):
+        px = ObjectColour(1.0)(rgb, [mask], np.random.default_rng(s))[40, 50]
+        if px.max() - px.min() > 10:  # not washed out to grey
+            assert abs(hue(px) - hue(rgb[0, 0])) < 12
+    rng = np.random.default_rng(2)
+    state = rng.bit_generator.state
+    assert ObjectColour(0.0)(rgb, [mask], rng) is rgb and rng.bit_generator.state == state
+
+
+def test_strong_augmentation_in_the_training_frames_keeps_labels_and_depth(bop):
+    from mpf6d.data.augment import ObjectColour, PhotometricAugment
+
+    ds, _ = bop
+    plain = TrainingDataset(ds, [1, 2], augment=True, synthetic=False, jitter=None)[0]
+    strong = TrainingDataset(ds, [1, 2], augment=True, synthetic=False, jitter=None,
+                             photometric=PhotometricAugment(1.0), object_colour=ObjectColour(1.0))[0]
+    assert float((strong["rgb"] - plain["rgb"]).abs().mean()) > 0.01
+    assert (strong["label"] == plain["label"]).all() and (strong["depth"] == plain["depth"]).all()
 
 
 _PRELOAD_SCRIPT = r'''

@@ -12,7 +12,7 @@ from mpf6d.errors import ConfigError, DataError
 from mpf6d.evaluation import metrics as M
 from mpf6d.evaluation.bop_csv import PoseEstimate
 from mpf6d.evaluation.protocols import ground_truth_estimates, score, select_model_points
-from mpf6d.evaluation.report import format_table, metrics_to_json, write_report
+from mpf6d.evaluation.report import format_table, metrics_to_json, table_rows, write_report
 
 K = np.array([[640.0, 0, 320], [0, 640.0, 240], [0, 0, 1]])
 
@@ -66,11 +66,11 @@ def test_schema_keys_per_protocol():
     lm = score(frames, models, gt, "linemod").metrics
     assert set(lm) >= {"protocol", "objects", "all", "class_mean"}
     assert set(lm["objects"]) == {"1", "2"}
-    assert set(lm["objects"]["1"]) == {"name", "symmetric", "n", "not_found", "dropped", "add", "adds", "add_s",
-                                       "accuracy_add_s_0.1d"}
+    assert set(lm["objects"]["1"]) == {"name", "symmetric", "n", "not_found", "false_detections", "dropped", "add",
+                                       "adds", "add_s", "accuracy_add_s_0.1d"}
     yc = score(frames, models, gt, "ycbv").metrics
-    assert set(yc["objects"]["2"]) == {"name", "symmetric", "n", "not_found", "add", "adds", "add_s", "auc_adds",
-                                       "auc_add_s", "under_2cm"}
+    assert set(yc["objects"]["2"]) == {"name", "symmetric", "n", "not_found", "false_detections", "add", "adds",
+                                       "add_s", "auc_adds", "auc_add_s", "under_2cm"}
     bp = score(frames, models, gt, "bop", image_width=640).metrics
     assert {"ar_mssd", "ar_mspd", "recall_mssd", "recall_mspd", "mssd", "mspd"} <= set(bp["all"])
     assert "auc_adds" not in bp["all"] and "accuracy_add_s_0.1d" not in yc["all"]
@@ -139,6 +139,14 @@ def test_best_scored_estimate_is_used_and_extra_ones_ignored():
     assert r.metrics["estimates"] == {"total": 5, "scored": 2, "ignored_no_ground_truth": 1, "ignored_beyond_top_k": 2}
     assert r.metrics["objects"]["2"]["accuracy_add_s_0.1d"] == 0.0 and r.metrics["objects"]["2"]["not_found"] == 0
     np.testing.assert_allclose(r.errors[1]["add"], [0.001])
+    # the estimate for an image without ground truth is ape's false detection, in its row and the pooled one
+    assert r.metrics["objects"]["1"]["false_detections"] == 1 and r.metrics["objects"]["2"]["false_detections"] == 0
+    assert r.metrics["all"]["false_detections"] == 1
+    header, rows, notes = table_rows(r.metrics)
+    column = header.index("false detections")
+    assert header.index("not found") == column - 1
+    assert [row[column] for row in rows] == ["1", "0", "", "1"]  # ape, obj 2, class mean (none), pooled
+    assert any("False detections" in n and "1," in n for n in notes)
 
 
 def test_several_instances_of_one_object_match_greedily_by_score():

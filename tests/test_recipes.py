@@ -26,7 +26,7 @@ RECIPE_INFO = {
     },
     "linemod_synth_small": {
         "stages": ["data", "warm_start", "joint", "anneal", "anneal2", "seg_stride4", "seg_instance",
-                   "seg_fullres", "seg_fullres2", "seg_fullres3", "export", "eval"],
+                   "seg_fullres", "seg_fullres2", "seg_fullres3", "seg_transfer", "export", "eval"],
         "sets": ["lm_ship_data", "lm_ship_test", "lm_ship_test_hard"],
     },
 }

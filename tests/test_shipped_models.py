@@ -123,3 +123,54 @@ def test_depth_refinement_brings_the_shipped_demo_poses_closer(frames):
         assert after[:, 1].mean() < before[:, 1].mean(), (key, before, after)
     assert not np.allclose(np.array(errors[40, 512, "point"])[:, 2:], np.array(errors[40, 512, "plane"])[:, 2:])
     assert not np.allclose(np.array(errors[40, 0, "plane"])[:, 2:], np.array(errors[40, 512, "plane"])[:, 2:])
+
+
+def test_the_depth_check_drops_poses_the_depth_contradicts_and_keeps_most_placed_ones(frames):
+    """``model.min_depth_agreement`` (the mask check against the depth): on the rendered frames at least
+    ``MIN_PLACED_DEMO`` of the posed objects that lie within 3 cm of their truth are kept at 0.2 (a pose
+    2–3 cm off or a partly hidden object may fall under it); with the depth replaced by speckle (each
+    pixel uniform in 0.5–3 m: no surface an object could lie on; the same colours, so the same masks),
+    every pose is dropped, where without the check the estimator still reports them. (A flat wall would
+    not do: an object laid flat on it agrees with it.)"""
+    from mpf6d.inference import Estimator
+    from mpf6d.inference.settings import InferenceSettings
+
+    plain = Estimator.from_checkpoint(DEMO_SMALL, device="cpu")
+    checked = Estimator.from_checkpoint(DEMO_SMALL, device="cpu",
+                                        settings=InferenceSettings(model={"min_depth_agreement": 0.2}))
+    assert checked.settings.model["min_depth_agreement"] == 0.2
+    ds = open_dataset(frames, "test")
+    kept_close = close = 0
+    for i in range(len(ds)):
+        f = ds[i]
+        gt = {inst.obj_id: inst for inst in f.instances}
+        every = plain.predict(f.rgb, f.depth, f.K)
+        kept = checked.predict(f.rgb, f.depth, f.K)
+        assert {p.obj_id for p in kept} <= {p.obj_id for p in every}
+        for p in every:
+            if p.obj_id in gt and np.linalg.norm(p.t - gt[p.obj_id].t) < MAX_TRANSLATION_ERROR:
+                close += 1
+                kept_close += p.obj_id in {q.obj_id for q in kept}
+        speckle = np.random.default_rng(i).uniform(0.5, 3.0, f.depth.shape).astype(np.float32)
+        assert plain.predict(f.rgb, speckle, f.K)  # posed without the check
+        assert checked.predict(f.rgb, speckle, f.K) == []
+    assert close >= MIN_PLACED_DEMO and kept_close >= MIN_PLACED_DEMO
+
+
+def test_the_region_gate_drops_regions_the_segmentation_is_unsure_of(frames):
+    """``model.mask_min_prob``: at 1 no region's mean class probability is high enough and nothing is
+    posed; at a low floor the same objects as without the gate."""
+    from mpf6d.inference import Estimator
+    from mpf6d.inference.settings import InferenceSettings
+
+    def at(floor: float) -> Estimator:
+        return Estimator.from_checkpoint(DEMO_SMALL, device="cpu",
+                                         settings=InferenceSettings(model={"mask_min_prob": floor}))
+
+    plain, low, full = Estimator.from_checkpoint(DEMO_SMALL, device="cpu"), at(0.05), at(1.0)
+    ds = open_dataset(frames, "test")
+    for i in range(len(ds)):
+        f = ds[i]
+        every = plain.predict(f.rgb, f.depth, f.K)
+        assert every and full.predict(f.rgb, f.depth, f.K) == []
+        assert [p.obj_id for p in low.predict(f.rgb, f.depth, f.K)] == [p.obj_id for p in every]

@@ -168,3 +168,102 @@ def random_occluder(rng: np.random.Generator, bbox: tuple[int, int, int, int], s
     mask = np.zeros((max(int(y1 - y0), 1), max(int(x1 - x0), 1)), np.uint8)
     cv2.fillPoly(mask, [pts - [x0, y0]], 1)
     return mask.astype(bool), (int(x0), int(y0))
+
+
+@dataclass
+class PhotometricAugment:
+    """The strong photometric augmentation of the BOP methods (CosyPose's and GDR-Net's kind), for models
+    that must hold on frames of another renderer or a real camera: with probability ``prob`` a frame
+    goes through a random subset of albumentations' colour, contrast, gamma, blur, noise, JPEG,
+    sharpening and random-erasing ops (:meth:`pipeline` lists them with their own probabilities).
+
+    Colours change but hues stay near their own (no channel shuffle): the segmentation still tells a
+    brown ape from a green one. Erased patches keep their labels (as GDR-Net): they teach the network to
+    see an object through a blemish, not to draw its outline. Reproducible: albumentations' stream is
+    seeded from ``rng`` for every frame.
+    """
+
+    prob: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.prob <= 1.0:
+            raise ValueError(f"PhotometricAugment: prob must be in [0, 1], got {self.prob}")
+        self._compose = None
+
+    @property
+    def enabled(self) -> bool:
+        return self.prob > 0
+
+    @staticmethod
+    def pipeline():
+        """The albumentations ``Compose`` applied to a chosen frame."""
+        import albumentations as A
+
+        return A.Compose([
+            A.RandomBrightnessContrast(brightness_limit=0.35, contrast_limit=0.4, p=0.6),
+            A.HueSaturationValue(hue_shift_limit=8, sat_shift_limit=50, val_shift_limit=25, p=0.5),
+            A.RandomGamma(gamma_limit=(60, 160), p=0.4),
+            A.ToGray(p=0.05),
+            A.CLAHE(clip_limit=(1, 3), p=0.1),
+            A.OneOf([A.GaussianBlur(blur_limit=(3, 7)), A.MotionBlur(blur_limit=(3, 9))], p=0.3),
+            A.Sharpen(alpha=(0.1, 0.4), p=0.15),
+            A.OneOf([A.GaussNoise(std_range=(0.02, 0.12)), A.ISONoise(intensity=(0.1, 0.6))], p=0.5),
+            A.ImageCompression(quality_range=(30, 95), p=0.3),
+            A.CoarseDropout(num_holes_range=(1, 6), hole_height_range=(0.02, 0.08),
+                            hole_width_range=(0.02, 0.08), fill="random_uniform", p=0.2),
+        ])
+
+    def __call__(self, rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Augmented copy of ``rgb`` ``(H, W, 3)`` uint8 (the image itself when the frame is not chosen)."""
+        if self.prob <= 0 or rng.random() >= self.prob:
+            return rgb
+        if self._compose is None:
+            self._compose = self.pipeline()
+        _seed_each(self._compose, rng)
+        return np.ascontiguousarray(self._compose(image=rgb)["image"])
+
+
+def _seed_each(transform, rng: np.random.Generator) -> None:
+    """Seed an albumentations transform and each of its children from ``rng``, every one its own seed:
+    ``Compose.set_random_seed`` hands its one seed to every child, whose first draws then agree (the ops
+    would fire together or not at all)."""
+    transform.set_random_seed(int(rng.integers(2**31 - 1)))
+    for child in getattr(transform, "transforms", ()):
+        _seed_each(child, rng)
+
+
+@dataclass
+class ObjectColour:
+    """Material randomisation after rendering: with probability ``prob`` per instance, the pixels of its
+    visible mask get their own saturation (× U(0.3, 1.4)), gamma (U(0.6, 1.6)), brightness (× U(0.6, 1.4))
+    and per-channel gains (× U(0.85, 1.15)) — another renderer's or camera's rendition of the same
+    surface (washed-out vertex colours, another white balance, another tone curve) while the hue stays.
+    """
+
+    prob: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.prob <= 1.0:
+            raise ValueError(f"ObjectColour: prob must be in [0, 1], got {self.prob}")
+
+    def __call__(self, rgb: np.ndarray, masks: list[np.ndarray], rng: np.random.Generator) -> np.ndarray:
+        """Copy of ``rgb`` ``(H, W, 3)`` uint8 with each chosen mask ``(H, W)`` bool recoloured; ``rgb``
+        itself when none is chosen."""
+        out = rgb
+        levels = np.arange(256, dtype=np.float32) / 255.0
+        for mask in masks:
+            if self.prob <= 0 or rng.random() >= self.prob:
+                continue
+            sat, gamma = rng.uniform(0.3, 1.4), rng.uniform(0.6, 1.6)
+            gains = rng.uniform(0.6, 1.4) * rng.uniform(0.85, 1.15, 3)
+            if not mask.any():
+                continue
+            if out is rgb:
+                out = rgb.copy()
+            px = out[mask].astype(np.float32)  # (N, 3)
+            grey = px.mean(1, keepdims=True)
+            px = np.clip(grey + (px - grey) * sat, 0, 255)
+            lut = np.clip((levels ** gamma) * 255.0, 0, 255)
+            px = lut[np.clip(np.rint(px), 0, 255).astype(np.int64)] * gains
+            out[mask] = np.clip(np.rint(px), 0, 255).astype(np.uint8)
+        return out

@@ -5,16 +5,22 @@ Each item is a dict of tensors for one frame (see :meth:`TrainingDataset.__getit
 
 Augmentation (``augment=True``):
 
-* every frame: colour jitter (DenseFusion's 0.2, 0.2, 0.2, 0.05), then, when ``sensor_noise`` is
-  given, another camera's noise (:class:`mpf6d.data.augment.SensorNoise`: RGB noise and blur, depth noise
-  and dropout, each frame its own strength);
+* every frame: when ``object_colour`` is given, each instance's own colours with its probability
+  (:class:`mpf6d.data.augment.ObjectColour`: saturation, gamma, brightness, white balance), colour jitter
+  (DenseFusion's 0.2, 0.2, 0.2, 0.05), when ``photometric`` is given the strong photometric augmentation
+  of the BOP methods with its probability (:class:`mpf6d.data.augment.PhotometricAugment`), then, when
+  ``sensor_noise`` is given, another camera's noise (:class:`mpf6d.data.augment.SensorNoise`: RGB noise
+  and blur, depth noise and dropout, each frame its own strength);
 * synthetic frames only (:meth:`PoseDataset.is_synthetic`, or ``synthetic=`` forced):
   *background pasting* — pixels outside every instance mask whose depth is 0 (the renderer's empty
   background) get a random procedural texture (or a random crop of one of ``background_images``);
   their depth stays 0, as a real sensor's missing background. Rendered frames with a full background
   (BOP PBR) have few such pixels and are left as they are. *Occluder pasting* — with probability
   ``occluder_prob`` a random textured polygon is pasted over part of one instance, at a depth 5–20 cm in
-  front of it; the visible masks and labels lose the covered pixels.
+  front of it; the visible masks and labels lose the covered pixels. *Background replacement* — with
+  probability ``background_replace`` every pixel outside the instances' visible masks (table, clutter,
+  backdrop) becomes one random crop of a ``background_images`` photograph (or a procedural texture),
+  its depth missing: the objects seen in front of a real scene the renderer never drew.
 
 Frame ``index`` of epoch ``e`` (:meth:`TrainingDataset.set_epoch`; :func:`mpf6d.data.make_loader` and the
 trainer pass the epoch to the workers with each index) is augmented from ``(seed, e, index)`` alone,
@@ -32,7 +38,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, get_worker_info
 
-from mpf6d.data.augment import ColorJitter, SensorNoise, procedural_texture, random_occluder
+from mpf6d.data.augment import (ColorJitter, ObjectColour, PhotometricAugment, SensorNoise, procedural_texture,
+                                 random_occluder)
 from mpf6d.data.dataset import PoseDataset, mask_bbox
 from mpf6d.data.io import read_rgb
 from mpf6d.data.types import Frame
@@ -51,10 +58,13 @@ class TrainingDataset(Dataset):
         seed: seed of the augmentation stream when loading in the main process (workers: see module doc).
         jitter: the colour jitter (None = none).
         sensor_noise: noise of another camera added after the jitter (None or all zeros = none).
+        photometric: the strong photometric augmentation after the jitter (None or prob 0 = none).
+        object_colour: per-instance colour randomisation before the jitter (None or prob 0 = none).
         synthetic: force synthetic-frame augmentation on (True) or off (False) for every frame;
             None = ask ``pose_dataset.is_synthetic(i)``.
         occluder_prob: probability of pasting an occluder on a synthetic frame.
         background_images: image files to paste as backgrounds instead of procedural textures.
+        background_replace: probability of the background replacement of a synthetic frame.
         min_visible_pixels: instances with fewer visible mask pixels are left out of the instance list
             (they still label their pixels in ``label``).
         validate: check every frame's obj_ids against ``obj_ids`` up front (reads annotations only).
@@ -79,9 +89,12 @@ class TrainingDataset(Dataset):
         *,
         jitter: ColorJitter | None = ColorJitter(),
         sensor_noise: SensorNoise | None = None,
+        photometric: PhotometricAugment | None = None,
+        object_colour: ObjectColour | None = None,
         synthetic: bool | None = None,
         occluder_prob: float = 0.5,
         background_images: Sequence[str | Path] | None = None,
+        background_replace: float = 0.0,
         min_visible_pixels: int = 1,
         validate: bool = True,
         cache_frames: bool = False,
@@ -97,9 +110,15 @@ class TrainingDataset(Dataset):
         self.seed = seed
         self.jitter = jitter
         self.sensor_noise = sensor_noise if sensor_noise is not None and sensor_noise.enabled else None
+        # off draws nothing from the stream, so that runs without them augment as before
+        self.photometric = photometric if photometric is not None and photometric.enabled else None
+        self.object_colour = object_colour if object_colour is not None and object_colour.prob > 0 else None
         self.synthetic = synthetic
         self.occluder_prob = occluder_prob
         self.background_images = [Path(p) for p in background_images or []]
+        if not 0.0 <= background_replace <= 1.0:
+            raise ConfigError(f"background_replace must be a probability in [0, 1], got {background_replace}")
+        self.background_replace = float(background_replace)
         self.min_visible_pixels = min_visible_pixels
         missing = [o for o in self.obj_ids if o not in pose_dataset.models]
         if missing:
@@ -111,6 +130,7 @@ class TrainingDataset(Dataset):
         self.epoch: int | None = None
         self.cache_frames = cache_frames
         self._cache: dict[int, Frame] = {}
+        self._backgrounds: dict[int, np.ndarray] = {}
 
     @property
     def num_classes(self) -> int:
@@ -169,8 +189,15 @@ class TrainingDataset(Dataset):
                 self._paste_background(frame, rng)
                 if self.occluder_prob > 0 and frame.instances and rng.random() < self.occluder_prob:
                     self._paste_occluder(frame, rng)
+                # 0 draws nothing: runs without it augment as before
+                if self.background_replace > 0 and rng.random() < self.background_replace:
+                    self._replace_background(frame, rng)
+            if self.object_colour is not None:
+                frame.rgb = self.object_colour(frame.rgb, [inst.mask for inst in frame.instances], rng)
             if self.jitter is not None:
                 frame.rgb = self.jitter(frame.rgb, rng)
+            if self.photometric is not None:
+                frame.rgb = self.photometric(frame.rgb, rng)
             if self.sensor_noise is not None:
                 frame.rgb = self.sensor_noise.rgb(frame.rgb, rng)
                 frame.depth = self.sensor_noise.depth(frame.depth, rng)
@@ -188,13 +215,34 @@ class TrainingDataset(Dataset):
     def _texture(self, rng: np.random.Generator, h: int, w: int) -> np.ndarray:
         if not self.background_images:
             return procedural_texture(rng, h, w)
-        image = read_rgb(self.background_images[int(rng.integers(len(self.background_images)))])
+        image = self._background_image(int(rng.integers(len(self.background_images))))
         ih, iw = image.shape[:2]
         scale = max(h / ih, w / iw) * rng.uniform(1.0, 1.5)
         image = cv2.resize(image, (max(w, int(np.ceil(iw * scale))), max(h, int(np.ceil(ih * scale)))))
         y = int(rng.integers(image.shape[0] - h + 1))
         x = int(rng.integers(image.shape[1] - w + 1))
         return image[y : y + h, x : x + w]
+
+    def _background_image(self, k: int) -> np.ndarray:
+        """``background_images[k]`` decoded, ``(H, W, 3)`` uint8 RGB, kept for the next frames (a few dozen)."""
+        if k not in self._backgrounds:
+            path = self.background_images[k]
+            if path.suffix.lower() == ".png":
+                # Pillow, not OpenCV: libpng warns on stderr about the ICC profiles of some photographs
+                # (scikit-image's page.png), once per frame that draws it
+                from PIL import Image
+
+                try:
+                    with Image.open(path) as im:
+                        image = np.asarray(im.convert("RGB"))
+                except (OSError, ValueError) as e:
+                    raise DataError(f"cannot read background image ({e})", path) from None
+            else:
+                image = read_rgb(path)
+            if len(self._backgrounds) >= 32:  # bound the memory of the cache
+                self._backgrounds.pop(next(iter(self._backgrounds)))
+            self._backgrounds[k] = np.ascontiguousarray(image)
+        return self._backgrounds[k]
 
     def _paste_background(self, frame: Frame, rng: np.random.Generator) -> None:
         empty = frame.depth == 0
@@ -204,6 +252,18 @@ class TrainingDataset(Dataset):
             rgb = frame.rgb.copy()
             np.copyto(rgb, self._texture(rng, *empty.shape), where=empty[..., None])
             frame.rgb = rgb
+
+    def _replace_background(self, frame: Frame, rng: np.random.Generator) -> None:
+        background = np.ones(frame.depth.shape, bool)
+        for inst in frame.instances:
+            background &= ~inst.mask
+        texture = self._texture(rng, *background.shape)
+        if rng.random() < 0.5:
+            texture = texture[:, ::-1]
+        rgb, depth = frame.rgb.copy(), frame.depth.copy()
+        np.copyto(rgb, texture, where=background[..., None])
+        depth[background] = 0.0
+        frame.rgb, frame.depth = rgb, depth
 
     def _paste_occluder(self, frame: Frame, rng: np.random.Generator) -> None:
         visible = [inst for inst in frame.instances if inst.mask.any()]

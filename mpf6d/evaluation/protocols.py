@@ -153,13 +153,14 @@ def score(
     for g, key in enumerate(targets.key):
         gt_of_key[key].append(g)
     est_of_key: dict[tuple[int, int, int], list[int]] = defaultdict(list)
-    ignored_no_gt = 0
+    false_of_obj: dict[int, int] = defaultdict(int)  # estimates of an object absent from their image
     for i, e in enumerate(estimates):
         key = (int(e.scene_id), int(e.im_id), int(e.obj_id))
         if key in gt_of_key:
             est_of_key[key].append(i)
         else:
-            ignored_no_gt += 1
+            false_of_obj[int(e.obj_id)] += 1
+    ignored_no_gt = sum(false_of_obj.values())
     beyond_top_k = 0
     for key, idx in est_of_key.items():
         idx.sort(key=lambda i: -float(estimates[i].score))
@@ -207,6 +208,11 @@ def score(
                                      faithful_densefusion, adds_reverse, workers)
     result.metrics["settings"] = settings
     result.metrics["estimates"] = counts
+    # false detections beside "not found": per object (its row), and all of them (objects without ground
+    # truth anywhere in the set included) in the pooled row
+    for o, d in result.metrics["objects"].items():
+        d["false_detections"] = false_of_obj.get(int(o), 0)
+    result.metrics["all"]["false_detections"] = ignored_no_gt
     pair_score = np.asarray([float(estimates[i].score) for i in pair_est], dtype=np.float64)
     result.instances = {**_instance_columns(targets, matched, pair_score, R_est, t_est), **result.instances}
     return result

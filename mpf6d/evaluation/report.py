@@ -117,16 +117,18 @@ def table_rows(metrics: Mapping) -> tuple[list[str], list[list[str]], list[str]]
     rows: list[list[str]] = []
     notes: list[str] = []
     if protocol == "linemod":
-        header = ["Object", "n", "not found", "ADD(-S) mean (mm)", "ADD(-S) < 0.1d (%)"]
-        fmt = lambda name, d: [name, str(d.get("n", "")), str(d.get("not_found", "")),  # noqa: E731
+        header = ["Object", "n", "not found", "false detections", "ADD(-S) mean (mm)", "ADD(-S) < 0.1d (%)"]
+        fmt = lambda name, d: [name, str(d.get("n", "")), str(d.get("not_found", "")), _count(d),  # noqa: E731
                                _mm(d.get("add_s")), _pct(d.get("accuracy_add_s_0.1d"), 1)]
     elif protocol == "ycbv":
-        header = ["Object", "n", "not found", "ADD-S AUC (%)", "ADD(-S) AUC (%)", "ADD-S < 2 cm (%)"]
-        fmt = lambda name, d: [name, str(d.get("n", "")), str(d.get("not_found", "")),  # noqa: E731
+        header = ["Object", "n", "not found", "false detections", "ADD-S AUC (%)", "ADD(-S) AUC (%)",
+                  "ADD-S < 2 cm (%)"]
+        fmt = lambda name, d: [name, str(d.get("n", "")), str(d.get("not_found", "")), _count(d),  # noqa: E731
                                _pct(d.get("auc_adds"), 2), _pct(d.get("auc_add_s"), 2), _pct(d.get("under_2cm"), 2)]
     else:
-        header = ["Object", "n", "not found", "AR MSSD (%)", "AR MSPD (%)", "MSSD mean (mm)", "MSPD mean (px)"]
-        fmt = lambda name, d: [name, str(d.get("n", "")), str(d.get("not_found", "")),  # noqa: E731
+        header = ["Object", "n", "not found", "false detections", "AR MSSD (%)", "AR MSPD (%)", "MSSD mean (mm)",
+                  "MSPD mean (px)"]
+        fmt = lambda name, d: [name, str(d.get("n", "")), str(d.get("not_found", "")), _count(d),  # noqa: E731
                                _pct(d.get("ar_mssd"), 1), _pct(d.get("ar_mspd"), 1), _mm(d.get("mssd")), _px(d.get("mspd"))]
     for obj_id, d in sorted(objects.items(), key=lambda kv: int(kv[0])):
         name = f"{obj_id} {d.get('name', '')}".strip()
@@ -136,7 +138,7 @@ def table_rows(metrics: Mapping) -> tuple[list[str], list[list[str]], list[str]]
     cm = dict(metrics["class_mean"])
     cm.setdefault("n", None)
     mean_row = fmt("Average (class mean)", cm)
-    mean_row[1] = mean_row[2] = ""
+    mean_row[1] = mean_row[2] = mean_row[3] = ""
     all_row = fmt("All instances (pooled)", metrics["all"])
     if protocol == "ycbv":
         rows += [all_row, mean_row]  # PoseCNN / DenseFusion report "ALL" = pooled
@@ -153,7 +155,15 @@ def table_rows(metrics: Mapping) -> tuple[list[str], list[list[str]], list[str]]
     if protocol == "linemod" and metrics.get("settings", {}).get("faithful_densefusion"):
         notes[-1] = (f"Dropped from the denominator (faithful DenseFusion): {a.get('dropped', 0)} of "
                      f"{a.get('n', 0)} instances had no estimate.")
+    if "false_detections" in a:
+        notes.append(f"False detections (estimates of an object absent from their image; not scored): "
+                     f"{a['false_detections']}, {a['false_detections'] / max(1, a.get('n', 0)):.1%} of the instances.")
     return header, rows, notes
+
+
+def _count(d: Mapping) -> str:
+    """The false-detection count of a row ("" where the metrics predate it)."""
+    return str(d.get("false_detections", ""))
 
 
 def format_table(metrics: Mapping, markdown: bool = False) -> str:

@@ -40,12 +40,13 @@ from mpf6d.data.surface import surface_points
 from mpf6d.data.types import ObjectModel
 from mpf6d.errors import ConfigError, Mpf6dError
 from mpf6d.geometry.icp import ICP_METRICS, class_normal_table, class_point_table
-from mpf6d.geometry.multi_start_icp import START_SETS
+from mpf6d.geometry.multi_start_icp import START_SETS, depth_agreement
 from mpf6d.inference.backends import BACKENDS, OnnxBackend, TorchBackend
 from mpf6d.inference.frames import InputFrame, iter_frames
 from mpf6d.inference.inputs import PreparedFrame, prepare_frame
 from mpf6d.inference.network import load_network, model_config_of
 from mpf6d.inference.poses import ObjectPose
+from mpf6d.inference.region_gate import confident_regions
 from mpf6d.inference.settings import FIELD_KEYS, MODEL_KEYS, InferenceSettings
 from mpf6d.inference.settings import mask_components as _mask_components
 from mpf6d.inference.settings import one_of as _one_of
@@ -424,13 +425,17 @@ class Estimator:
         if label_override is not None:
             label = label_override.to(self.device)
             label_prob = None if label_prob is None else torch.ones(label.shape, device=self.device)
+        floor = self.model_config.mask_min_prob
+        if floor > 0 and label_prob is not None:  # the region gate (an ONNX bundle without probabilities: off)
+            label = confident_regions(label, label_prob, min_prob=floor)
         timer.lap("segmentation")
         return self._poses_from_labels(frames, rgb, depth, K, label, label_prob, timer)
 
     def _segment(self, rgb: Tensor) -> tuple[Tensor, Tensor | None]:
         """The label map ``(B, h, w)`` of the segmentation stage, and the label's probability where mask
-        hypotheses need it (``mask_components`` > 1; else None)."""
-        if self.mask_components > 1:  # mask hypotheses: their class mass needs the probabilities
+        hypotheses or the region gate need it (``mask_components`` > 1, ``model.mask_min_prob`` > 0; else
+        None)."""
+        if self.mask_components > 1 or self.model_config.mask_min_prob > 0:  # their class mass / mean
             label, prob = (x.to(self.device) for x in self._backend.segment_with_prob(rgb))
             return label, prob
         return self._backend.segment(rgb).to(self.device), None
@@ -470,6 +475,7 @@ class Estimator:
         timer.lap("refinement")
         R, t = self._icp(props, R.to(self.device), t.to(self.device), (rgb, depth, K), generator, icp_starts,
                          icp_search_iters)
+        keep = self._depth_check(props, R, t, depth, K)
         timer.lap("icp")
         masks = _upsample_masks(props.masks, props.stride, (H, W)).cpu().numpy()
         R_np = R.double().cpu().numpy()
@@ -477,6 +483,8 @@ class Estimator:
         conf_np = conf.double().cpu().numpy()
         boxes = props.boxes.cpu().numpy()
         for i, (f, c) in enumerate(zip(props.inst_frame.tolist(), props.inst_class.tolist())):
+            if not keep[i]:
+                continue
             obj_id = self.obj_ids[c - 1]
             info = self.objects.get(obj_id)
             x0, y0 = max(0, int(boxes[i, 0])), max(0, int(boxes[i, 1]))
@@ -507,6 +515,21 @@ class Estimator:
         return depth_refine(self.model_config, observed, points[cls], R, t, known[cls], depth, K, props.inst_frame,
                             iters=iters, starts=starts or self.icp_starts, margin=self.icp_start_margin,
                             metric=self.icp_metric, model_normals=normals, search_iters=search_iters)
+
+    def _depth_check(self, props, R: Tensor, t: Tensor, depth: Tensor, K: Tensor) -> list[bool]:
+        """Which final poses ``(I, 3, 3)``, ``(I, 3)`` m to report: all, or with ``model.min_depth_agreement``
+        those the depth image ``(B, H, W)`` m agrees with at least that much (a mask on the wall, on a
+        distractor or on another object poses a model the depth contradicts); an object without model
+        points is kept."""
+        floor = self.model_config.min_depth_agreement
+        if floor is None:
+            return [True] * int(R.shape[0])
+        points, known = self._model_points()
+        cls = props.inst_class.to(points.device)
+        agreement = depth_agreement(depth.to(points.device), K.to(points.device), props.inst_frame.to(points.device),
+                                    points[cls], R.double().to(points.device), t.double().to(points.device),
+                                    self.model_config.icp_verify_distance)
+        return ((agreement >= floor) | ~known[cls]).tolist()
 
     def _model_points(self) -> tuple[Tensor, Tensor]:
         """Model points per class ``(C+1, P, 3)`` metres and which classes have them ``(C+1,)``

@@ -47,6 +47,7 @@ from mpf6d.geometry.multi_start_icp import depth_agreement
 from mpf6d.inference.frames import iter_frames
 from mpf6d.inference.inputs import PreparedFrame, prepare_frame
 from mpf6d.inference.poses import ObjectPose
+from mpf6d.inference.region_gate import confident_regions
 from mpf6d.inference.track_settings import TrackSettings
 
 #: the states of a :class:`TrackedPose`
@@ -263,31 +264,9 @@ class Tracker:
     def _confident(self, label: torch.Tensor, prob: torch.Tensor | None) -> torch.Tensor:
         """``label`` ``(1, h, w)`` less its regions (connected components of one class) that are too small or
         too unsure to be posed as new objects (``detect_min_pixels``, ``detect_min_prob``)."""
-        import cv2
-
         s = self.settings
-        if s.detect_min_pixels <= 0 and (prob is None or s.detect_min_prob <= 0):
-            return label
         scale = self.est.model_config.seg_input_downsample ** 2  # full-frame pixels per label pixel
-        lab = label[0].cpu().numpy()
-        pr = None if prob is None else prob[0].float().cpu().numpy()
-        drop = np.zeros(lab.shape, dtype=bool)
-        present = np.flatnonzero(np.bincount(lab.ravel()))  # the classes in the map (np.unique sorts: slower)
-        for c in present[present > 0]:
-            mask = lab == c
-            n, comp, stats, _ = cv2.connectedComponentsWithStats(mask.view(np.uint8), connectivity=8)
-            area = stats[:, cv2.CC_STAT_AREA]
-            bad = area * scale < s.detect_min_pixels
-            if pr is not None:  # each component's mean class probability, over the class's pixels only
-                bad |= np.bincount(comp[mask], weights=pr[mask], minlength=n) / np.maximum(area, 1) < s.detect_min_prob
-            bad[0] = False  # the component of the other pixels
-            if bad.any():
-                drop |= bad[comp]
-        if not drop.any():
-            return label
-        out = label.clone()
-        out[0][torch.from_numpy(drop).to(label.device)] = 0
-        return out
+        return confident_regions(label, prob, s.detect_min_pixels, s.detect_min_prob, scale)
 
     def _pose_classes(self, frame: PreparedFrame, rgb: torch.Tensor, depth: torch.Tensor, K: torch.Tensor,
                       label: torch.Tensor, label_prob: torch.Tensor | None, icp_starts: str | None,

@@ -141,6 +141,14 @@ class ModelConfig:
             it of the observed depth, contradicted when the observed surface lies farther behind it.
         icp_start_margin: another start replaces the network's only when the depth agrees with it better
             by more than this share of the model points (0: the best agreement wins).
+        mask_min_prob: the region gate: a region of the label map (a connected component of one class)
+            whose mean class probability is under this is not posed (:mod:`mpf6d.inference.region_gate`;
+            0, default: off). The segmentation's own doubt about a mask on the wall or on clutter.
+        min_depth_agreement: a mask check against the depth: an estimate whose pose the depth image
+            agrees with less than this (:func:`~mpf6d.geometry.multi_start_icp.depth_agreement` within
+            ``icp_verify_distance``, a share of the model points in [−1, 1]; about 0.3 for a well-seen
+            object, since its far side is hidden) is dropped as a mask on something else; None (default):
+            every estimate kept.
         icp_start_search_iters: with ``icp_starts``, every start runs only this many of the ``icp_iters``
             iterations; then the network's start and the best other (by the depth's agreement) finish
             (:func:`~mpf6d.geometry.multi_start_icp.multi_start_icp`'s ``search_iters``); 0: every start
@@ -216,6 +224,8 @@ class ModelConfig:
     icp_start_margin: float = 0.1
     icp_start_search_iters: int = 0
     icp_metric: str = "point"
+    mask_min_prob: float = 0.0
+    min_depth_agreement: float | None = None
     zero_init_residual: bool | str = False
     seg_background_logit_bias: float | None = None
 
@@ -285,6 +295,10 @@ class ModelConfig:
             raise bad("icp_verify_distance", "must be > 0 (metres)")
         if not 0 <= self.icp_start_margin < 2:
             raise bad("icp_start_margin", "must be in [0, 2) (a share of the model points)")
+        if not 0 <= self.mask_min_prob <= 1:
+            raise bad("mask_min_prob", "must be in [0, 1] (a mean class probability; 0: off)")
+        if self.min_depth_agreement is not None and not -1 <= self.min_depth_agreement <= 1:
+            raise bad("min_depth_agreement", "must be None or in [-1, 1] (a share of the model points)")
         if self.icp_start_search_iters < 0:
             raise bad("icp_start_search_iters", "must be ≥ 0 (0: every start runs all icp_iters)")
         if self.icp_metric not in ICP_METRICS:

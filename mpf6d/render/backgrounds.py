@@ -40,6 +40,23 @@ def skimage_photos() -> list[Path]:
     return files
 
 
+def background_files(folder: str | Path | None) -> list[Path]:
+    """The image files that ``folder`` names: ``"skimage"`` (:data:`SKIMAGE_PHOTOS`), a folder of images
+    (png/jpg/bmp/tif, searched recursively), or None (none: procedural textures). DataError for a folder
+    that is missing or holds no image."""
+    if folder is None:
+        return []
+    if str(folder) == SKIMAGE:
+        return skimage_photos()
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise DataError("background folder does not exist", folder)
+    files = sorted(p for p in folder.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not files:
+        raise DataError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in the background folder", folder)
+    return files
+
+
 def _palette(rng: np.random.Generator, n: int) -> np.ndarray:
     """``n`` random colours (float RGB in [0, 1]) of moderate saturation, like real surfaces."""
     hsv = np.stack([rng.uniform(0, 180, n), rng.uniform(0, 200, n), rng.uniform(40, 255, n)], -1)
@@ -132,15 +149,7 @@ class BackgroundSource:
         self.photo_share = float(photo_share)
         self._bank: dict[int, np.ndarray] = {}
         self._photos: dict[int, np.ndarray] = {}
-        if folder is not None and str(folder) == SKIMAGE:
-            self.files = skimage_photos()
-        elif folder is not None:
-            folder = Path(folder)
-            if not folder.is_dir():
-                raise DataError("background folder does not exist", folder)
-            self.files = sorted(p for p in folder.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
-            if not self.files:
-                raise DataError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in the background folder", folder)
+        self.files = background_files(folder)
 
     def fingerprint(self) -> list[list]:
         """Names and sizes of the images (part of the dataset identity)."""

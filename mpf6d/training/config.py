@@ -195,6 +195,21 @@ class TrainConfig:
     0.0015–0.003; 0: off), on top of whatever noise the data has."""
     augment_depth_dropout: float = 0.0
     """Drop a share uniform in [0, this] of a training frame's valid depth pixels (0: off)."""
+    augment_photometric: float = 0.0
+    """Probability that a training frame gets the BOP methods' strong photometric augmentation (colour,
+    contrast, gamma, blur, noise, JPEG, sharpening, random erasing; mpf6d.data.augment.PhotometricAugment,
+    albumentations; 0: off). For models that must hold on another renderer's or a camera's frames."""
+    augment_background_replace: float = 0.0
+    """Probability that a synthetic training frame's every pixel outside its objects' visible masks is
+    replaced by one crop of a photograph of ``augment_backgrounds`` (depth missing there; 0: off): objects
+    in front of scenes the renderer never drew."""
+    augment_backgrounds: str | None = None
+    """The images that training pastes (the replaced backgrounds, the empty background's pixels, the
+    occluders): "skimage" (the photographs scikit-image ships, as ``mpf6d synth --backgrounds skimage``),
+    a folder of images, or None (procedural textures, as before this option)."""
+    augment_object_colour: float = 0.0
+    """Probability per instance of its own saturation, gamma, brightness and white balance (material
+    randomisation after rendering; mpf6d.data.augment.ObjectColour; 0: off)."""
     translation_noise: float = 0.03
     """Uniform translation noise ±this (metres, per axis) added to cloud and target (DenseFusion)."""
 

@@ -27,7 +27,8 @@ RESUME_MUTABLE = ("train.epochs", "train.max_steps", "train.workers", "train.pre
                   # only the validation's depth-refinement figures depend on these
                   "model.icp_iters", "model.icp_max_distance", "model.icp_trim",
                   "model.icp_num_points", "model.icp_starts", "model.icp_verify_distance", "model.icp_start_margin",
-                  "model.icp_start_search_iters", "model.icp_metric")
+                  "model.icp_start_search_iters", "model.icp_metric", "model.mask_min_prob",
+                  "model.min_depth_agreement")
 # (not model.seg_test_flip: it changes the validation's masks, seg loss and mIoU, which decide the warm-up
 # switch, `best` and the margins)
 #: schedule events a resumed run may be given (a decision taken on the run's learning curves, e.g. starting

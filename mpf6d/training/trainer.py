@@ -32,8 +32,9 @@ from torch.utils.data import DataLoader
 
 from mpf6d.checkpoint import Checkpoint, ObjectInfo, save_checkpoint
 from mpf6d.config import ExperimentConfig, config_to_dict, save_config
-from mpf6d.data.augment import SensorNoise
+from mpf6d.data.augment import ObjectColour, PhotometricAugment, SensorNoise
 from mpf6d.errors import ConfigError, Mpf6dError
+from mpf6d.render.backgrounds import background_files
 from mpf6d.training.config import check_train_config
 from mpf6d.training.distributed import (DistContext, barrier, gather_to_main, setup_distributed,
                                         teardown_distributed)
@@ -126,10 +127,13 @@ class Trainer:
         # (plan_run has checked the objects of every frame used)
         try:
             noise = SensorNoise(t.augment_rgb_noise, t.augment_blur_prob, t.augment_depth_noise, t.augment_depth_dropout)
+            photometric, colour = PhotometricAugment(t.augment_photometric), ObjectColour(t.augment_object_colour)
         except ValueError as e:
             raise ConfigError(f"train.augment_*: {e}") from None
         self.train_set = TrainingDataset(plan.train_ds, self.obj_ids, augment=t.augment, seed=t.seed, validate=False,
-                                         cache_frames=t.cache_frames, sensor_noise=noise)
+                                         cache_frames=t.cache_frames, sensor_noise=noise, photometric=photometric,
+                                         object_colour=colour, background_replace=t.augment_background_replace,
+                                         background_images=background_files(t.augment_backgrounds))
         self.val_set = TrainingDataset(plan.val_ds, self.obj_ids, augment=False, seed=t.seed, validate=False,
                                        cache_frames=t.cache_frames)
         models = plan.train_ds.models
