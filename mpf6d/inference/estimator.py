@@ -426,7 +426,7 @@ class Estimator:
             label = label_override.to(self.device)
             label_prob = None if label_prob is None else torch.ones(label.shape, device=self.device)
         floor = self.model_config.mask_min_prob
-        if floor > 0 and label_prob is not None:  # the region gate (an ONNX bundle without probabilities: off)
+        if floor > 0 and label_prob is not None:  # the region gate (an ONNX bundle without label_prob: _segment raises)
             label = confident_regions(label, label_prob, min_prob=floor)
         timer.lap("segmentation")
         return self._poses_from_labels(frames, rgb, depth, K, label, label_prob, timer)
