@@ -186,12 +186,12 @@ class TrainingDataset(Dataset):
             rng = self._generator() if self.epoch is None else np.random.default_rng((self.seed, self.epoch, index))
             synthetic = self.synthetic if self.synthetic is not None else self.dataset.is_synthetic(index)
             if synthetic:
-                self._paste_background(frame, rng)
+                # the replacement covers what the pasting would (0 draws nothing: runs without it augment as
+                # before); occluders come after it, so that they stay in front of the new background
+                replace = self.background_replace > 0 and rng.random() < self.background_replace
+                self._paste_background(frame, rng, replace)
                 if self.occluder_prob > 0 and frame.instances and rng.random() < self.occluder_prob:
                     self._paste_occluder(frame, rng)
-                # 0 draws nothing: runs without it augment as before
-                if self.background_replace > 0 and rng.random() < self.background_replace:
-                    self._replace_background(frame, rng)
             if self.object_colour is not None:
                 frame.rgb = self.object_colour(frame.rgb, [inst.mask for inst in frame.instances], rng)
             if self.jitter is not None:
@@ -244,26 +244,25 @@ class TrainingDataset(Dataset):
             self._backgrounds[k] = np.ascontiguousarray(image)
         return self._backgrounds[k]
 
-    def _paste_background(self, frame: Frame, rng: np.random.Generator) -> None:
-        empty = frame.depth == 0
+    def _paste_background(self, frame: Frame, rng: np.random.Generator, replace: bool = False) -> None:
+        """A texture on the pixels outside every instance mask: those of missing depth (the renderer's empty
+        background, which stays missing), or with ``replace`` all of them (flipped in half the frames; their
+        depth becomes missing)."""
+        region = np.ones(frame.depth.shape, bool) if replace else frame.depth == 0
         for inst in frame.instances:
-            empty &= ~inst.mask
-        if empty.any():
-            rgb = frame.rgb.copy()
-            np.copyto(rgb, self._texture(rng, *empty.shape), where=empty[..., None])
-            frame.rgb = rgb
-
-    def _replace_background(self, frame: Frame, rng: np.random.Generator) -> None:
-        background = np.ones(frame.depth.shape, bool)
-        for inst in frame.instances:
-            background &= ~inst.mask
-        texture = self._texture(rng, *background.shape)
-        if rng.random() < 0.5:
+            region &= ~inst.mask
+        if not replace and not region.any():
+            return
+        texture = self._texture(rng, *region.shape)
+        if replace and rng.random() < 0.5:
             texture = texture[:, ::-1]
-        rgb, depth = frame.rgb.copy(), frame.depth.copy()
-        np.copyto(rgb, texture, where=background[..., None])
-        depth[background] = 0.0
-        frame.rgb, frame.depth = rgb, depth
+        rgb = frame.rgb.copy()
+        np.copyto(rgb, texture, where=region[..., None])
+        frame.rgb = rgb
+        if replace:
+            depth = frame.depth.copy()
+            depth[region] = 0.0
+            frame.depth = depth
 
     def _paste_occluder(self, frame: Frame, rng: np.random.Generator) -> None:
         visible = [inst for inst in frame.instances if inst.mask.any()]

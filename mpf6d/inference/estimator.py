@@ -524,12 +524,21 @@ class Estimator:
         floor = self.model_config.min_depth_agreement
         if floor is None:
             return [True] * int(R.shape[0])
-        points, known = self._model_points()
-        cls = props.inst_class.to(points.device)
-        agreement = depth_agreement(depth.to(points.device), K.to(points.device), props.inst_frame.to(points.device),
-                                    points[cls], R.double().to(points.device), t.double().to(points.device),
-                                    self.model_config.icp_verify_distance)
+        _, known = self._model_points()
+        cls = props.inst_class.to(known.device)
+        agreement = self._agreement(depth, K, props.inst_frame, cls, R, t)
         return ((agreement >= floor) | ~known[cls]).tolist()
+
+    def _agreement(self, depth: Tensor, K: Tensor, frame: Tensor, cls: Tensor, R: Tensor, t: Tensor) -> Tensor:
+        """The depth's agreement ``(I,)`` float64 with poses ``R`` ``(I, 3, 3)``, ``t`` ``(I, 3)`` m of classes
+        ``cls`` ``(I,)`` in frames ``frame`` ``(I,)`` of ``depth`` ``(B, H, W)`` m
+        (:func:`~mpf6d.geometry.multi_start_icp.depth_agreement` within ``model.icp_verify_distance``)."""
+        points, _ = self._model_points()
+        dev = points.device
+        return depth_agreement(depth.to(dev), K.to(dev), frame.to(dev), points[cls.to(dev)],
+                               torch.as_tensor(R, dtype=torch.float64, device=dev),
+                               torch.as_tensor(t, dtype=torch.float64, device=dev),
+                               self.model_config.icp_verify_distance)
 
     def _model_points(self) -> tuple[Tensor, Tensor]:
         """Model points per class ``(C+1, P, 3)`` metres and which classes have them ``(C+1,)``

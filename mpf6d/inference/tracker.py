@@ -43,7 +43,6 @@ from scipy.spatial.transform import Rotation
 
 from mpf6d.errors import Mpf6dError
 from mpf6d.geometry.icp import icp_refine
-from mpf6d.geometry.multi_start_icp import depth_agreement
 from mpf6d.inference.frames import iter_frames
 from mpf6d.inference.inputs import PreparedFrame, prepare_frame
 from mpf6d.inference.poses import ObjectPose
@@ -391,13 +390,9 @@ class Tracker:
 
     def _agreement(self, depth: torch.Tensor, K: torch.Tensor, classes: list[int], R: np.ndarray, t: np.ndarray
                    ) -> np.ndarray:
-        points, _ = self.est._model_points()
-        cls = torch.tensor(classes, device=points.device)
-        frame = torch.zeros(len(classes), dtype=torch.int64, device=points.device)
-        Rt = torch.as_tensor(R, dtype=torch.float64, device=points.device)
-        tt = torch.as_tensor(t, dtype=torch.float64, device=points.device)
-        tol = self.est.model_config.icp_verify_distance
-        return depth_agreement(depth, K, frame, points[cls], Rt, tt, tol).cpu().numpy()
+        """The depth's agreement ``(I,)`` with poses ``R`` ``(I, 3, 3)``, ``t`` ``(I, 3)`` m of one frame."""
+        frame = torch.zeros(len(classes), dtype=torch.int64)
+        return self.est._agreement(depth, K, frame, torch.tensor(classes), R, t).cpu().numpy()
 
     def _segmented_at(self, label: torch.Tensor, tr: _Track, frame: PreparedFrame) -> bool:
         """Whether the label map ``(h, w)`` has ``mask_min_pixels`` (full-resolution) of the track's class
